@@ -1,0 +1,1 @@
+"""UAV: latency-weighted particle filter, search policies, Gymnasium env, PPO."""

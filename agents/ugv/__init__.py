@@ -1,0 +1,1 @@
+"""UGV planning: RRT paths, particle-filter beliefs, Algorithm 1."""

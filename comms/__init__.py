@@ -1,0 +1,1 @@
+"""Message schemas and codec, the radio link model, and (only here) Zenoh."""

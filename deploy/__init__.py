@@ -1,0 +1,1 @@
+"""Running things: CLI, scenarios, runners, supervisor, coordinator, experiments, benchmarks."""

@@ -1,0 +1,1 @@
+"""The truth: maps, exact visibility, latency dynamics, robot positions and the tick clock."""
