@@ -32,7 +32,7 @@ def random_map(
     lo, hi = obstacle_side
     if not 1 <= lo <= hi:
         raise MapError(f"obstacle_side must satisfy 1 <= min <= max, got {obstacle_side}")
-    if lo > min(rows, cols):
+    if obstacles > 0 and lo > min(rows, cols):
         raise MapError(f"obstacles of side >= {lo} cannot fit in a {rows}x{cols} map")
     occupancy = np.zeros((rows, cols), dtype=bool)
     placed = 0

@@ -1,0 +1,358 @@
+"""Scenario schema: defaults, packaged files, every kind of error, overrides, maps and starts."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deploy.config import (
+    LatencyConfig,
+    MapConfig,
+    RadioConfig,
+    Scenario,
+    ScenarioError,
+    UAVConfig,
+    UGVConfig,
+    build_map,
+    load_scenario,
+    resolve_path,
+    scenario_from_dict,
+    scenario_names,
+    scenario_to_dict,
+    start_positions,
+    with_changes,
+)
+from world.maps import MapError
+
+MINIMAL = 'name = "x"\n'
+
+
+def write(tmp_path: Path, text: str, name: str = "x.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def error_of(path: Path, overrides: tuple[str, ...] = ()) -> str:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path, overrides)
+    message = str(info.value)
+    assert "\n" not in message
+    return message
+
+
+# --- defaults -------------------------------------------------------------------------------------
+
+
+def test_defaults_match_design(tmp_path):
+    sc = load_scenario(write(tmp_path, MINIMAL))
+    assert (sc.name, sc.seed, sc.ticks) == ("x", 0, 500)
+    assert sc.map == MapConfig(file=None, rows=50, cols=50, obstacles=10, obstacle_side=(4, 11))
+    assert sc.latency == LatencyConfig(l_max=1.0, initial=None, rate=0.02)
+    assert sc.latency.initial_latency == 1.0
+    assert sc.ugv == UGVConfig(
+        count=5, vis_range=5.0, comm_range=5.0, speed=1, planner="vpm", tp=10, tq=30,
+        simulations=10, rrt_nodes=50, rrt_edge=4.0, particles=10, start="random",
+    )  # fmt: skip
+    assert sc.uav == UAVConfig(
+        enabled=True, speed=6, fov=30, comm_range=15.0, policy="greedy", particles=10,
+        weight_gain=1.0, heatmap_cell=10, checkpoint=None, start="random",
+    )  # fmt: skip
+    assert sc.radio == RadioConfig(model="disk", loss=0.0, max_message_bytes=262144)
+    assert sc.source == (tmp_path / "x.toml").resolve()
+
+
+def test_scenarios_are_frozen(tmp_path):
+    sc = load_scenario(write(tmp_path, MINIMAL))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sc.ugv.tq = 3  # type: ignore[misc]
+
+
+def test_int_accepted_for_float(tmp_path):
+    sc = load_scenario(write(tmp_path, MINIMAL + "[ugv]\nvis_range = 7\n"))
+    assert sc.ugv.vis_range == 7.0 and isinstance(sc.ugv.vis_range, float)
+
+
+# --- packaged scenarios ---------------------------------------------------------------------------
+
+
+def test_packaged_names():
+    assert {"paper-ugv", "paper-fig2", "paper-uav", "den312d"} <= set(scenario_names())
+
+
+@pytest.mark.parametrize("name", scenario_names())
+def test_packaged_scenario_loads_by_name(name):
+    sc = load_scenario(name)
+    assert sc.name == name
+    assert sc.source is not None and sc.source.name == f"{name}.toml"
+
+
+def test_paper_ugv_numbers():
+    sc = load_scenario("paper-ugv")
+    assert (sc.map.rows, sc.map.cols, sc.map.obstacles, sc.ugv.count) == (50, 50, 10, 5)
+    assert (sc.ugv.vis_range, sc.ugv.comm_range, sc.ticks, sc.ugv.tp, sc.ugv.tq) == (
+        5,
+        5,
+        500,
+        10,
+        30,
+    )
+    assert sc.ugv.planner == "vpm" and sc.uav.enabled
+
+
+def test_paper_fig2_and_uav_numbers():
+    fig2 = load_scenario("paper-fig2")
+    assert (fig2.map.rows, fig2.map.cols, fig2.map.obstacles, fig2.ugv.count) == (120, 120, 60, 10)
+    assert (fig2.ugv.vis_range, fig2.ugv.comm_range, fig2.ticks) == (15, 15, 500)
+    uav = load_scenario("paper-uav")
+    assert (uav.map.rows, uav.map.cols, uav.map.obstacles, uav.ugv.count) == (100, 100, 40, 4)
+    assert (uav.ugv.planner, uav.ugv.speed, uav.ticks) == ("random", 3, 1000)
+    assert (uav.uav.fov, uav.uav.speed, uav.uav.particles, uav.uav.policy) == (30, 6, 10, "greedy")
+
+
+def test_unknown_name_lists_packaged():
+    message = error_of(Path("no-such-scenario"))
+    assert "no-such-scenario" in message and "paper-ugv" in message
+
+
+def test_missing_file_is_named(tmp_path):
+    assert "gone.toml" in error_of(tmp_path / "gone.toml")
+
+
+# --- errors: each names the file and the key ------------------------------------------------------
+
+ERRORS = [
+    # (toml body after name, dotted key in the message, a fragment of what was expected)
+    ("colour = 1\n", "colour: unknown key", "known: name, seed"),
+    ("[ugv]\ncolour = 1\n", "ugv.colour: unknown key", "known: count, vis_range"),
+    ("[nothing]\n", "nothing: unknown key", "known:"),
+    ("[ugv]\ncount = 2.5\n", "ugv.count", "expected an integer >= 0, got 2.5"),
+    ("[ugv]\ncount = true\n", "ugv.count", "expected an integer >= 0, got true"),
+    ("seed = false\n", "seed", "expected an integer >= 0, got false"),
+    ('[ugv]\nvis_range = "far"\n', "ugv.vis_range", 'expected a number > 0, got "far"'),
+    ("[ugv]\nvis_range = true\n", "ugv.vis_range", "got true"),
+    ("[ugv]\nvis_range = nan\n", "ugv.vis_range", "got nan"),
+    ("ticks = 0\n", "ticks", "expected an integer >= 1, got 0"),
+    ("seed = -1\n", "seed", "expected an integer >= 0, got -1"),
+    ("[ugv]\ntp = 10\ntq = 5\n", "ugv.tq", "expected an integer >= tp (10), got 5"),
+    ('[ugv]\nplanner = "best"\n', "ugv.planner", 'one of "vpm", "vpm-t"'),
+    ('[uav]\npolicy = "smart"\n', "uav.policy", 'one of "random", "lawnmower"'),
+    ('[radio]\nmodel = "mesh"\n', "radio.model", 'one of "disk", "los"'),
+    ("[radio]\nloss = 1.0\n", "radio.loss", "expected a number in [0, 1), got 1.0"),
+    ("[radio]\nmax_message_bytes = 100\n", "radio.max_message_bytes", "integer >= 1024"),
+    ("[latency]\nl_max = 0\n", "latency.l_max", "expected a number > 0"),
+    ("[latency]\ninitial = 2.0\n", "latency.initial", "[0, l_max (1)]"),
+    ("[latency]\nrate = -0.1\n", "latency.rate", ">= 0"),
+    ("[map]\nrows = 1\n", "map.rows", "integer >= 2"),
+    ("[map]\nobstacle_side = [5, 4]\n", "map.obstacle_side", "1 <= lo <= hi"),
+    ("[map]\nobstacle_side = [0, 4]\n", "map.obstacle_side", "1 <= lo <= hi"),
+    ('[map]\nfile = "m.map"\nrows = 20\n', "map.rows", "not allowed together with map.file"),
+    ('[map]\nfile = "m.map"\nobstacle_side = [1, 2]\n', "map.obstacle_side", "not allowed"),
+    ("[uav]\nenabled = 1\n", "uav.enabled", "expected true or false, got 1"),
+    ("[uav]\nstart = [1]\n", "uav.start", '"random" or a [row, col] cell'),
+    ("[ugv]\ncount = 2\nstart = [[1, 2]]\n", "ugv.start", "expected 2 cells"),
+    ("[ugv]\nstart = [[1, -2]]\ncount = 1\n", "ugv.start", "list of [row, col] cells"),
+    ('[ugv]\nstart = "everywhere"\n', "ugv.start", '"random"'),
+    ("ugv = 3\n", "ugv", "expected a table, got 3"),
+]
+
+
+@pytest.mark.parametrize(("body", "key", "expected"), ERRORS)
+def test_error_names_file_and_key(tmp_path, body, key, expected):
+    message = error_of(write(tmp_path, MINIMAL + body))
+    assert message.startswith(f"x.toml: {key}"), message
+    assert expected in message, message
+
+
+def test_bad_name(tmp_path):
+    message = error_of(write(tmp_path, 'name = "a b/c"\n'))
+    assert message.startswith("x.toml: name: expected a name"), message
+
+
+def test_missing_name(tmp_path):
+    assert error_of(write(tmp_path, "seed = 1\n")) == "x.toml: name: missing (this key is required)"
+
+
+def test_invalid_toml_gives_the_line(tmp_path):
+    message = error_of(write(tmp_path, MINIMAL + "seed = 1\nticks == 3\n"))
+    assert message.startswith("x.toml: line 3: invalid TOML ("), message
+
+
+def test_not_utf8(tmp_path):
+    path = tmp_path / "x.toml"
+    path.write_bytes(b'name = "\xff"\n')
+    assert error_of(path).startswith("x.toml: invalid TOML")
+
+
+# --- overrides ------------------------------------------------------------------------------------
+
+
+def test_overrides_apply():
+    sc = load_scenario(
+        "paper-ugv",
+        ["ugv.tq=20", "seed=3", "uav.enabled=false", "ugv.count=2", "ugv.start=[[1,2],[3,4]]",
+         "ugv.planner=vpm-t", "radio.loss = 0.25"],
+    )  # fmt: skip
+    assert (sc.ugv.tq, sc.seed, sc.uav.enabled, sc.ugv.planner) == (20, 3, False, "vpm-t")
+    assert sc.ugv.start == ((1, 2), (3, 4)) and sc.radio.loss == 0.25
+
+
+def test_override_applies_before_validation(tmp_path):
+    path = write(tmp_path, MINIMAL + "[ugv]\ntp = 10\ntq = 5\n")
+    assert load_scenario(path, ["ugv.tq=10"]).ugv.tq == 10
+
+
+@pytest.mark.parametrize(
+    ("override", "fragment"),
+    [
+        ("ugv.tq=5", "x.toml: --set ugv.tq: expected an integer >= tp (10), got 5"),
+        ("ugv.tq=abc", 'x.toml: --set ugv.tq: expected an integer >= 1, got "abc"'),
+        ("ugv.colour=red", "x.toml: --set ugv.colour: unknown key"),
+        ("bogus.key=1", "x.toml: --set bogus: unknown key"),
+        ("name.x=1", "x.toml: --set name.x: name is not a table"),
+        ("seed.x=1", "x.toml: --set seed: expected an integer >= 0, got a table"),
+        ("ugv.tq", "x.toml: --set ugv.tq: expected KEY=VALUE"),
+        ("=3", "x.toml: --set =3: expected KEY=VALUE"),
+        ("ugv..tq=3", "expected KEY=VALUE"),
+        ("map.rows=30", None),
+    ],
+)
+def test_bad_override(tmp_path, override, fragment):
+    path = write(tmp_path, MINIMAL)
+    if fragment is None:
+        assert load_scenario(path, [override]).map.rows == 30
+        return
+    assert fragment in error_of(path, (override,))
+
+
+def test_set_map_file_replaces_random_map(tmp_path):
+    sc = load_scenario("paper-ugv", [f"map.file={tmp_path / 'm.npy'}"])
+    assert sc.map.file == str(tmp_path / "m.npy")
+    assert scenario_to_dict(sc)["map"] == {"file": str(tmp_path / "m.npy")}
+
+
+def test_set_path_is_relative_to_the_working_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    sc = load_scenario("paper-ugv", ["uav.checkpoint=policy.pt"])
+    assert resolve_path(sc, sc.uav.checkpoint) == tmp_path / "policy.pt"
+
+
+def test_set_map_rows_on_a_file_map_is_an_error():
+    assert "--set map.rows: not allowed together with map.file" in error_of(
+        Path("den312d"), ("map.rows=20",)
+    )
+
+
+def test_with_changes_validates():
+    sc = load_scenario("paper-ugv")
+    changed = with_changes(sc, {"ugv.tq": 20, "seed": 4})
+    assert (changed.ugv.tq, changed.seed, changed.source) == (20, 4, sc.source)
+    with pytest.raises(ScenarioError, match=r"paper-ugv.toml: --set ugv.tq: .*>= tp"):
+        with_changes(sc, {"ugv.tq": 2})
+
+
+@pytest.mark.parametrize("name", scenario_names())
+def test_dict_round_trip(name):
+    sc = load_scenario(name)
+    data = scenario_to_dict(sc)
+    assert "source" not in data
+    assert scenario_from_dict(data, sc.source) == sc
+
+
+# --- maps and starts ------------------------------------------------------------------------------
+
+
+def test_build_map_is_deterministic_per_seed():
+    a = build_map(load_scenario("paper-ugv"))
+    b = build_map(load_scenario("paper-ugv"))
+    c = build_map(load_scenario("paper-ugv", ["seed=1"]))
+    assert a.dtype == bool and a.shape == (50, 50)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_build_map_reads_a_file_relative_to_the_scenario(tmp_path):
+    grid = np.zeros((6, 7), dtype=bool)
+    grid[2, 3] = True
+    (tmp_path / "maps").mkdir()
+    np.save(tmp_path / "maps" / "m.npy", grid)
+    sc = load_scenario(write(tmp_path, MINIMAL + '[map]\nfile = "maps/m.npy"\n'))
+    assert np.array_equal(build_map(sc), grid)
+
+
+def test_missing_map_file_raises_map_error_naming_it(tmp_path):
+    sc = load_scenario(write(tmp_path, MINIMAL + '[map]\nfile = "none.map"\n'))
+    with pytest.raises(MapError, match="none.map"):
+        build_map(sc)
+
+
+def test_impossible_random_map_names_the_scenario(tmp_path):
+    sc = load_scenario(write(tmp_path, MINIMAL + "[map]\nrows = 5\ncols = 5\nobstacles = 30\n"))
+    with pytest.raises(MapError, match=r"^x.toml: map: "):
+        build_map(sc)
+
+
+def test_random_starts_are_free_distinct_and_deterministic():
+    sc = load_scenario("paper-ugv", ["ugv.count=40"])
+    occupancy = build_map(sc)
+    ugvs, uav = start_positions(sc, occupancy)
+    assert ugvs.shape == (40, 2) and ugvs.dtype == np.int64
+    assert not occupancy[ugvs[:, 0], ugvs[:, 1]].any()
+    assert len({tuple(p) for p in ugvs}) == 40
+    again, uav_again = start_positions(sc, occupancy)
+    assert np.array_equal(ugvs, again) and uav == uav_again
+    assert isinstance(uav, tuple) and 0 <= uav[0] < 50 and 0 <= uav[1] < 50
+    other, _ = start_positions(with_changes(sc, {"seed": 5}), occupancy)
+    assert not np.array_equal(ugvs, other)
+
+
+def test_ugv_starts_do_not_depend_on_the_uav():
+    sc = load_scenario("paper-ugv")
+    occupancy = build_map(sc)
+    with_uav, _ = start_positions(sc, occupancy)
+    without, uav = start_positions(with_changes(sc, {"uav.enabled": False}), occupancy)
+    assert uav is None and np.array_equal(with_uav, without)
+
+
+def test_given_starts_are_used():
+    sc = load_scenario("paper-ugv", ["ugv.count=1", "uav.start=[7, 8]"])
+    occupancy = build_map(sc)
+    free = tuple(int(v) for v in np.argwhere(~occupancy)[0])
+    sc = with_changes(sc, {"ugv.start": [list(free)]})
+    ugvs, uav = start_positions(sc, occupancy)
+    assert ugvs.tolist() == [list(free)] and uav == (7, 8)
+
+
+def test_blocked_or_outside_start_is_rejected():
+    sc = load_scenario("paper-ugv", ["ugv.count=1"])
+    occupancy = build_map(sc)
+    blocked = [int(v) for v in np.argwhere(occupancy)[0]]
+    with pytest.raises(ScenarioError, match=r"^paper-ugv.toml: ugv.start\[0\]: .*\(blocked\)"):
+        start_positions(with_changes(sc, {"ugv.start": [blocked]}), occupancy)
+    with pytest.raises(ScenarioError, match=r"ugv.start\[0\]: .*\(outside the map\)"):
+        start_positions(with_changes(sc, {"ugv.start": [[50, 0]]}), occupancy)
+    with pytest.raises(ScenarioError, match=r"uav.start: expected a cell of the 50x50 map"):
+        start_positions(with_changes(sc, {"uav.start": [0, 50]}), occupancy)
+
+
+def test_more_ugvs_than_free_cells(tmp_path):
+    sc = load_scenario(
+        write(tmp_path, MINIMAL + "[map]\nrows=2\ncols=2\nobstacles=0\nobstacle_side=[1, 1]\n")
+    )
+    sc = with_changes(sc, {"ugv.count": 5})
+    with pytest.raises(ScenarioError, match=r"ugv.count: expected at most the map's 4 free cells"):
+        start_positions(sc, build_map(sc))
+
+
+def test_no_ugvs(tmp_path):
+    sc = load_scenario(write(tmp_path, MINIMAL + "[ugv]\ncount = 0\n"))
+    ugvs, _ = start_positions(sc, build_map(sc))
+    assert ugvs.shape == (0, 2)
+
+
+def test_scenario_built_in_code_has_defaults():
+    sc = Scenario(name="code")
+    assert sc.ugv.tq == 30 and sc.source is None
+    assert scenario_from_dict(scenario_to_dict(sc)) == sc
