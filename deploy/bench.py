@@ -1,0 +1,127 @@
+"""`vpm bench NAME`: benchmark figures printed as JSON (never asserted: figures, not flaky tests)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from world.latency import LatencyField, LatencyParams, step_latency
+from world.maps import random_map, random_free_cells
+from world.visibility import VisibilityTable, disk_offsets
+
+
+def _best_of(fn: Callable[[], object], repeats: int) -> float:
+    """Best wall time of `repeats` calls, in seconds (the least disturbed by other load)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _per_call(fn: Callable[[], object], calls: int, repeats: int = 5) -> float:
+    """Best-of-`repeats` mean time of one call over `calls` calls, in seconds."""
+
+    def batch() -> None:
+        for _ in range(calls):
+            fn()
+
+    return _best_of(batch, repeats) / calls
+
+
+def numpy_visible_mask(occupancy: np.ndarray, origin, radius: float, step: float = 0.05):
+    """A straightforward baseline: sample points every `step` cells along each ray.
+
+    Approximate (it can miss corner touches), which is why the project does not use it; it is here
+    only as the speed baseline a researcher would write first.
+    """
+    offsets = disk_offsets(radius)
+    r0, c0 = origin
+    targets = offsets + np.array([r0, c0])
+    inside = (
+        (targets[:, 0] >= 0)
+        & (targets[:, 0] < occupancy.shape[0])
+        & (targets[:, 1] >= 0)
+        & (targets[:, 1] < occupancy.shape[1])
+    )
+    targets, offsets = targets[inside], offsets[inside]
+    n = int(np.ceil(radius / step)) + 1
+    t = np.linspace(0.0, 1.0, n)
+    ys = r0 + 0.5 + offsets[:, 0:1] * t
+    xs = c0 + 0.5 + offsets[:, 1:2] * t
+    hit = occupancy[ys.astype(np.int64), xs.astype(np.int64)].any(axis=1)
+    out = np.zeros_like(occupancy)
+    clear = targets[~hit]
+    out[clear[:, 0], clear[:, 1]] = True
+    return out
+
+
+def bench_visibility(
+    size: int = 120, obstacles: int = 60, radius: float = 15, ugvs: int = 10, seed: int = 0
+) -> dict:
+    rng = np.random.default_rng(seed)
+    occ = random_map(size, size, obstacles, (4, 11), rng)
+    VisibilityTable.build(occ, radius)  # compile (or load the numba cache) outside the timing
+    build_s = _best_of(lambda: VisibilityTable.build(occ, radius), 5)
+    table = VisibilityTable.build(occ, radius)
+    params = LatencyParams()
+    field = LatencyField(table, params)
+    positions = random_free_cells(occ, ugvs, rng)
+    lin = table.linear(positions)
+    field.tick(positions)
+    tick_s = _per_call(lambda: field.tick_linear(lin), 2000)
+    tick_checked_s = _per_call(lambda: field.tick(positions), 2000)
+
+    latency = field.values.copy()
+
+    def numpy_tick() -> None:
+        nonlocal latency
+        visible = np.zeros_like(occ)
+        for p in positions:
+            visible |= numpy_visible_mask(occ, tuple(p), radius)
+        latency = step_latency(latency, visible, occ, params)
+
+    numpy_tick_s = _per_call(numpy_tick, 20, repeats=3)
+
+    big = random_map(500, 500, 1000, (4, 11), rng)
+    big_build_s = _best_of(lambda: VisibilityTable.build(big, radius), 1)
+    big_mb = VisibilityTable.build(big, radius).nbytes / 2**20
+    return {
+        "benchmark": "visibility",
+        "map": f"{size}x{size}, {obstacles} obstacles, radius {radius}, {ugvs} UGVs",
+        "free_cells": int((~occ).sum()),
+        "disk_offsets": int(len(table.offsets)),
+        "table_build_s": round(build_s, 4),
+        "tick_us": round(tick_s * 1e6, 2),
+        "tick_with_input_checks_us": round(tick_checked_s * 1e6, 2),
+        "numpy_tick_us": round(numpy_tick_s * 1e6, 1),
+        "speedup_vs_numpy": round(numpy_tick_s / tick_s, 1),
+        "table_mb_500x500_r15": round(big_mb, 2),
+        "table_build_s_500x500_r15": round(big_build_s, 3),
+        "targets": {
+            "table_build_s": 0.2,
+            "tick_us": 5,
+            "speedup_vs_numpy": 100,
+            "table_mb_500x500_r15": 100,
+        },
+        "reference_cpp_ieranik_vpm": {"table_build_s": 0.38, "tick_us": 220},
+    }
+
+
+BENCHMARKS: dict[str, Callable[..., dict]] = {"visibility": bench_visibility}
+
+
+def main(name: str, args=None) -> int:
+    if name not in BENCHMARKS:
+        print(
+            f"vpm: error: unknown benchmark {name!r} (known: {', '.join(BENCHMARKS)})",
+            file=sys.stderr,
+        )
+        return 2
+    print(json.dumps(BENCHMARKS[name](), indent=2))
+    return 0
