@@ -10,7 +10,7 @@ from collections.abc import Callable
 import numpy as np
 
 from world.latency import LatencyField, LatencyParams, step_latency
-from world.maps import random_map, random_free_cells
+from world.maps import random_free_cells, random_map
 from world.visibility import VisibilityTable, disk_offsets
 
 

@@ -88,7 +88,10 @@ class LatencyField:
 
     def tick(self, positions: np.ndarray) -> None:
         """Grow every free cell, then zero the cells visible from `positions`."""
-        lin = self.table.linear(positions)
+        self.tick_linear(self.table.linear(positions))
+
+    def tick_linear(self, lin: np.ndarray) -> None:
+        """`tick` for positions already given as checked linear indices (the hot path)."""
         t = self.table
         _tick(
             self.values.ravel(),
