@@ -1,0 +1,405 @@
+"""Typed messages between the world and the agents, and between robots, with a strict msgpack codec.
+
+Everything that crosses a process boundary (or the radio, in-process too) is one of these frozen
+dataclasses, encoded by `encode` and decoded by `decode`. Decoding caps the payload size, unpacks
+with strict msgpack settings, checks the schema version and every field's type and range, and
+raises `BadMessage` on anything else, so a receiver can drop and count it. numpy arrays travel as
+{dtype, shape, data} and are rebuilt only for an allowed dtype with a matching byte count.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+DEFAULT_MAX_BYTES = 1 << 18
+_ARRAY_DTYPES = frozenset({"uint8", "int16", "int32", "int64", "float32", "float64", "bool"})
+_MAX_ARRAY_ITEMS = 1 << 22
+
+
+class BadMessage(ValueError):
+    """A payload that is not a valid message of the expected kind."""
+
+
+# --- Radio payloads (robot to robot) -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Beacon:
+    """Sent by every robot every tick: who and where it is. Hearing one means "in range"."""
+
+    position: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class LatencyShare:
+    """A UGV's latency belief, for one partner: quantised values and the tick each was observed."""
+
+    values_q: np.ndarray  # uint8 over the free cells: round(value / l_max * 255)
+    stamps: (
+        np.ndarray
+    )  # int32 over the free cells: tick of the observation behind the value, -1 never
+
+
+@dataclass(frozen=True)
+class Detections:
+    """The UAV's sightings: UGV index -> (row, col), all made at `seen_tick`."""
+
+    seen_tick: int
+    ugvs: tuple[tuple[int, int, int], ...]  # (ugv index, row, col)
+
+
+RadioBody = Beacon | LatencyShare | Detections
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """One radio message: sent by `sender` at `tick`, to everyone in range or only to `to`."""
+
+    sender: str
+    tick: int
+    body: RadioBody
+    to: str | None = None
+
+
+# --- World <-> agent (lockstep) ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the world tells one agent at the start of tick `tick`: only that agent's own data."""
+
+    agent: str
+    tick: int
+    position: tuple[int, int]
+    inbox: tuple[Envelope, ...] = ()
+    detections: tuple[tuple[int, int, int], ...] = ()  # the UAV's own sightings (ugv, row, col)
+    # Only for the VPM-T oracle variant (every UGV knows every true position): (ugv, row, col).
+    teammates: tuple[tuple[int, int, int], ...] = ()
+
+
+@dataclass(frozen=True)
+class Command:
+    """An agent's answer for tick `tick`: its unit moves for this tick and what it radios."""
+
+    agent: str
+    tick: int
+    moves: tuple[int, ...] = ()
+    outbox: tuple[Envelope, ...] = ()
+
+
+# --- World and agents -> recorder ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TickReport:
+    """The world's account of one tick, for the recorder: truth a robot never receives."""
+
+    tick: int
+    avg_latency: float
+    ugv_positions: np.ndarray  # (N, 2) int32
+    uav_position: tuple[int, int] | None
+    latency_q: np.ndarray  # (rows, cols) uint8: round(latency / l_max * 255)
+    links: tuple[tuple[str, str], ...]  # radio deliveries made at this tick (sender, receiver)
+    # Counters below are totals since the start of the run.
+    sent: int
+    delivered: int
+    dropped_range: int
+    dropped_other: int
+    deadline_misses: int = 0
+    rejected_bad: int = 0
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """An agent's account of its own state after a step: beliefs and plans, for the recorder."""
+
+    agent: str
+    tick: int
+    plan_s: float = 0.0  # wall time of this step's planning
+    path: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2), np.int32))
+    particles: np.ndarray = dataclasses.field(
+        default_factory=lambda: np.zeros((0, 0, 2), np.int32)
+    )  # (robots, particles, 2): the agent's position belief of each robot
+    weights: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.float64))
+    belief_error: float = -1.0  # filled in by whoever knows the truth; -1 unknown
+
+
+# --- Codec ---------------------------------------------------------------------------------------
+
+_KINDS: dict[str, type] = {
+    cls.__name__: cls
+    for cls in (
+        Beacon,
+        LatencyShare,
+        Detections,
+        Envelope,
+        Observation,
+        Command,
+        TickReport,
+        Telemetry,
+    )
+}
+
+
+def _pack_array(a: np.ndarray) -> dict:
+    a = np.ascontiguousarray(a)
+    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def _to_plain(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return {"__nd__": _pack_array(obj)}
+    if dataclasses.is_dataclass(obj):
+        fields = {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {"__kind__": type(obj).__name__, **fields}
+    if isinstance(obj, tuple | list):
+        return [_to_plain(v) for v in obj]
+    if isinstance(obj, dict):
+        return {str(k): _to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    return obj
+
+
+def encode(message: Any) -> bytes:
+    """msgpack bytes of a message (a dataclass of this module)."""
+    return msgpack.packb({"v": SCHEMA_VERSION, "m": _to_plain(message)}, use_bin_type=True)
+
+
+def decode(payload: bytes, expect: type | None = None, max_bytes: int = DEFAULT_MAX_BYTES) -> Any:
+    """Decode and validate; raise BadMessage on any fault. `expect` pins the top-level kind."""
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise BadMessage(f"payload is {type(payload).__name__}, not bytes")
+    if len(payload) > max_bytes:
+        raise BadMessage(f"payload of {len(payload)} bytes exceeds the cap of {max_bytes}")
+    try:
+        raw = msgpack.unpackb(
+            bytes(payload),
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+        )
+    except Exception as e:  # msgpack raises several unrelated types for malformed input
+        raise BadMessage(f"not msgpack: {type(e).__name__}: {e}") from e
+    if not isinstance(raw, dict) or set(raw) != {"v", "m"}:
+        raise BadMessage("not a vpm message envelope")
+    if raw["v"] != SCHEMA_VERSION:
+        raise BadMessage(f"schema version {raw['v']!r}, expected {SCHEMA_VERSION}")
+    message = _build(raw["m"])
+    if expect is not None and not isinstance(message, expect):
+        raise BadMessage(f"expected a {expect.__name__}, got a {type(message).__name__}")
+    return message
+
+
+def _build(raw: Any) -> Any:
+    if not isinstance(raw, dict) or not isinstance(raw.get("__kind__"), str):
+        raise BadMessage("expected a message object")
+    kind = _KINDS.get(raw["__kind__"])
+    if kind is None:
+        raise BadMessage(f"unknown message kind {raw['__kind__']!r}")
+    names = {f.name for f in dataclasses.fields(kind)}
+    given = set(raw) - {"__kind__"}
+    if not given <= names:
+        raise BadMessage(f"{kind.__name__}: unknown fields {sorted(given - names)}")
+    return _VALIDATORS[kind](raw)
+
+
+def _int(v: Any, what: str, lo: int = -(2**62), hi: int = 2**62) -> int:
+    if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+        raise BadMessage(f"{what}: expected an integer in [{lo}, {hi}], got {v!r:.40}")
+    return v
+
+
+def _str(v: Any, what: str, optional: bool = False) -> str | None:
+    if v is None and optional:
+        return None
+    if not isinstance(v, str) or not 0 < len(v) <= 64:
+        raise BadMessage(f"{what}: expected a short string, got {v!r:.40}")
+    return v
+
+
+def _list(v: Any, what: str, max_len: int = 4096) -> list:
+    if not isinstance(v, list) or len(v) > max_len:
+        raise BadMessage(f"{what}: expected a list of at most {max_len} items")
+    return v
+
+
+def _cell(v: Any, what: str) -> tuple[int, int]:
+    v = _list(v, what, 2)
+    if len(v) != 2:
+        raise BadMessage(f"{what}: expected [row, col]")
+    return _int(v[0], what, 0, 1 << 20), _int(v[1], what, 0, 1 << 20)
+
+
+def _array(v: Any, what: str, dtype: str) -> np.ndarray:
+    if not isinstance(v, dict) or set(v) != {"__nd__"} or not isinstance(v["__nd__"], dict):
+        raise BadMessage(f"{what}: expected an array")
+    a = v["__nd__"]
+    if set(a) != {"dtype", "shape", "data"} or a["dtype"] != dtype or dtype not in _ARRAY_DTYPES:
+        raise BadMessage(f"{what}: expected a {dtype} array")
+    shape = [_int(s, f"{what}.shape", 0, _MAX_ARRAY_ITEMS) for s in _list(a["shape"], what, 4)]
+    count = int(np.prod(shape)) if shape else 1
+    data = a["data"]
+    if not isinstance(data, bytes) or count > _MAX_ARRAY_ITEMS:
+        raise BadMessage(f"{what}: bad array data")
+    if len(data) != count * np.dtype(dtype).itemsize:
+        raise BadMessage(f"{what}: {len(data)} bytes do not fill shape {shape}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+
+
+def _triples(v: Any, what: str) -> tuple[tuple[int, int, int], ...]:
+    out = []
+    for item in _list(v, what, 1024):
+        item = _list(item, what, 3)
+        if len(item) != 3:
+            raise BadMessage(f"{what}: expected [ugv, row, col]")
+        out.append((_int(item[0], what, 0, 1 << 16), *_cell(item[1:], what)))
+    return tuple(out)
+
+
+def _beacon(r: dict) -> Beacon:
+    return Beacon(_cell(r.get("position"), "Beacon.position"))
+
+
+def _latency_share(r: dict) -> LatencyShare:
+    values = _array(r.get("values_q"), "LatencyShare.values_q", "uint8")
+    stamps = _array(r.get("stamps"), "LatencyShare.stamps", "int32")
+    if values.ndim != 1 or values.shape != stamps.shape:
+        raise BadMessage("LatencyShare: values_q and stamps must be 1-D and the same length")
+    return LatencyShare(values, stamps)
+
+
+def _detections(r: dict) -> Detections:
+    return Detections(
+        _int(r.get("seen_tick"), "Detections.seen_tick", 0),
+        _triples(r.get("ugvs"), "Detections.ugvs"),
+    )
+
+
+def _envelope(r: dict) -> Envelope:
+    body = _build(r.get("body"))
+    if not isinstance(body, Beacon | LatencyShare | Detections):
+        raise BadMessage("Envelope.body: not a radio payload")
+    return Envelope(
+        _str(r.get("sender"), "Envelope.sender"),
+        _int(r.get("tick"), "Envelope.tick", 0),
+        body,
+        _str(r.get("to"), "Envelope.to", optional=True),
+    )
+
+
+def _envelopes(v: Any, what: str) -> tuple[Envelope, ...]:
+    out = []
+    for item in _list(v, what, 256):
+        env = _build(item)
+        if not isinstance(env, Envelope):
+            raise BadMessage(f"{what}: expected envelopes")
+        out.append(env)
+    return tuple(out)
+
+
+def _observation(r: dict) -> Observation:
+    return Observation(
+        _str(r.get("agent"), "Observation.agent"),
+        _int(r.get("tick"), "Observation.tick", 0),
+        _cell(r.get("position"), "Observation.position"),
+        _envelopes(r.get("inbox", []), "Observation.inbox"),
+        _triples(r.get("detections", []), "Observation.detections"),
+        _triples(r.get("teammates", []), "Observation.teammates"),
+    )
+
+
+def _command(r: dict) -> Command:
+    moves = tuple(_int(m, "Command.moves", 0, 4) for m in _list(r.get("moves", []), "moves", 64))
+    return Command(
+        _str(r.get("agent"), "Command.agent"),
+        _int(r.get("tick"), "Command.tick", 0),
+        moves,
+        _envelopes(r.get("outbox", []), "Command.outbox"),
+    )
+
+
+def _float(v: Any, what: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
+        raise BadMessage(f"{what}: expected a finite number, got {v!r:.40}")
+    return float(v)
+
+
+def _links(v: Any, what: str) -> tuple[tuple[str, str], ...]:
+    out = []
+    for item in _list(v, what, 1 << 14):
+        item = _list(item, what, 2)
+        if len(item) != 2:
+            raise BadMessage(f"{what}: expected [sender, receiver]")
+        out.append((_str(item[0], what), _str(item[1], what)))
+    return tuple(out)
+
+
+def _tick_report(r: dict) -> TickReport:
+    uav = r.get("uav_position")
+    counts = {
+        k: _int(r.get(k, 0), f"TickReport.{k}", 0)
+        for k in (
+            "sent",
+            "delivered",
+            "dropped_range",
+            "dropped_other",
+            "deadline_misses",
+            "rejected_bad",
+        )
+    }
+    positions = _array(r.get("ugv_positions"), "TickReport.ugv_positions", "int32")
+    latency = _array(r.get("latency_q"), "TickReport.latency_q", "uint8")
+    if positions.ndim != 2 or positions.shape[1:] != (2,) or latency.ndim != 2:
+        raise BadMessage("TickReport: bad array shapes")
+    return TickReport(
+        _int(r.get("tick"), "TickReport.tick", 0),
+        _float(r.get("avg_latency"), "TickReport.avg_latency"),
+        positions,
+        None if uav is None else _cell(uav, "TickReport.uav_position"),
+        latency,
+        _links(r.get("links", []), "TickReport.links"),
+        **counts,
+    )
+
+
+def _telemetry(r: dict) -> Telemetry:
+    path = _array(r.get("path"), "Telemetry.path", "int32")
+    particles = _array(r.get("particles"), "Telemetry.particles", "int32")
+    weights = _array(r.get("weights"), "Telemetry.weights", "float64")
+    if path.ndim != 2 or particles.ndim != 3 or weights.ndim != 1:
+        raise BadMessage("Telemetry: bad array shapes")
+    return Telemetry(
+        _str(r.get("agent"), "Telemetry.agent"),
+        _int(r.get("tick"), "Telemetry.tick", 0),
+        _float(r.get("plan_s", 0.0), "Telemetry.plan_s"),
+        path,
+        particles,
+        weights,
+        _float(r.get("belief_error", -1.0), "Telemetry.belief_error"),
+    )
+
+
+_VALIDATORS = {
+    Beacon: _beacon,
+    LatencyShare: _latency_share,
+    Detections: _detections,
+    Envelope: _envelope,
+    Observation: _observation,
+    Command: _command,
+    TickReport: _tick_report,
+    Telemetry: _telemetry,
+}
+
+
+def message_size(message: Any) -> int:
+    """Bytes on the wire."""
+    return len(encode(message))

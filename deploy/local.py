@@ -1,0 +1,70 @@
+"""The in-process runner: world, agents, radio and recorder in one loop.
+
+Every observation and command goes through the same codec as on the wire, so this run and the
+distributed one see identical bytes and produce bit-identical per-tick latency.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+from comms.messages import Command, Observation, decode, encode
+from deploy.config import Scenario
+from deploy.recorder import Recorder
+from deploy.summary import make_summary, write_summary
+from deploy.team import build_team, make_agent, make_lockstep
+
+
+def run_id(sc: Scenario, mode: str) -> str:
+    return f"{sc.name}-s{sc.seed}-{mode}"
+
+
+def run_inprocess(
+    sc: Scenario, out_dir: str | Path | None = None, progress: bool = True, record: bool = True
+) -> dict:
+    """Run a scenario to the end in this process; write run.rrd and summary.json to `out_dir`."""
+    t0 = time.perf_counter()
+    team = build_team(sc)
+    lock = make_lockstep(team)
+    agents = {name: make_agent(team, name) for name in lock.names}
+    out = Path(out_dir) if out_dir is not None else None
+    recorder = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        if record:
+            recorder = Recorder(
+                out / "run.rrd",
+                run_id(sc, "inprocess"),
+                team.occupancy,
+                lock.names,
+                sc.ugv.vis_range,
+                sc.uav.fov if sc.uav.enabled else None,
+            )
+    per_tick: list[float] = []
+    report = None
+    bar = tqdm(
+        total=sc.ticks, desc=f"{sc.name} in-process", unit="tick", disable=not progress, leave=False
+    )
+    try:
+        for _ in range(sc.ticks):
+            commands = {}
+            for name in lock.names:
+                obs = decode(encode(lock.observation(name)), Observation)
+                commands[name] = decode(encode(agents[name].step(obs)), Command)
+            report = lock.advance(commands)
+            per_tick.append(report.avg_latency)
+            if recorder is not None:
+                recorder.log_tick(report, [agents[n].telemetry() for n in lock.names])
+            bar.update(1)
+            bar.set_postfix(latency=f"{report.avg_latency:.3f}", refresh=False)
+    finally:
+        bar.close()
+        if recorder is not None:
+            recorder.close()
+    summary = make_summary(sc, "inprocess", per_tick, report, time.perf_counter() - t0)
+    if out is not None:
+        write_summary(out, summary)
+    return summary

@@ -1,0 +1,177 @@
+"""Records a run into a Rerun `.rrd` (DESIGN section 4). The only module besides the coordinator
+that imports rerun; it takes reports and telemetry and logs them, nothing more."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from comms.messages import Telemetry, TickReport
+
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+import rerun as rr  # noqa: E402  (after the analytics opt-out)
+import rerun.blueprint as rrb  # noqa: E402
+
+UGV_COLOUR = (40, 90, 255)
+UAV_COLOUR = (255, 200, 0)
+TRAIL_TICKS = 50
+
+
+def latency_image(latency_q: np.ndarray, occupancy: np.ndarray) -> np.ndarray:
+    """RGB: free cells pure green at latency 0 to black at l_max, obstacles red (paper Fig. 2)."""
+    img = np.zeros((*latency_q.shape, 3), dtype=np.uint8)
+    img[..., 1] = 255 - latency_q
+    img[occupancy] = (200, 30, 30)
+    return img
+
+
+def _centre(cells: np.ndarray) -> np.ndarray:
+    """(row, col) cells to Rerun 2D points (x, y) at the cell centres."""
+    cells = np.asarray(cells, dtype=np.float32).reshape(-1, 2)
+    return cells[:, ::-1] + 0.5
+
+
+class Recorder:
+    def __init__(
+        self,
+        path: str | Path,
+        run_id: str,
+        occupancy: np.ndarray,
+        names: Sequence[str],
+        vis_range: float,
+        fov: int | None,
+    ) -> None:
+        self.path = Path(path)
+        self.occupancy = occupancy
+        self.names = list(names)
+        self.vis_range = vis_range
+        self.fov = fov
+        self._trails: dict[int, list[np.ndarray]] = {}
+        self.rec = rr.RecordingStream("vpm", recording_id=run_id)
+        self.rec.save(str(self.path))
+        self.rec.send_blueprint(self._blueprint())
+        self._log_static()
+
+    def _blueprint(self) -> rrb.Blueprint:
+        return rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Spatial2DView(
+                    name="map",
+                    origin="/",
+                    contents=["/world/**", "/ugv/**", "/uav/**", "/comms/**"],
+                ),
+                rrb.TimeSeriesView(name="metrics", origin="/metrics"),
+                column_shares=[3, 2],
+            ),
+            collapse_panels=True,
+        )
+
+    def _log_static(self) -> None:
+        rows, cols = self.occupancy.shape
+        occ = np.where(self.occupancy, 255, 0).astype(np.uint8)
+        self.rec.log("world/occupancy", rr.Image(occ, draw_order=-2.0), static=True)
+        for name, label in (
+            ("avg_latency", "average latency"),
+            ("belief_error", "belief error"),
+            ("dropped", "messages dropped (range)"),
+            ("planning_ms", "planning time, ms (max over agents)"),
+        ):
+            self.rec.log(f"metrics/{name}", rr.SeriesLines(names=label), static=True)
+
+    def log_tick(self, report: TickReport, telemetry: Sequence[Telemetry] = ()) -> None:
+        rec = self.rec
+        rec.set_time("tick", sequence=report.tick)
+        rec.log(
+            "world/latency",
+            rr.Image(latency_image(report.latency_q, self.occupancy), draw_order=-1.0),
+        )
+        for i, pos in enumerate(report.ugv_positions):
+            self._log_ugv(i, pos)
+        if report.uav_position is not None:
+            self._log_uav(report.uav_position)
+        if report.links:
+            where = {n: p for n, p in self._positions(report).items()}
+            strips = [
+                _centre(np.array([where[a], where[b]]))
+                for a, b in report.links
+                if a in where and b in where
+            ]
+            rec.log("comms/links", rr.LineStrips2D(strips, colors=(255, 255, 255), radii=0.1))
+        else:
+            rec.log("comms/links", rr.Clear(recursive=False))
+        rec.log("metrics/avg_latency", rr.Scalars(report.avg_latency))
+        rec.log("metrics/dropped", rr.Scalars(report.dropped_range))
+        plan = [t.plan_s for t in telemetry]
+        if plan:
+            rec.log("metrics/planning_ms", rr.Scalars(1e3 * max(plan)))
+        errors = [t.belief_error for t in telemetry if t.belief_error >= 0]
+        if errors:
+            rec.log("metrics/belief_error", rr.Scalars(float(np.mean(errors))))
+        for t in telemetry:
+            self._log_telemetry(t)
+
+    def _positions(self, report: TickReport) -> dict[str, tuple[int, int]]:
+        out = {f"ugv-{i}": tuple(p) for i, p in enumerate(report.ugv_positions)}
+        if report.uav_position is not None:
+            out["uav"] = report.uav_position
+        return out
+
+    def _log_ugv(self, i: int, pos: np.ndarray) -> None:
+        trail = self._trails.setdefault(i, [])
+        trail.append(_centre(pos)[0])
+        del trail[:-TRAIL_TICKS]
+        centre = _centre(pos)
+        self.rec.log(f"ugv/{i}", rr.Points2D(centre, radii=0.6, colors=UGV_COLOUR, labels=[str(i)]))
+        self.rec.log(
+            f"ugv/{i}/trail", rr.LineStrips2D([np.array(trail)], colors=UGV_COLOUR, radii=0.12)
+        )
+        self.rec.log(
+            f"ugv/{i}/vision",
+            rr.Ellipses2D(
+                centers=centre,
+                half_sizes=[[self.vis_range, self.vis_range]],
+                colors=(0, 0, 0),
+                line_radii=0.08,
+            ),
+        )
+
+    def _log_uav(self, pos: tuple[int, int]) -> None:
+        self.rec.log("uav", rr.Points2D(_centre(np.array(pos)), radii=0.9, colors=UAV_COLOUR))
+        if self.fov:
+            half = self.fov // 2
+            self.rec.log(
+                "uav/fov",
+                rr.Boxes2D(
+                    mins=[[pos[1] - half, pos[0] - half]],
+                    sizes=[[self.fov, self.fov]],
+                    colors=UAV_COLOUR,
+                ),
+            )
+
+    def _log_telemetry(self, t: Telemetry) -> None:
+        if t.agent.startswith("ugv-"):
+            base = f"ugv/{t.agent[4:]}"
+            if len(t.path):
+                self.rec.log(
+                    f"{base}/plan",
+                    rr.LineStrips2D([_centre(t.path)], colors=(160, 60, 200), radii=0.15),
+                )
+            if t.particles.size:
+                self.rec.log(
+                    f"{base}/belief",
+                    rr.Points2D(
+                        _centre(t.particles.reshape(-1, 2)), radii=0.25, colors=(255, 0, 255)
+                    ),
+                )
+        elif t.particles.size:
+            self.rec.log(
+                "uav/particles",
+                rr.Points2D(_centre(t.particles.reshape(-1, 2)), radii=0.3, colors=(255, 140, 0)),
+            )
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()

@@ -1,0 +1,144 @@
+"""From a scenario to the pieces of a run: map, visibility table, world, lockstep, agents.
+
+Both runners (in-process and distributed) and every agent process build what they need here, so
+they agree on every seed: the map from [seed, 0], the starts from [seed, 1], UGV i from
+[seed, 2, i], the UAV's filter from [seed, 3] and its policy from [seed, 4].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.base import UAV_NAME, Agent, ugv_index, ugv_name
+from comms.radio import RadioParams
+from deploy.config import Scenario, build_map, resolve_path, start_positions
+from world.latency import LatencyParams
+from world.lockstep import Lockstep
+from world.sim import World, WorldParams
+from world.visibility import VisibilityTable
+
+
+@dataclass(frozen=True, eq=False)
+class Team:
+    scenario: Scenario
+    occupancy: np.ndarray
+    table: VisibilityTable
+    ugv_starts: np.ndarray
+    uav_start: tuple[int, int] | None
+
+    @property
+    def ugv_names(self) -> list[str]:
+        return [ugv_name(i) for i in range(len(self.ugv_starts))]
+
+    @property
+    def names(self) -> list[str]:
+        return self.ugv_names + ([UAV_NAME] if self.uav_start is not None else [])
+
+
+def build_team(sc: Scenario) -> Team:
+    occupancy = build_map(sc)
+    ugv_starts, uav_start = start_positions(sc, occupancy)
+    table = VisibilityTable.build(occupancy, sc.ugv.vis_range)
+    return Team(sc, occupancy, table, ugv_starts, uav_start)
+
+
+def latency_params(sc: Scenario) -> LatencyParams:
+    return LatencyParams(sc.latency.l_max, sc.latency.initial_latency, sc.latency.rate)
+
+
+def world_params(sc: Scenario) -> WorldParams:
+    return WorldParams(
+        vis_range=sc.ugv.vis_range,
+        ugv_speed=sc.ugv.speed,
+        uav_speed=sc.uav.speed,
+        uav_fov=sc.uav.fov,
+        latency=latency_params(sc),
+    )
+
+
+def radio_params(sc: Scenario) -> RadioParams:
+    return RadioParams(
+        line_of_sight=sc.radio.model == "los",
+        loss=sc.radio.loss,
+        seed=sc.seed,
+        max_message_bytes=sc.radio.max_message_bytes,
+    )
+
+
+def make_lockstep(team: Team) -> Lockstep:
+    sc = team.scenario
+    world = World(team.table, world_params(sc), team.ugv_starts, team.uav_start)
+    return Lockstep(
+        world,
+        team.ugv_names,
+        sc.ugv.comm_range,
+        UAV_NAME if team.uav_start is not None else None,
+        sc.uav.comm_range,
+        radio_params(sc),
+        oracle_positions=sc.ugv.planner == "vpm-t",
+    )
+
+
+def make_agent(team: Team, name: str) -> Agent:
+    """The agent called `name`, exactly as every runner builds it."""
+    sc = team.scenario
+    index = ugv_index(name)
+    if name == UAV_NAME and team.uav_start is not None:
+        return _make_uav(team)
+    if index is None or not 0 <= index < len(team.ugv_starts):
+        raise ValueError(f"no agent {name!r} in this scenario (agents: {', '.join(team.names)})")
+    rng = np.random.default_rng([sc.seed, 2, index])
+    planner = sc.ugv.planner
+    if planner == "stay":
+        from agents.ugv.simple import StayUGV
+
+        return StayUGV(name)
+    if planner == "random":
+        from agents.ugv.simple import RandomWalkUGV
+
+        return RandomWalkUGV(name, team.occupancy, sc.ugv.speed, rng)
+    from agents.ugv.agent import VPMAgent, ugv_params
+
+    return VPMAgent(
+        name,
+        index,
+        team.table,
+        team.ugv_starts,
+        ugv_params(sc_ugv=sc.ugv, latency=latency_params(sc)),
+        rng,
+    )
+
+
+def _make_uav(team: Team) -> Agent:
+    from agents.uav.agent import UAVAgent
+    from agents.uav.lpf import LPFConfig
+    from agents.uav.policies import make_policy
+
+    sc = team.scenario
+    config = LPFConfig(
+        particles=sc.uav.particles,
+        weight_gain=sc.uav.weight_gain,
+        ugv_speed=sc.ugv.speed,
+        fov=sc.uav.fov,
+        heatmap_cell=sc.uav.heatmap_cell,
+    )
+    checkpoint = resolve_path(sc, sc.uav.checkpoint) if sc.uav.checkpoint else None
+    policy = make_policy(
+        sc.uav.policy,
+        shape=team.occupancy.shape,
+        fov=sc.uav.fov,
+        speed=sc.uav.speed,
+        heatmap_cell=sc.uav.heatmap_cell,
+        rng=np.random.default_rng([sc.seed, 4]),
+        checkpoint=checkpoint,
+    )
+    return UAVAgent(
+        UAV_NAME,
+        team.occupancy,
+        team.ugv_starts,
+        policy,
+        config,
+        np.random.default_rng([sc.seed, 3]),
+    )
