@@ -7,7 +7,7 @@ they agree on every seed: the map from [seed, 0], the starts from [seed, 1], UGV
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -27,6 +27,8 @@ class Team:
     table: VisibilityTable
     ugv_starts: np.ndarray
     uav_start: tuple[int, int] | None
+    # Read-only map knowledge that agents in one process may share (every robot knows the map).
+    shared: dict = field(default_factory=dict)
 
     @property
     def ugv_names(self) -> list[str]:
@@ -100,14 +102,19 @@ def make_agent(team: Team, name: str) -> Agent:
 
         return RandomWalkUGV(name, team.occupancy, sc.ugv.speed, rng)
     from agents.ugv.agent import VPMAgent, ugv_params
+    from agents.ugv.planner import PlannerMap
 
+    if "planner_map" not in team.shared:
+        team.shared["planner_map"] = PlannerMap(team.table, sc.ugv.rrt_edge)
     return VPMAgent(
         name,
         index,
         team.table,
         team.ugv_starts,
-        ugv_params(sc_ugv=sc.ugv, latency=latency_params(sc)),
+        ugv_params(sc.ugv, latency_params(sc)),
         rng,
+        initial_latency=sc.latency.initial_latency,
+        planner_map=team.shared["planner_map"],
     )
 
 

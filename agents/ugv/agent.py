@@ -1,0 +1,225 @@
+"""A UGV that patrols on its own beliefs (the paper's VPM, VPM-T and VPM-O planners).
+
+It holds a position belief (particles per teammate) and a latency belief (a value and the tick
+of the observation behind it, per free cell), both built only from what it sees, hears on the
+radio and predicts. Each tick:
+
+1. read the inbox: a teammate's beacon means it was in range (its particles collapse onto where it
+   said it was, and it is sent our latency belief if it has not had it this round); a teammate's
+   latency belief is merged cell by cell, the more recent observation winning; the UAV's sightings
+   collapse the particles of the UGVs it saw;
+2. latency belief: every cell grows by `rate`, the cells it sees now are 0 (observed now);
+3. at the start of a planning round (every tp ticks): fold in what the last round's simulations
+   expected the teammates to have seen, then run Algorithm 1 (agents.ugv.planner) and keep the
+   first tp ticks of the best path;
+4. send a beacon; take the next move of the plan.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.base import ugv_index
+from agents.ugv.planner import PlannerMap, PlannerParams, plan_round
+from comms.messages import (
+    Beacon,
+    Command,
+    Detections,
+    Envelope,
+    LatencyShare,
+    Observation,
+    Telemetry,
+)
+from world.grid import DELTAS
+from world.visibility import VisibilityTable
+
+PLANNERS = ("vpm", "vpm-t", "vpm-o")
+
+
+@dataclass(frozen=True)
+class UGVParams:
+    planner: str = "vpm"
+    particles: int = 10
+    speed: int = 1
+    planner_params: PlannerParams = PlannerParams()
+
+    def __post_init__(self) -> None:
+        if self.planner not in PLANNERS:
+            raise ValueError(f"planner must be one of {PLANNERS}, got {self.planner!r}")
+        if self.speed != 1:
+            raise ValueError("the VPM planners move one cell a tick (ugv.speed = 1)")
+
+
+def ugv_params(sc_ugv, latency) -> UGVParams:
+    """UGVParams from a scenario's [ugv] section and latency parameters (duck-typed, so agents/
+    needs nothing from deploy/)."""
+    return UGVParams(
+        planner=sc_ugv.planner,
+        particles=sc_ugv.particles,
+        speed=sc_ugv.speed,
+        planner_params=PlannerParams(
+            tp=sc_ugv.tp,
+            tq=sc_ugv.tq,
+            simulations=sc_ugv.simulations,
+            rrt_nodes=sc_ugv.rrt_nodes,
+            rrt_edge=sc_ugv.rrt_edge,
+            rate=latency.rate,
+            l_max=latency.l_max,
+        ),
+    )
+
+
+class LatencyBelief:
+    """Believed latency of every free cell and the tick of the observation behind it (-1: none)."""
+
+    def __init__(self, n_free: int, initial: float, l_max: float, rate: float) -> None:
+        self.values = np.full(n_free, float(initial))
+        self.stamps = np.full(n_free, -1, dtype=np.int32)
+        self.l_max = l_max
+        self.rate = rate
+
+    def grow(self) -> None:
+        np.minimum(self.values + self.rate, self.l_max, out=self.values)
+
+    def observe(self, cells: np.ndarray, tick: int) -> None:
+        self.values[cells] = 0.0
+        self.stamps[cells] = tick
+
+    def expect(self, expected: np.ndarray) -> None:
+        """Fold in predicted latency (the teammates' likely sightings): never raises a value."""
+        np.minimum(self.values, expected, out=self.values)
+
+    def share(self) -> LatencyShare:
+        q = np.round(self.values / self.l_max * 255.0).astype(np.uint8)
+        return LatencyShare(q, self.stamps.copy())
+
+    def merge(self, share: LatencyShare) -> int:
+        """Take the partner's value wherever its observation is more recent; returns how many."""
+        if share.values_q.shape != self.values.shape:
+            return 0
+        newer = share.stamps > self.stamps
+        self.values[newer] = share.values_q[newer].astype(np.float64) / 255.0 * self.l_max
+        self.stamps[newer] = share.stamps[newer]
+        return int(newer.sum())
+
+
+class VPMAgent:
+    def __init__(
+        self,
+        name: str,
+        index: int,
+        table: VisibilityTable,
+        ugv_starts: np.ndarray,
+        params: UGVParams,
+        rng: np.random.Generator,
+        initial_latency: float = 1.0,
+        planner_map: PlannerMap | None = None,
+    ) -> None:
+        self.name = name
+        self.index = index
+        self.params = params
+        self.rng = rng
+        pp = params.planner_params
+        self.pm = planner_map or PlannerMap(table, pp.rrt_edge)
+        starts = np.array([self.pm.row(tuple(p)) for p in np.asarray(ugv_starts)])
+        # Deployment is common knowledge: every UGV starts out knowing where the team starts.
+        self.particles = np.repeat(starts[:, None], params.particles, axis=1)
+        self.latency = LatencyBelief(self.pm.n_free, initial_latency, pp.l_max, pp.rate)
+        self._expected: np.ndarray | None = None
+        self._plan: list[int] = []
+        self._path = np.zeros(0, dtype=np.int64)
+        self._last_share: dict[str, int] = {}
+        self._tick = 0
+        self._plan_s = 0.0
+
+    @property
+    def n_ugvs(self) -> int:
+        return len(self.particles)
+
+    def _collapse(self, who: int, cell: tuple[int, int]) -> None:
+        if 0 <= who < self.n_ugvs and who != self.index:
+            self.particles[who, :] = self.pm.row(cell)
+
+    def _read_inbox(self, obs: Observation) -> list[str]:
+        """Apply what the radio brought; returns the teammates heard (in range last tick)."""
+        heard = []
+        for env in obs.inbox:
+            body, sender = env.body, ugv_index(env.sender)
+            if isinstance(body, Beacon) and sender is not None:
+                self._collapse(sender, body.position)
+                heard.append(env.sender)
+            elif isinstance(body, LatencyShare) and env.to == self.name:
+                self.latency.merge(body)
+            elif isinstance(body, Detections):
+                for who, r, c in body.ugvs:
+                    self._collapse(who, (r, c))
+        for who, r, c in obs.teammates:  # VPM-T: the oracle tells every true position
+            self._collapse(who, (r, c))
+        return heard
+
+    def step(self, obs: Observation) -> Command:
+        t = obs.tick
+        self._tick = t
+        self._plan_s = 0.0
+        me = self.pm.row(obs.position)
+        self.particles[self.index, :] = me
+        heard = self._read_inbox(obs)
+        if t > 0:
+            self.latency.grow()
+        vp = self.pm.sight.vis_ptr
+        self.latency.observe(self.pm.sight.vis_idx[vp[me] : vp[me + 1]], t)
+        tp = self.params.planner_params.tp
+        if t % tp == 0:
+            self._plan_round(me)
+        move = self._plan.pop(0) if self._plan else 0
+        outbox = [Envelope(self.name, t, Beacon(obs.position))]
+        for partner in heard:
+            if t - self._last_share.get(partner, -tp) >= tp:
+                outbox.append(Envelope(self.name, t, self.latency.share(), to=partner))
+                self._last_share[partner] = t
+        return Command(self.name, t, (move,), tuple(outbox))
+
+    def _plan_round(self, me: int) -> None:
+        t0 = time.perf_counter()
+        if self._expected is not None:
+            self.latency.expect(self._expected)
+        pp = self.params.planner_params
+        result = plan_round(
+            self.pm,
+            self.index,
+            self.particles,
+            self.latency.values,
+            pp,
+            self.rng,
+            n_particles=self.params.particles,
+            alone=self.params.planner == "vpm-o",
+        )
+        if result.particles is not None and self.params.planner == "vpm":
+            mine = self.particles[self.index].copy()
+            self.particles = result.particles
+            self.particles[self.index] = mine
+        self._expected = result.expected_latency
+        self._path = result.path[: pp.tp]
+        cells = self.pm.cells(np.concatenate([[me], self._path]))
+        self._plan = _moves(cells)
+        self._plan_s = time.perf_counter() - t0
+
+    def telemetry(self) -> Telemetry:
+        particles = self.pm.cells(self.particles.reshape(-1)).reshape(self.n_ugvs, -1, 2)
+        return Telemetry(
+            self.name,
+            self._tick,
+            plan_s=self._plan_s,
+            path=self.pm.cells(self._path).astype(np.int32).reshape(-1, 2),
+            particles=particles.astype(np.int32),
+        )
+
+
+def _moves(cells: np.ndarray) -> list[int]:
+    """Unit moves between consecutive (row, col) cells."""
+    code = {(int(dr), int(dc)): m for m, (dr, dc) in enumerate(DELTAS)}
+    steps = np.diff(cells, axis=0)
+    return [code[(int(dr), int(dc))] for dr, dc in steps]

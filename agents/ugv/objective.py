@@ -1,0 +1,380 @@
+"""The VPM objective over a planning horizon, evaluated only on the cells a path sees.
+
+Over ticks 1..tq of the extended horizon, the objective is the sum over ticks and free cells of the
+latency a robot believes. A cell's latency starts at its believed value `l0`, grows by `rate` up to
+`l_max`, and is 0 on ticks when some robot sees it. So a cell's cost depends only on `l0` and the
+set of ticks it is seen, kept as a bit mask (bit k = tick k + 1, tq <= 63). A path lowers the
+objective by sum_c cost(B_c) - cost(B_c | V_c) over the cells c it sees (V_c: the ticks it sees
+them; B_c: the ticks the robots already given paths see them). The work is proportional to the
+cells the path sees, never to the map: a path's visits are built from the cells that come into and
+go out of view at each unit step (precomputed per cell and direction), and a cell's cost is a few
+table lookups per run of unseen ticks.
+
+Cells are indexed by their row in the visibility table (0..n_free-1). Kernels take three groups of
+arrays, always in this order: the map's `Sight.arrays` (free_rc, vis_ptr, vis_idx, step_ptr,
+step_idx); one round's horizon tables (prefix, tq, rate, l_max, sat); and reusable scratch (visits, touched,
+since: visits all zero and since all -1 between calls).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from world.visibility import VisibilityTable, trailing_zeros
+
+MAX_TQ = 63
+# Unit-step directions in (dr, dc), in the order of world.grid's NORTH, SOUTH, EAST, WEST.
+_STEPS = ((-1, 0), (1, 0), (0, 1), (0, -1))
+
+
+# --- Horizon tables and a cell's cost -----------------------------------------------------------
+
+
+@njit(cache=True)
+def horizon_tables(l0: np.ndarray, tq: int, rate: float, l_max: float) -> np.ndarray:
+    """prefix[c, k]: cell c's summed latency over ticks 1..k if unseen, from l0[c], tick by tick
+    as latency grows."""
+    prefix = np.zeros((l0.shape[0], tq + 1))
+    for c in range(l0.shape[0]):
+        v, total = l0[c], 0.0
+        for k in range(1, tq + 1):
+            v = min(l_max, v + rate)
+            total += v
+            prefix[c, k] = total
+    return prefix
+
+
+@njit(cache=True)
+def saturation(rate: float, l_max: float) -> int:
+    """Ticks of growth from 0 that stay at or below l_max."""
+    return 1 << 30 if rate <= 0.0 else int(np.floor(l_max / rate))
+
+
+@njit(cache=True)
+def _grown_sum(k: int, rate: float, l_max: float, sat: int) -> float:
+    """Summed latency over k ticks after a sighting: rate, 2 rate, ... capped at l_max."""
+    m = min(k, sat)
+    return rate * m * (m + 1) / 2.0 + (k - m) * l_max
+
+
+@njit(cache=True)
+def _after_first_sighting(
+    mask: np.uint64, k: int, tq: int, rate: float, l_max: float, sat: int
+) -> float:
+    """Summed latency over ticks k+1..tq, given that tick k+1 is seen (scalars only: array
+    arguments to an inner kernel cost a refcount round trip per call)."""
+    cost = 0.0
+    while k < tq:
+        k += np.int64(trailing_zeros(~(mask >> np.uint64(k))))  # skip the ticks it is seen
+        if k >= tq:
+            break
+        rest = mask >> np.uint64(k)
+        run = tq - k if rest == 0 else min(np.int64(trailing_zeros(rest)), tq - k)
+        cost += _grown_sum(run, rate, l_max, sat)
+        k += run
+    return cost
+
+
+@njit(cache=True)
+def first_unseen(mask: np.uint64, tq: int) -> int:
+    """Ticks before the first sighting (tq if never seen)."""
+    return tq if mask == 0 else min(np.int64(trailing_zeros(mask)), tq)
+
+
+@njit(cache=True)
+def cell_cost(
+    mask: np.uint64, c: int, prefix: np.ndarray, tq: int, rate: float, l_max: float, sat: int
+) -> float:
+    """Sum over ticks 1..tq of cell c's latency when seen on the ticks set in `mask`."""
+    run = first_unseen(mask, tq)
+    return prefix[c, run] + _after_first_sighting(mask, run, tq, rate, l_max, sat)
+
+
+@njit(cache=True)
+def base_costs(base, prefix, tq, rate, l_max, sat) -> np.ndarray:
+    out = np.empty(base.shape[0])
+    for c in range(base.shape[0]):
+        out[c] = cell_cost(base[c], c, prefix, tq, rate, l_max, sat)
+    return out
+
+
+@njit(cache=True)
+def latency_after(mask: np.uint64, l0: float, ticks: int, rate: float, l_max: float) -> float:
+    """A cell's latency after `ticks` ticks, seen on the ticks set in `mask` (closed form)."""
+    low = mask & ((np.uint64(1) << np.uint64(ticks)) - np.uint64(1))
+    if low == 0:
+        return min(l_max, l0 + ticks * rate)
+    last = 0  # bit of the last tick it was seen
+    while low >> np.uint64(last + 1):
+        last += 1
+    return min(l_max, (ticks - 1 - last) * rate)
+
+
+@njit(cache=True)
+def run_bits(first: int, last: int) -> np.uint64:
+    """Mask of ticks first+1 .. last+1 (bits first..last)."""
+    width = last - first + 1
+    ones = (np.uint64(1) << np.uint64(width)) - np.uint64(1) if width < 64 else ~np.uint64(0)
+    return ones << np.uint64(first)
+
+
+# --- A path's visits ----------------------------------------------------------------------------
+# Hot kernels take arrays one by one: numba refcounts arrays unpacked from tuples on every call,
+# which made these loops several times slower.
+
+
+@njit(cache=True)
+def path_visits(
+    path, tq, free_rc, vis_ptr, vis_idx, step_ptr, step_idx, visits, touched, since
+) -> int:
+    """Fill `visits` with the ticks on which the path sees each cell; list those cells in
+    `touched` and return their count. `path[k]` is the cell the robot is on at tick k + 1.
+
+    The cells in view are those of the start; at each unit step some go out of view (their run
+    of ticks is recorded) and some come in (their run starts). A step that is not a unit step
+    (only in tests) closes every cell in view and opens every cell seen from the new one.
+    """
+    n = 0
+    first = path[0]
+    for q in range(vis_ptr[first], vis_ptr[first + 1]):
+        since[vis_idx[q]] = 0
+    for k in range(1, tq + 1):
+        if k < tq:
+            a, b = path[k - 1], path[k]
+            if a == b:
+                continue
+            dr = free_rc[b, 0] - free_rc[a, 0]
+            dc = free_rc[b, 1] - free_rc[a, 1]
+            d = -1
+            if dc == 0 and (dr == -1 or dr == 1):
+                d = 0 if dr == -1 else 1
+            elif dr == 0 and (dc == -1 or dc == 1):
+                d = 2 if dc == 1 else 3
+        else:
+            a, b, d = path[tq - 1], -1, -1  # the end: everything still in view closes
+        if d >= 0:
+            s = (a * 4 + d) * 2
+            lo, hi, src = step_ptr[s + 1], step_ptr[s + 2], step_idx
+        else:
+            lo, hi, src = vis_ptr[a], vis_ptr[a + 1], vis_idx
+        for q in range(lo, hi):  # going out of view after tick k
+            c = src[q]
+            if visits[c] == 0:
+                touched[n] = c
+                n += 1
+            visits[c] |= run_bits(since[c], k - 1)
+            since[c] = -1
+        if b < 0:
+            break
+        if d >= 0:
+            lo, hi, src = step_ptr[s], step_ptr[s + 1], step_idx
+        else:
+            lo, hi, src = vis_ptr[b], vis_ptr[b + 1], vis_idx
+        for q in range(lo, hi):  # coming into view at tick k + 1
+            since[src[q]] = k
+    return n
+
+
+@njit(cache=True)
+def path_gain(
+    path,
+    free_rc,
+    vis_ptr,
+    vis_idx,
+    step_ptr,
+    step_idx,
+    base,
+    base_cost,
+    prefix,
+    tq,
+    rate,
+    l_max,
+    sat,
+    visits,
+    touched,
+    since,
+) -> float:
+    """How much the path lowers the objective given the visits `base` already planned
+    (`base_cost[c]` = cell_cost(base[c], c))."""
+    n = path_visits(path, tq, free_rc, vis_ptr, vis_idx, step_ptr, step_idx, visits, touched, since)
+    gain = 0.0
+    for q in range(n):
+        c = touched[q]
+        merged = base[c] | visits[c]
+        if merged != base[c]:
+            r0 = first_unseen(merged, tq)
+            gain += (
+                base_cost[c]
+                - prefix[c, r0]
+                - _after_first_sighting(merged, r0, tq, rate, l_max, sat)
+            )
+        visits[c] = np.uint64(0)
+    return gain
+
+
+@njit(cache=True)
+def add_path(
+    path,
+    free_rc,
+    vis_ptr,
+    vis_idx,
+    step_ptr,
+    step_idx,
+    base,
+    base_cost,
+    prefix,
+    tq,
+    rate,
+    l_max,
+    sat,
+    visits,
+    touched,
+    since,
+) -> None:
+    """Commit a path's visits into `base`, keeping `base_cost` in step."""
+    n = path_visits(path, tq, free_rc, vis_ptr, vis_idx, step_ptr, step_idx, visits, touched, since)
+    for q in range(n):
+        c = touched[q]
+        merged = base[c] | visits[c]
+        if merged != base[c]:
+            base[c] = merged
+            r0 = first_unseen(merged, tq)
+            base_cost[c] = prefix[c, r0] + _after_first_sighting(merged, r0, tq, rate, l_max, sat)
+        visits[c] = np.uint64(0)
+
+
+@njit(cache=True)
+def or_path(
+    path, tq, free_rc, vis_ptr, vis_idx, step_ptr, step_idx, base, visits, touched, since
+) -> None:
+    """OR a path's visits into `base` (no costs)."""
+    n = path_visits(path, tq, free_rc, vis_ptr, vis_idx, step_ptr, step_idx, visits, touched, since)
+    for q in range(n):
+        c = touched[q]
+        base[c] |= visits[c]
+        visits[c] = np.uint64(0)
+
+
+# --- Map preprocessing --------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _expand(masks: np.ndarray, off_lin: np.ndarray, free_lin: np.ndarray, free_index: np.ndarray):
+    n = masks.shape[0]
+    counts = np.zeros(n + 1, dtype=np.int64)
+    for i in range(n):
+        for w in range(masks.shape[1]):
+            word = masks[i, w]
+            while word:
+                counts[i + 1] += 1
+                word &= word - np.uint64(1)
+    ptr = np.cumsum(counts)
+    idx = np.empty(ptr[n], dtype=np.int64)
+    for i in range(n):
+        q = ptr[i]
+        o = free_lin[i]
+        for w in range(masks.shape[1]):
+            word = masks[i, w]
+            while word:
+                idx[q] = free_index[o + off_lin[w * 64 + np.int64(trailing_zeros(word))]]
+                q += 1
+                word &= word - np.uint64(1)
+    return ptr, idx
+
+
+@njit(cache=True)
+def _step_lists(free_rc, grid_index, vis_ptr, vis_idx):
+    """For each cell and direction: the cells coming into view and going out of view."""
+    n = free_rc.shape[0]
+    rows, cols = grid_index.shape
+    steps = np.array([[-1, 0], [1, 0], [0, 1], [0, -1]])
+    mark = np.full(n, -1, dtype=np.int64)
+    counts = np.zeros(n * 8 + 1, dtype=np.int64)
+    for stage in range(2):
+        if stage == 1:
+            ptr = np.cumsum(counts)
+            idx = np.empty(ptr[-1], dtype=np.int64)
+            fill = ptr[:-1].copy()
+        for a in range(n):
+            for d in range(4):
+                r, c = free_rc[a, 0] + steps[d, 0], free_rc[a, 1] + steps[d, 1]
+                if not (0 <= r < rows and 0 <= c < cols) or grid_index[r, c] < 0:
+                    continue
+                b = grid_index[r, c]
+                s = (a * 4 + d) * 2
+                stamp = s
+                for q in range(vis_ptr[a], vis_ptr[a + 1]):
+                    mark[vis_idx[q]] = stamp
+                for q in range(vis_ptr[b], vis_ptr[b + 1]):  # in view from b, not from a
+                    x = vis_idx[q]
+                    if mark[x] != stamp:
+                        if stage == 0:
+                            counts[s + 1] += 1
+                        else:
+                            idx[fill[s]] = x
+                            fill[s] += 1
+                stamp = s + 1
+                for q in range(vis_ptr[b], vis_ptr[b + 1]):
+                    mark[vis_idx[q]] = stamp
+                for q in range(vis_ptr[a], vis_ptr[a + 1]):  # in view from a, not from b
+                    x = vis_idx[q]
+                    if mark[x] != stamp:
+                        if stage == 0:
+                            counts[s + 2] += 1
+                        else:
+                            idx[fill[s + 1]] = x
+                            fill[s + 1] += 1
+    return ptr, idx
+
+
+class Sight:
+    """What the objective needs of a map: who sees whom, and what changes with each unit step."""
+
+    def __init__(self, table: VisibilityTable) -> None:
+        rows, cols = table.shape
+        self.n_free = len(table.free_lin)
+        self.free_rc = np.stack([table.free_lin // cols, table.free_lin % cols], axis=1)
+        self.grid_index = table.free_index.reshape(rows, cols)
+        self.vis_ptr, self.vis_idx = _expand(
+            table.masks, table.off_lin, table.free_lin, table.free_index
+        )
+        self.step_ptr, self.step_idx = _step_lists(
+            self.free_rc, self.grid_index, self.vis_ptr, self.vis_idx
+        )
+
+    @property
+    def arrays(self) -> tuple:
+        return (self.free_rc, self.vis_ptr, self.vis_idx, self.step_ptr, self.step_idx)
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(a.nbytes for a in self.arrays))
+
+    def scratch(self) -> tuple:
+        return (
+            np.zeros(self.n_free, dtype=np.uint64),
+            np.zeros(self.n_free, dtype=np.int64),
+            np.full(self.n_free, -1, dtype=np.int64),
+        )
+
+
+# --- Oracles ------------------------------------------------------------------------------------
+
+
+def reference_cost(seen_ticks: set[int], l0: float, tq: int, rate: float, l_max: float) -> float:
+    """A cell's cost tick by tick (test oracle)."""
+    value, total = l0, 0.0
+    for tick in range(1, tq + 1):
+        value = 0.0 if tick in seen_ticks else min(l_max, value + rate)
+        total += value
+    return total
+
+
+def reference_visits(path, sight: Sight) -> dict[int, set[int]]:
+    """cell -> ticks the path sees it, straight from the visible lists (test oracle)."""
+    out: dict[int, set[int]] = {}
+    for k, cell in enumerate(path):
+        for c in sight.vis_idx[sight.vis_ptr[cell] : sight.vis_ptr[cell + 1]]:
+            out.setdefault(int(c), set()).add(k + 1)
+    return out

@@ -1,0 +1,407 @@
+"""Algorithm 1 of the paper: one UGV's planning round on its own beliefs.
+
+    for i in 1..I:  X <- sample(P_r);  S_i <- simulate(X, L_r)
+    L_r <- updateLatency(S);  P_r <- updatePosition(S);  path <- findBestPath(r, S)
+
+Positions are table rows (indices of free cells, see world.visibility); `positions` of a robot are
+the cells it stands on at ticks 1..tq of the extended horizon. Randomness comes only from the `rng`
+passed in: RRT samples are drawn here and handed to the kernels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from agents.ugv.objective import (
+    MAX_TQ,
+    Sight,
+    _after_first_sighting,
+    add_path,
+    base_costs,
+    first_unseen,
+    horizon_tables,
+    latency_after,
+    or_path,
+    path_gain,
+    path_visits,
+    saturation,
+)
+from agents.ugv.rrt import build_rrt, rrt_paths
+from world.visibility import VisibilityTable, disk_offsets
+
+
+@dataclass(frozen=True)
+class PlannerParams:
+    tp: int = 10
+    tq: int = 30
+    simulations: int = 10
+    rrt_nodes: int = 50
+    rrt_edge: float = 4.0
+    rate: float = 0.02
+    l_max: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.tp <= self.tq <= MAX_TQ:
+            raise ValueError(f"need 1 <= tp <= tq <= {MAX_TQ}, got tp={self.tp}, tq={self.tq}")
+        if self.simulations < 1 or self.rrt_nodes < 1 or not self.rrt_edge >= 1:
+            raise ValueError("simulations and rrt_nodes must be >= 1 and rrt_edge >= 1")
+
+
+class PlannerMap:
+    """What planning needs of the (known) map, computed once per agent."""
+
+    def __init__(self, table: VisibilityTable, rrt_edge: float) -> None:
+        self.table = table
+        self.sight = Sight(table)
+        self.n_free = self.sight.n_free
+        self.free_rc = self.sight.free_rc
+        self.free_index_grid = self.sight.grid_index
+        edge_table = VisibilityTable.build(table.occupancy, rrt_edge)
+        self.edge_masks = edge_table.masks
+        self.reach = int(np.floor(rrt_edge))
+        side = 2 * self.reach + 1
+        self.offset_k = np.full((side, side), -1, dtype=np.int64)
+        for k, (dr, dc) in enumerate(disk_offsets(rrt_edge)):
+            self.offset_k[dr + self.reach, dc + self.reach] = k
+
+    def row(self, cell: tuple[int, int]) -> int:
+        return int(self.free_index_grid[cell[0], cell[1]])
+
+    def cells(self, rows: np.ndarray) -> np.ndarray:
+        return self.free_rc[np.asarray(rows, dtype=np.int64)]
+
+
+def grow_rrt(pm: PlannerMap, root: int, params: PlannerParams, rng: np.random.Generator):
+    """Candidate paths (n, tq) of an RRT rooted at `root`; row 0 is staying put."""
+    samples = rng.integers(0, pm.n_free, size=20 * params.rrt_nodes)
+    nodes, parent = build_rrt(
+        root,
+        samples,
+        params.rrt_nodes,
+        params.rrt_edge,
+        pm.free_rc,
+        pm.free_index_grid,
+        pm.edge_masks,
+        pm.offset_k,
+        pm.reach,
+    )
+    return rrt_paths(nodes, parent, params.tq, pm.free_rc, pm.free_index_grid)
+
+
+def sample(position_belief: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One particle per robot from (N, P) particles (table rows) -> (N,) positions."""
+    n, p = position_belief.shape
+    return position_belief[np.arange(n), rng.integers(0, p, size=n)]
+
+
+@njit(cache=True)
+def _best_path(
+    paths,
+    free_rc,
+    vis_ptr,
+    vis_idx,
+    step_ptr,
+    step_idx,
+    base,
+    base_cost,
+    prefix,
+    tq,
+    rate,
+    l_max,
+    sat,
+    visits,
+    touched,
+    since,
+) -> int:
+    """Index of the candidate that lowers the objective most; the first of equals (0: stay)."""
+    best, best_gain = 0, -1.0
+    for q in range(paths.shape[0]):
+        gain = path_gain(
+            paths[q],
+            free_rc,
+            vis_ptr,
+            vis_idx,
+            step_ptr,
+            step_idx,
+            base,
+            base_cost,
+            prefix,
+            tq,
+            rate,
+            l_max,
+            sat,
+            visits,
+            touched,
+            since,
+        )
+        if gain > best_gain:
+            best, best_gain = q, gain
+    return best
+
+
+@njit(cache=True, parallel=True)
+def _simulate_all(
+    x,
+    samples,
+    orders,
+    me,
+    n_nodes,
+    edge,
+    edge_masks,
+    offset_k,
+    reach,
+    free_rc,
+    vis_ptr,
+    vis_idx,
+    step_ptr,
+    step_idx,
+    grid_index,
+    prefix,
+    l0_cost,
+    tq,
+    rate,
+    l_max,
+    sat,
+):
+    """Every simulation (in parallel: they are independent, so results do not depend on the
+    thread count): RRTs from x[s], greedy assignment in the order orders[s]. Returns the paths
+    (S, N, tq) and, per simulation, the ticks on which robot `me`'s teammates see each cell."""
+    sims, n = x.shape
+    n_free = free_rc.shape[0]
+    positions = np.empty((sims, n, tq), dtype=np.int64)
+    team = np.zeros((sims, n_free), dtype=np.uint64)
+    for s in prange(sims):
+        visits = np.zeros(n_free, dtype=np.uint64)
+        touched = np.zeros(n_free, dtype=np.int64)
+        since = np.full(n_free, -1, dtype=np.int64)
+        base = np.zeros(n_free, dtype=np.uint64)
+        base_cost = l0_cost.copy()
+        for jj in range(n):
+            j = orders[s, jj]
+            nodes, parent = build_rrt(
+                x[s, j],
+                samples[s, j],
+                n_nodes,
+                edge,
+                free_rc,
+                grid_index,
+                edge_masks,
+                offset_k,
+                reach,
+            )
+            paths = rrt_paths(nodes, parent, tq, free_rc, grid_index)
+            best = _best_path(
+                paths,
+                free_rc,
+                vis_ptr,
+                vis_idx,
+                step_ptr,
+                step_idx,
+                base,
+                base_cost,
+                prefix,
+                tq,
+                rate,
+                l_max,
+                sat,
+                visits,
+                touched,
+                since,
+            )
+            positions[s, j] = paths[best]
+            add_path(
+                paths[best],
+                free_rc,
+                vis_ptr,
+                vis_idx,
+                step_ptr,
+                step_idx,
+                base,
+                base_cost,
+                prefix,
+                tq,
+                rate,
+                l_max,
+                sat,
+                visits,
+                touched,
+                since,
+            )
+            if j != me:
+                or_path(
+                    paths[best],
+                    tq,
+                    free_rc,
+                    vis_ptr,
+                    vis_idx,
+                    step_ptr,
+                    step_idx,
+                    team[s],
+                    visits,
+                    touched,
+                    since,
+                )
+    return positions, team
+
+
+def simulate(
+    pm: PlannerMap,
+    xs: np.ndarray,
+    me: int,
+    horizon: tuple,
+    params: PlannerParams,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's simulate, for each row of sampled positions xs (I, N): RRTs from the sampled
+    positions, then in a random robot order each robot greedily gets the path that lowers the
+    objective most given the paths already given. Returns every robot's path (I, N, tq) and the
+    teammates' visit masks (I, n_free) for robot `me`."""
+    sims, n = xs.shape
+    samples = rng.integers(0, pm.n_free, size=(sims, n, 20 * params.rrt_nodes))
+    orders = np.stack([rng.permutation(n) for _ in range(sims)])
+    prefix = horizon[0]
+    return _simulate_all(
+        xs,
+        samples,
+        orders,
+        me,
+        params.rrt_nodes,
+        params.rrt_edge,
+        pm.edge_masks,
+        pm.offset_k,
+        pm.reach,
+        *pm.sight.arrays,
+        pm.free_index_grid,
+        prefix,
+        prefix[:, params.tq].copy(),
+        *horizon[1:],
+    )
+
+
+@njit(cache=True)
+def _latency_after_all(bases, l0, ticks, rate, l_max) -> np.ndarray:
+    out = np.zeros(l0.shape[0])
+    for s in range(bases.shape[0]):
+        for c in range(l0.shape[0]):
+            out[c] += latency_after(bases[s, c], l0[c], ticks, rate, l_max)
+    return out / bases.shape[0]
+
+
+def update_latency(bases: np.ndarray, l0: np.ndarray, params: PlannerParams) -> np.ndarray:
+    """Expected latency after tp ticks given the teammates' simulated paths, averaged over the
+    simulations (the robot's own future observations are added as they really happen)."""
+    return _latency_after_all(bases, l0, params.tp, params.rate, params.l_max)
+
+
+def update_position(
+    positions: np.ndarray, n_particles: int, tp: int, rng: np.random.Generator
+) -> np.ndarray:
+    """New particles (N, P): drawn from the robots' simulated positions (I, N, tq) at tick tp."""
+    at_tp = positions[:, :, tp - 1].T  # (N, I)
+    pick = rng.integers(0, at_tp.shape[1], size=(at_tp.shape[0], n_particles))
+    return np.take_along_axis(at_tp, pick, axis=1)
+
+
+@njit(cache=True)
+def _mean_gains(
+    paths,
+    free_rc,
+    vis_ptr,
+    vis_idx,
+    step_ptr,
+    step_idx,
+    bases,
+    costs,
+    prefix,
+    tq,
+    rate,
+    l_max,
+    sat,
+    visits,
+    touched,
+    since,
+) -> np.ndarray:
+    """Gain of every candidate path averaged over the simulations' team visits."""
+    gains = np.zeros(paths.shape[0])
+    sims = bases.shape[0]
+    for q in range(paths.shape[0]):
+        n = path_visits(
+            paths[q], tq, free_rc, vis_ptr, vis_idx, step_ptr, step_idx, visits, touched, since
+        )
+        total = 0.0
+        for i in range(n):
+            c = touched[i]
+            v = visits[c]
+            for s in range(sims):
+                merged = bases[s, c] | v
+                if merged != bases[s, c]:
+                    r0 = first_unseen(merged, tq)
+                    total += costs[s, c] - prefix[c, r0]
+                    total -= _after_first_sighting(merged, r0, tq, rate, l_max, sat)
+            visits[c] = np.uint64(0)
+        gains[q] = total / sims
+    return gains
+
+
+def find_best_path(
+    pm: PlannerMap,
+    root: int,
+    bases: np.ndarray,
+    horizon: tuple,
+    params: PlannerParams,
+    rng: np.random.Generator,
+    scratch: tuple,
+) -> tuple[np.ndarray, float]:
+    """The robot's own RRT from its true position; the path of length tq that lowers the
+    objective most on average over the simulations. Returns (positions (tq,), mean gain)."""
+    paths = grow_rrt(pm, root, params, rng)
+    costs = np.stack([base_costs(b, *horizon) for b in bases])
+    gains = _mean_gains(paths, *pm.sight.arrays, bases, costs, *horizon, *scratch)
+    best = int(np.argmax(gains))  # the first of equals: staying put (row 0) wins ties
+    return paths[best], float(gains[best])
+
+
+@dataclass(frozen=True)
+class RoundResult:
+    path: np.ndarray  # (tq,) table rows, ticks 1..tq
+    gain: float
+    particles: np.ndarray | None  # (N, P) new position belief, None without one
+    expected_latency: np.ndarray | None  # latency after tp from teammates' simulated visits
+
+
+def plan_round(
+    pm: PlannerMap,
+    me: int,
+    position_belief: np.ndarray,
+    l0: np.ndarray,
+    params: PlannerParams,
+    rng: np.random.Generator,
+    n_particles: int = 10,
+    alone: bool = False,
+    scratch: tuple | None = None,
+) -> RoundResult:
+    """One planning round of Algorithm 1 for robot `me`, whose own row of `position_belief`
+    (N, P) holds its true position. `alone` (VPM-O): no belief about the teammates, so no
+    simulations: the robot plans as if it were the only one."""
+    scratch = scratch or pm.sight.scratch()
+    horizon = (
+        horizon_tables(l0, params.tq, params.rate, params.l_max),
+        params.tq,
+        params.rate,
+        params.l_max,
+        saturation(params.rate, params.l_max),
+    )
+    root = int(position_belief[me, 0])
+    if alone:
+        empty = np.zeros((1, pm.n_free), dtype=np.uint64)
+        path, gain = find_best_path(pm, root, empty, horizon, params, rng, scratch)
+        return RoundResult(path, gain, None, None)
+    xs = np.stack([sample(position_belief, rng) for _ in range(params.simulations)])
+    positions, bases = simulate(pm, xs, me, horizon, params, rng)
+    expected = update_latency(bases, l0, params)
+    particles = update_position(positions, n_particles, params.tp, rng)
+    path, gain = find_best_path(pm, root, bases, horizon, params, rng, scratch)
+    return RoundResult(path, gain, particles, expected)

@@ -1,0 +1,143 @@
+"""RRTs on the grid (paper Sec. IV-C.1) and their root-to-node paths as 4-connected unit moves.
+
+Samples are drawn uniformly from the free cells (pre-drawn by the caller's generator, so the
+kernel holds no random state). Each sample is joined to the nearest node; if it is farther than
+the maximum edge length, the new node is the cell at that length along the way (rounded to the
+nearest cell). An edge is kept only if the closed segment between the two cell centres touches no
+blocked square — the exact visibility test, read from a visibility table built at the edge length —
+so the 4-connected walk along it (the cells it crosses) is entirely free.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _edge_ok(
+    a: int, b: int, free_rc: np.ndarray, edge_masks: np.ndarray, offset_k: np.ndarray, reach: int
+) -> bool:
+    dr = free_rc[b, 0] - free_rc[a, 0]
+    dc = free_rc[b, 1] - free_rc[a, 1]
+    if abs(dr) > reach or abs(dc) > reach:
+        return False
+    k = offset_k[dr + reach, dc + reach]
+    if k < 0:
+        return False
+    return (edge_masks[a, k // 64] >> np.uint64(k % 64)) & np.uint64(1) == np.uint64(1)
+
+
+@njit(cache=True)
+def build_rrt(
+    root: int,
+    samples: np.ndarray,
+    n_nodes: int,
+    edge: float,
+    free_rc: np.ndarray,
+    free_index_grid: np.ndarray,
+    edge_masks: np.ndarray,
+    offset_k: np.ndarray,
+    reach: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes (table rows) and parents (-1 for the root) of an RRT grown from `root`."""
+    nodes = np.full(n_nodes, -1, dtype=np.int64)
+    parent = np.full(n_nodes, -1, dtype=np.int64)
+    nodes[0] = root
+    count = 1
+    rows, cols = free_index_grid.shape
+    for s in samples:
+        if count == n_nodes:
+            break
+        sr, sc = free_rc[s, 0], free_rc[s, 1]
+        best, best_d2 = 0, 1 << 62
+        for q in range(count):
+            d2 = (free_rc[nodes[q], 0] - sr) ** 2 + (free_rc[nodes[q], 1] - sc) ** 2
+            if d2 < best_d2:
+                best, best_d2 = q, d2
+        if best_d2 == 0:
+            continue
+        near = nodes[best]
+        target = s
+        if best_d2 > edge * edge:
+            scale = edge / np.sqrt(best_d2)
+            r = int(np.floor(free_rc[near, 0] + (sr - free_rc[near, 0]) * scale + 0.5))
+            c = int(np.floor(free_rc[near, 1] + (sc - free_rc[near, 1]) * scale + 0.5))
+            if not (0 <= r < rows and 0 <= c < cols) or free_index_grid[r, c] < 0:
+                continue
+            target = free_index_grid[r, c]
+            if target == near:
+                continue
+        duplicate = False
+        for q in range(count):
+            if nodes[q] == target:
+                duplicate = True
+                break
+        if duplicate or not _edge_ok(near, target, free_rc, edge_masks, offset_k, reach):
+            continue
+        nodes[count] = target
+        parent[count] = best
+        count += 1
+    return nodes[:count], parent[:count]
+
+
+@njit(cache=True)
+def edge_walk(r0: int, c0: int, r1: int, c1: int, out: np.ndarray) -> int:
+    """The cells a 4-connected walk visits crossing the segment between two cell centres.
+
+    Steps in row or column by which cell boundary the segment crosses first; at an exact corner
+    crossing it steps the row first (both cells at the corner touch the segment, so both are free
+    whenever the segment is clear). Writes (row, col) of each cell after the start into `out`.
+    """
+    dr, dc = r1 - r0, c1 - c0
+    sr = 1 if dr > 0 else -1
+    sc = 1 if dc > 0 else -1
+    ar, ac = abs(dr), abs(dc)
+    i = j = 0
+    r, c = r0, c0
+    n = 0
+    while i < ar or j < ac:
+        # Next row crossing at t = (2i + 1) / (2 ar), next column crossing at (2j + 1) / (2 ac).
+        if j >= ac or (i < ar and (2 * i + 1) * ac <= (2 * j + 1) * ar):
+            r += sr
+            i += 1
+        else:
+            c += sc
+            j += 1
+        out[n, 0] = r
+        out[n, 1] = c
+        n += 1
+    return n
+
+
+@njit(cache=True)
+def rrt_paths(
+    nodes: np.ndarray,
+    parent: np.ndarray,
+    tq: int,
+    free_rc: np.ndarray,
+    free_index_grid: np.ndarray,
+) -> np.ndarray:
+    """(n_nodes, tq) table rows: where the robot stands at ticks 1..tq following the tree from its
+    root to each node, cut at tq ticks or padded by waiting at the node. Row 0 is staying put."""
+    n = nodes.shape[0]
+    paths = np.empty((n, tq), dtype=np.int64)
+    length = np.zeros(n, dtype=np.int64)  # unit steps from the root, capped at tq
+    paths[0, :] = nodes[0]
+    walk = np.empty((free_index_grid.shape[0] + free_index_grid.shape[1] + 2, 2), dtype=np.int64)
+    for q in range(1, n):
+        p = parent[q]
+        paths[q, : length[p]] = paths[p, : length[p]]
+        k = length[p]
+        if k < tq:
+            a, b = nodes[p], nodes[q]
+            steps = edge_walk(free_rc[a, 0], free_rc[a, 1], free_rc[b, 0], free_rc[b, 1], walk)
+            for s in range(steps):
+                if k == tq:
+                    break
+                paths[q, k] = free_index_grid[walk[s, 0], walk[s, 1]]
+                k += 1
+        length[q] = k
+        last = paths[q, k - 1] if k > 0 else nodes[0]
+        paths[q, k:] = last
+    return paths
