@@ -1,0 +1,143 @@
+"""The codec round-trips every message and rejects anything else as BadMessage."""
+
+from __future__ import annotations
+
+import contextlib
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from comms.messages import (
+    BadMessage,
+    Beacon,
+    Command,
+    Detections,
+    Envelope,
+    LatencyShare,
+    Observation,
+    Telemetry,
+    TickReport,
+    decode,
+    encode,
+    message_size,
+)
+
+
+def examples():
+    share = LatencyShare(np.arange(6, dtype=np.uint8), np.arange(6, dtype=np.int32) - 1)
+    inbox = (
+        Envelope("ugv-1", 4, Beacon((3, 4))),
+        Envelope("ugv-1", 4, share, to="ugv-0"),
+        Envelope("uav", 4, Detections(4, ((0, 1, 2), (3, 9, 9)))),
+    )
+    return [
+        Observation("ugv-0", 5, (1, 2), inbox, (), ((0, 1, 2),)),
+        Command("ugv-0", 5, (1, 0, 3), inbox[:1]),
+        TickReport(
+            6,
+            0.5,
+            np.zeros((2, 2), np.int32),
+            (3, 3),
+            np.ones((4, 5), np.uint8),
+            (("ugv-0", "ugv-1"),),
+            10,
+            4,
+            5,
+            1,
+            2,
+            3,
+        ),
+        Telemetry(
+            "ugv-0", 5, 0.01, np.ones((3, 2), np.int32), np.zeros((2, 4, 2), np.int32), np.zeros(2)
+        ),
+    ]
+
+
+def _equal(a, b) -> bool:
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b)
+    if hasattr(a, "__dataclass_fields__"):
+        return type(a) is type(b) and all(
+            _equal(getattr(a, f), getattr(b, f)) for f in a.__dataclass_fields__
+        )
+    if isinstance(a, tuple):
+        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+@pytest.mark.parametrize("message", examples(), ids=lambda m: type(m).__name__)
+def test_round_trip(message):
+    assert _equal(decode(encode(message), type(message)), message)
+
+
+def test_expected_kind_is_enforced():
+    with pytest.raises(BadMessage, match="expected a Command"):
+        decode(encode(examples()[0]), Command)
+
+
+def test_size_cap():
+    share = LatencyShare(np.zeros(100_000, np.uint8), np.zeros(100_000, np.int32))
+    payload = encode(Envelope("a", 0, share))
+    assert message_size(Envelope("a", 0, share)) == len(payload) > 100_000
+    with pytest.raises(BadMessage, match="exceeds the cap"):
+        decode(payload, max_bytes=65_536)
+
+
+BAD = [
+    b"",
+    b"\xc1",
+    b"\x93\x01\x02",
+    msgpack.packb({"v": 99, "m": {}}),
+    msgpack.packb({"v": 1, "m": {"__kind__": "Nope"}}),
+    msgpack.packb({"v": 1, "m": {"__kind__": "Command", "agent": "a", "tick": -1}}),
+    msgpack.packb({"v": 1, "m": {"__kind__": "Command", "agent": "a", "tick": 1, "moves": [7]}}),
+    msgpack.packb({"v": 1, "m": {"__kind__": "Command", "agent": 3, "tick": 1}}),
+    msgpack.packb({"v": 1, "m": {"__kind__": "Command", "agent": "a", "tick": True}}),
+    msgpack.packb({"v": 1, "m": {"__kind__": "Beacon", "position": [1, 2], "x": 1}}),
+    msgpack.packb(
+        {
+            "v": 1,
+            "m": {
+                "__kind__": "LatencyShare",
+                "values_q": {"__nd__": {"dtype": "uint8", "shape": [4], "data": b"\x00\x00"}},
+                "stamps": {"__nd__": {"dtype": "int32", "shape": [4], "data": b"\x00" * 16}},
+            },
+        }
+    ),
+    msgpack.packb(
+        {
+            "v": 1,
+            "m": {
+                "__kind__": "LatencyShare",
+                "values_q": {"__nd__": {"dtype": "object", "shape": [1], "data": b"\x00"}},
+                "stamps": None,
+            },
+        }
+    ),
+    encode(examples()[1])[:-2],
+]
+
+
+@pytest.mark.parametrize("payload", BAD)
+def test_bad_payloads_are_rejected(payload):
+    with pytest.raises(BadMessage):
+        decode(payload)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=300))
+def test_random_bytes_never_escape_as_other_errors(data):
+    with contextlib.suppress(BadMessage):
+        decode(data)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, len(encode(examples()[0])) - 1), st.integers(0, 255))
+def test_corrupted_observation_decodes_or_is_rejected(position, value):
+    payload = bytearray(encode(examples()[0]))
+    payload[position] = value
+    with contextlib.suppress(BadMessage):
+        decode(bytes(payload), Observation)
