@@ -10,6 +10,7 @@ raises `BadMessage` on anything else, so a receiver can drop and count it. numpy
 from __future__ import annotations
 
 import dataclasses
+import zlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,7 +20,8 @@ import numpy as np
 SCHEMA_VERSION = 1
 DEFAULT_MAX_BYTES = 1 << 18
 _ARRAY_DTYPES = frozenset({"uint8", "int16", "int32", "int64", "float32", "float64", "bool"})
-_MAX_ARRAY_ITEMS = 1 << 22
+_MAX_ARRAY_ITEMS = 1 << 20  # also bounds what a compressed array may expand to
+_COMPRESS_FROM = 512
 
 
 class BadMessage(ValueError):
@@ -128,6 +130,7 @@ class Telemetry:
     )  # (robots, particles, 2): the agent's position belief of each robot
     weights: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.float64))
     belief_error: float = -1.0  # filled in by whoever knows the truth; -1 unknown
+    rejected_bad: int = 0  # payloads this agent's process dropped as bad, since it started
 
 
 # --- Codec ---------------------------------------------------------------------------------------
@@ -149,7 +152,13 @@ _KINDS: dict[str, type] = {
 
 def _pack_array(a: np.ndarray) -> dict:
     a = np.ascontiguousarray(a)
-    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes()}
+    packed = {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes()}
+    if a.nbytes >= _COMPRESS_FROM:
+        # Beliefs and latency maps are mostly long runs: zlib at its fastest level shrinks a
+        # 50x50 latency share from 10 KB to a few.
+        packed["data"] = zlib.compress(packed["data"], 1)
+        packed["z"] = True
+    return packed
 
 
 def _to_plain(obj: Any) -> Any:
@@ -243,16 +252,34 @@ def _array(v: Any, what: str, dtype: str) -> np.ndarray:
     if not isinstance(v, dict) or set(v) != {"__nd__"} or not isinstance(v["__nd__"], dict):
         raise BadMessage(f"{what}: expected an array")
     a = v["__nd__"]
-    if set(a) != {"dtype", "shape", "data"} or a["dtype"] != dtype or dtype not in _ARRAY_DTYPES:
+    keys = set(a)
+    if keys not in ({"dtype", "shape", "data"}, {"dtype", "shape", "data", "z"}):
+        raise BadMessage(f"{what}: expected a {dtype} array")
+    if a["dtype"] != dtype or dtype not in _ARRAY_DTYPES or a.get("z", True) is not True:
         raise BadMessage(f"{what}: expected a {dtype} array")
     shape = [_int(s, f"{what}.shape", 0, _MAX_ARRAY_ITEMS) for s in _list(a["shape"], what, 4)]
     count = int(np.prod(shape)) if shape else 1
     data = a["data"]
     if not isinstance(data, bytes) or count > _MAX_ARRAY_ITEMS:
         raise BadMessage(f"{what}: bad array data")
-    if len(data) != count * np.dtype(dtype).itemsize:
+    expected = count * np.dtype(dtype).itemsize
+    if "z" in a:
+        data = _inflate(data, expected, what)
+    if len(data) != expected:
         raise BadMessage(f"{what}: {len(data)} bytes do not fill shape {shape}")
     return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+
+
+def _inflate(data: bytes, expected: int, what: str) -> bytes:
+    """zlib-decompress at most `expected` bytes; anything longer or malformed is bad."""
+    inflater = zlib.decompressobj()
+    try:
+        out = inflater.decompress(data, expected)
+    except zlib.error as e:
+        raise BadMessage(f"{what}: bad compressed data ({e})") from e
+    if inflater.unconsumed_tail or not inflater.eof:
+        raise BadMessage(f"{what}: compressed data does not match its shape")
+    return out
 
 
 def _triples(v: Any, what: str) -> tuple[tuple[int, int, int], ...]:
@@ -385,6 +412,7 @@ def _telemetry(r: dict) -> Telemetry:
         particles,
         weights,
         _float(r.get("belief_error", -1.0), "Telemetry.belief_error"),
+        _int(r.get("rejected_bad", 0), "Telemetry.rejected_bad", 0),
     )
 
 

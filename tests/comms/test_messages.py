@@ -79,11 +79,39 @@ def test_expected_kind_is_enforced():
 
 
 def test_size_cap():
-    share = LatencyShare(np.zeros(100_000, np.uint8), np.zeros(100_000, np.int32))
+    rng = np.random.default_rng(0)
+    share = LatencyShare(
+        rng.integers(0, 255, 100_000, dtype=np.uint8), rng.integers(0, 9, 100_000, dtype=np.int32)
+    )
     payload = encode(Envelope("a", 0, share))
     assert message_size(Envelope("a", 0, share)) == len(payload) > 100_000
     with pytest.raises(BadMessage, match="exceeds the cap"):
         decode(payload, max_bytes=65_536)
+
+
+def _array(dtype, shape, data, z=True):
+    return {"__nd__": {"dtype": dtype, "shape": shape, "data": data, "z": z}}
+
+
+def _share(values, stamps):
+    return msgpack.packb(
+        {"v": 1, "m": {"__kind__": "LatencyShare", "values_q": values, "stamps": stamps}}
+    )
+
+
+def test_compressed_arrays_round_trip_and_bombs_are_refused():
+    import zlib
+
+    share = LatencyShare(np.zeros(5000, np.uint8), np.full(5000, -1, np.int32))
+    assert message_size(share) < 500
+    bomb = _array("uint8", [10], zlib.compress(b"\x00" * 1_000_000))
+    good = _array("int32", [10], zlib.compress(b"\x00" * 40))
+    with pytest.raises(BadMessage, match="does not match"):
+        decode(_share(bomb, good))
+    with pytest.raises(BadMessage, match="bad compressed"):
+        decode(_share(_array("uint8", [10], b"not zlib"), good))
+    with pytest.raises(BadMessage):
+        decode(_share(_array("uint8", [10], zlib.compress(b"\x00" * 10), z=1), good))
 
 
 BAD = [
