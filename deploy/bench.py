@@ -125,3 +125,94 @@ def main(name: str, args=None) -> int:
         return 2
     print(json.dumps(BENCHMARKS[name](), indent=2))
     return 0
+
+
+def _paper_planner(size: int, obstacles: int, radius: float, ugvs: int, seed: int = 0):
+    from agents.ugv.planner import PlannerMap, PlannerParams
+
+    rng = np.random.default_rng(seed)
+    occ = random_map(size, size, obstacles, (4, 11), rng)
+    pm = PlannerMap(VisibilityTable.build(occ, radius), 4.0)
+    belief = np.repeat(rng.integers(0, pm.n_free, (ugvs, 1)), 10, axis=1)
+    belief[1:] = rng.integers(0, pm.n_free, (ugvs - 1, 10))
+    return pm, PlannerParams(tp=10, tq=30), belief, rng
+
+
+def _us_per_path(pm, params, rng, repeats: int = 20) -> float:
+    """Mean time of one candidate path's evaluation, over an RRT's candidates, against the
+    visits of four already assigned teammates (as in the greedy assignment)."""
+    from agents.ugv.objective import base_costs, horizon_tables, saturation
+    from agents.ugv.planner import _best_path, grow_rrt
+
+    l0 = rng.random(pm.n_free)
+    horizon = (
+        horizon_tables(l0, params.tq, params.rate, params.l_max),
+        params.tq,
+        params.rate,
+        params.l_max,
+        saturation(params.rate, params.l_max),
+    )
+    base = np.zeros(pm.n_free, dtype=np.uint64)
+    scratch = pm.sight.scratch()
+    from agents.ugv.objective import add_path
+
+    costs = base_costs(base, *horizon)
+    for _ in range(4):
+        team = grow_rrt(pm, int(rng.integers(pm.n_free)), params, rng)
+        add_path(team[-1], *pm.sight.arrays, base, costs, *horizon, *scratch)
+    trees = [grow_rrt(pm, int(rng.integers(pm.n_free)), params, rng) for _ in range(repeats)]
+    _best_path(trees[0], *pm.sight.arrays, base, costs, *horizon, *scratch)
+    t0 = time.perf_counter()
+    for paths in trees:
+        _best_path(paths, *pm.sight.arrays, base, costs, *horizon, *scratch)
+    return (time.perf_counter() - t0) / sum(len(p) for p in trees) * 1e6
+
+
+def bench_planner(reference: bool = True) -> dict:
+    from agents.ugv.planner import plan_round
+    from deploy.config import load_scenario
+    from deploy.local import run_inprocess
+
+    pm, params, belief, rng = _paper_planner(50, 10, 5, 5)
+    l0 = rng.random(pm.n_free)
+    plan_round(pm, 0, belief, l0, params, rng)  # compile / load the cache
+    round_s = _best_of(lambda: plan_round(pm, 0, belief, l0, params, rng), 10)
+    out = {
+        "benchmark": "planner",
+        "setup": "paper: 50x50, 10 obstacles, radius 5, 5 UGVs, tq=30, 10 simulations, "
+        "RRT 50 nodes, 10 particles",
+        "round_ms": round(round_s * 1e3, 2),
+        "us_per_path_50x50_r5": round(_us_per_path(pm, params, rng), 2),
+    }
+    if reference:
+        from agents.ugv.reference import masks_by_cell, reference_round
+
+        masks = masks_by_cell(pm)
+        ref_s = _best_of(lambda: reference_round(pm, 0, belief, l0, params, rng, masks), 1)
+        out["reference_round_s"] = round(ref_s, 2)
+        out["round_speedup_vs_reference"] = round(ref_s / round_s, 1)
+    sc = load_scenario("paper-ugv", ['ugv.planner="vpm"', "uav.enabled=false"])
+    run_inprocess(
+        load_scenario("paper-ugv", ["uav.enabled=false", "ticks=20"]), None, False, record=False
+    )
+    episode = run_inprocess(sc, None, progress=False, record=False)
+    out["episode_s"] = episode["wall_s"]
+    out["episode_avg_latency"] = round(episode["avg_latency"], 4)
+    pm2, params2, _, rng2 = _paper_planner(120, 60, 15, 10)
+    out["us_per_path_120x120_r15"] = round(_us_per_path(pm2, params2, rng2), 2)
+    fig2 = load_scenario("paper-fig2", ["ticks=60"])
+    t0 = time.perf_counter()
+    run_inprocess(fig2, None, progress=False, record=False)
+    out["fig2_ticks_per_s"] = round(60 / (time.perf_counter() - t0), 1)
+    out["targets"] = {
+        "episode_s": 5.0,
+        "episode_s_goal": 1.0,
+        "round_speedup_vs_reference": 200,
+        "us_per_path_50x50_r5": round(8 / 3, 2),
+        "us_per_path_120x120_r15": round(25 / 3, 2),
+    }
+    out["reference_cpp_ieranik_vpm_us_per_path"] = {"50x50_r5": 8, "120x120_r15": 25}
+    return out
+
+
+BENCHMARKS["planner"] = bench_planner

@@ -34,6 +34,19 @@ def _centre(cells: np.ndarray) -> np.ndarray:
     return cells[:, ::-1] + 0.5
 
 
+def belief_error(t: Telemetry, truth: np.ndarray) -> float:
+    """Mean distance, in cells, from an agent's particles to the true positions of the robots
+    they track (its own row excluded); -1 when it keeps no position belief."""
+    if t.belief_error >= 0:
+        return t.belief_error
+    if t.particles.ndim != 3 or len(t.particles) != len(truth) or t.particles.size == 0:
+        return -1.0
+    d = np.linalg.norm(t.particles - truth[:, None, :], axis=2).mean(axis=1)
+    own = int(t.agent[4:]) if t.agent.startswith("ugv-") and t.agent[4:].isdigit() else -1
+    keep = np.arange(len(truth)) != own
+    return float(d[keep].mean()) if keep.any() else -1.0
+
+
 class Recorder:
     def __init__(
         self,
@@ -107,9 +120,13 @@ class Recorder:
         plan = [t.plan_s for t in telemetry]
         if plan:
             rec.log("metrics/planning_ms", rr.Scalars(1e3 * max(plan)))
-        errors = [t.belief_error for t in telemetry if t.belief_error >= 0]
-        if errors:
-            rec.log("metrics/belief_error", rr.Scalars(float(np.mean(errors))))
+        for key, group in (
+            ("belief_error", [t for t in telemetry if t.agent.startswith("ugv-")]),
+            ("uav_belief_error", [t for t in telemetry if t.agent == "uav"]),
+        ):
+            errors = [e for e in (belief_error(t, report.ugv_positions) for t in group) if e >= 0]
+            if errors:
+                rec.log(f"metrics/{key}", rr.Scalars(float(np.mean(errors))))
         for t in telemetry:
             self._log_telemetry(t)
 

@@ -209,6 +209,8 @@ class VPMAgent:
 
     def telemetry(self) -> Telemetry:
         particles = self.pm.cells(self.particles.reshape(-1)).reshape(self.n_ugvs, -1, 2)
+        if self.params.planner == "vpm-o":  # keeps no position belief
+            particles = np.zeros((0, 0, 2), dtype=np.int32)
         return Telemetry(
             self.name,
             self._tick,
