@@ -33,9 +33,13 @@ class BadMessage(ValueError):
 
 @dataclass(frozen=True)
 class Beacon:
-    """Sent by every robot every tick: who and where it is. Hearing one means "in range"."""
+    """Sent by every robot every tick: who and where it is. Hearing one means "in range".
+
+    With gossip on, `known` lists (ugv, row, col, tick): the freshest position the sender knows
+    of each UGV, its own entry being where its plan puts it at the next round start."""
 
     position: tuple[int, int]
+    known: tuple[tuple[int, int, int, int], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -293,7 +297,15 @@ def _triples(v: Any, what: str) -> tuple[tuple[int, int, int], ...]:
 
 
 def _beacon(r: dict) -> Beacon:
-    return Beacon(_cell(r.get("position"), "Beacon.position"))
+    known = []
+    for item in _list(r.get("known", []), "Beacon.known", 1024):
+        item = _list(item, "Beacon.known", 4)
+        if len(item) != 4:
+            raise BadMessage("Beacon.known: expected [ugv, row, col, tick]")
+        who = _int(item[0], "Beacon.known", 0, 1 << 16)
+        row, col = _cell(item[1:3], "Beacon.known")
+        known.append((who, row, col, _int(item[3], "Beacon.known", 0)))
+    return Beacon(_cell(r.get("position"), "Beacon.position"), tuple(known))
 
 
 def _latency_share(r: dict) -> LatencyShare:

@@ -213,6 +213,9 @@ class UGVConfig:
     rrt_nodes: int = _key(50, _integer(1))
     rrt_edge: float = _key(4.0, _number(0.0, lo_open=True))  # RRT max edge length in cells
     particles: int = _key(10, _integer(1))  # per other UGV
+    # Beyond the paper: beacons carry the sender's planned cell at the next round start and the
+    # freshest position it knows of every teammate, relayed from robot to robot.
+    gossip: bool = _key(True, _boolean)
     start: str | tuple[tuple[int, int], ...] = _key("random", _ugv_start)
 
 
@@ -275,6 +278,8 @@ def _check_latency(lat: LatencyConfig, table: Mapping[str, Any]) -> None:
 def _check_ugv(ugv: UGVConfig, table: Mapping[str, Any]) -> None:
     if ugv.tq < ugv.tp:
         raise _Bad(f"expected an integer >= tp ({ugv.tp}), got {ugv.tq}", "tq")
+    if ugv.tq > 63:
+        raise _Bad(f"expected an integer <= 63 (the planner's tick masks), got {ugv.tq}", "tq")
     if ugv.start != "random" and len(ugv.start) != ugv.count:
         detail = f"expected {ugv.count} cells (one per UGV, ugv.count), got {len(ugv.start)}"
         raise _Bad(detail, "start")

@@ -44,6 +44,7 @@ class UGVParams:
     planner: str = "vpm"
     particles: int = 10
     speed: int = 1
+    gossip: bool = True  # beyond the paper: share plans and relayed positions (docs)
     planner_params: PlannerParams = PlannerParams()
 
     def __post_init__(self) -> None:
@@ -60,6 +61,7 @@ def ugv_params(sc_ugv, latency) -> UGVParams:
         planner=sc_ugv.planner,
         particles=sc_ugv.particles,
         speed=sc_ugv.speed,
+        gossip=sc_ugv.gossip,
         planner_params=PlannerParams(
             tp=sc_ugv.tp,
             tq=sc_ugv.tq,
@@ -127,10 +129,15 @@ class VPMAgent:
         starts = np.array([self.pm.row(tuple(p)) for p in np.asarray(ugv_starts)])
         # Deployment is common knowledge: every UGV starts out knowing where the team starts.
         self.particles = np.repeat(starts[:, None], params.particles, axis=1)
+        # Freshest known position of every UGV (table row, tick), and the tick of the knowledge
+        # each teammate's particles were last anchored to.
+        self.known = np.stack([starts, np.zeros_like(starts)], axis=1)
+        self.anchor = np.zeros(len(starts), dtype=np.int64)
         self.latency = LatencyBelief(self.pm.n_free, initial_latency, pp.l_max, pp.rate)
         self._expected: np.ndarray | None = None
         self._plan: list[int] = []
         self._path = np.zeros(0, dtype=np.int64)
+        self._plan_end = (-1, -1)  # (table row, tick): where the current plan ends, and when
         self._last_share: dict[str, int] = {}
         self._tick = 0
         self._plan_s = 0.0
@@ -139,9 +146,18 @@ class VPMAgent:
     def n_ugvs(self) -> int:
         return len(self.particles)
 
-    def _collapse(self, who: int, cell: tuple[int, int]) -> None:
+    def _collapse(self, who: int, cell: tuple[int, int], tick: int) -> None:
+        """Direct knowledge that UGV `who` was on `cell` at `tick`."""
         if 0 <= who < self.n_ugvs and who != self.index:
             self.particles[who, :] = self.pm.row(cell)
+            self._learn(who, cell, tick)
+            self.anchor[who] = max(self.anchor[who], tick)
+
+    def _learn(self, who: int, cell: tuple[int, int], tick: int) -> None:
+        if 0 <= who < self.n_ugvs and who != self.index and tick > self.known[who, 1]:
+            row = self.pm.row(cell)
+            if row >= 0:
+                self.known[who] = (row, tick)
 
     def _read_inbox(self, obs: Observation) -> list[str]:
         """Apply what the radio brought; returns the teammates heard (in range last tick)."""
@@ -149,16 +165,28 @@ class VPMAgent:
         for env in obs.inbox:
             body, sender = env.body, ugv_index(env.sender)
             if isinstance(body, Beacon) and sender is not None:
-                self._collapse(sender, body.position)
+                self._collapse(sender, body.position, env.tick)
                 heard.append(env.sender)
+                if self.params.gossip:
+                    for who, r, c, tick in body.known:
+                        self._learn(who, (r, c), tick)
             elif isinstance(body, LatencyShare) and env.to == self.name:
                 self.latency.merge(body)
             elif isinstance(body, Detections):
                 for who, r, c in body.ugvs:
-                    self._collapse(who, (r, c))
+                    self._collapse(who, (r, c), body.seen_tick)
         for who, r, c in obs.teammates:  # VPM-T: the oracle tells every true position
-            self._collapse(who, (r, c))
+            self._collapse(who, (r, c), obs.tick)
         return heard
+
+    def _use_gossip(self) -> None:
+        """At a round start: re-anchor every teammate whose freshest known position is newer
+        than what its particles come from (a plan's end, or a sighting relayed by others)."""
+        for who in range(self.n_ugvs):
+            row, tick = self.known[who]
+            if who != self.index and tick > self.anchor[who]:
+                self.particles[who, :] = row
+                self.anchor[who] = tick
 
     def step(self, obs: Observation) -> Command:
         t = obs.tick
@@ -175,17 +203,31 @@ class VPMAgent:
         if t % tp == 0:
             self._plan_round(me)
         move = self._plan.pop(0) if self._plan else 0
-        outbox = [Envelope(self.name, t, Beacon(obs.position))]
+        outbox = [Envelope(self.name, t, self._beacon(obs.position, t))]
         for partner in heard:
             if t - self._last_share.get(partner, -tp) >= tp:
                 outbox.append(Envelope(self.name, t, self.latency.share(), to=partner))
                 self._last_share[partner] = t
         return Command(self.name, t, (move,), tuple(outbox))
 
+    def _beacon(self, position: tuple[int, int], t: int) -> Beacon:
+        if not self.params.gossip:
+            return Beacon(position)
+        row, end = self._plan_end
+        self.known[self.index] = (row, end) if end > t else (self.pm.row(position), t)
+        cells = self.pm.cells(self.known[:, 0])
+        known = tuple(
+            (k, int(cells[k, 0]), int(cells[k, 1]), int(self.known[k, 1]))
+            for k in range(self.n_ugvs)
+        )
+        return Beacon(position, known)
+
     def _plan_round(self, me: int) -> None:
         t0 = time.perf_counter()
         if self._expected is not None:
             self.latency.expect(self._expected)
+        if self.params.gossip and self.params.planner == "vpm":
+            self._use_gossip()
         pp = self.params.planner_params
         result = plan_round(
             self.pm,
@@ -203,6 +245,7 @@ class VPMAgent:
             self.particles[self.index] = mine
         self._expected = result.expected_latency
         self._path = result.path[: pp.tp]
+        self._plan_end = (int(self._path[-1]), self._tick + pp.tp)
         cells = self.pm.cells(np.concatenate([[me], self._path]))
         self._plan = _moves(cells)
         self._plan_s = time.perf_counter() - t0
