@@ -61,6 +61,17 @@ def numpy_visible_mask(occupancy: np.ndarray, origin, radius: float, step: float
     return out
 
 
+def _random_walks(occ: np.ndarray, n: int, ticks: int, rng: np.random.Generator) -> np.ndarray:
+    from world.grid import apply_move
+
+    pos = [tuple(p) for p in random_free_cells(occ, n, rng)]
+    out = []
+    for _ in range(ticks):
+        out.append(np.array(pos))
+        pos = [apply_move(occ, p, int(m)) for p, m in zip(pos, rng.integers(0, 5, n), strict=True)]
+    return np.array(out)
+
+
 def bench_visibility(
     size: int = 120, obstacles: int = 60, radius: float = 15, ugvs: int = 10, seed: int = 0
 ) -> dict:
@@ -70,19 +81,32 @@ def bench_visibility(
     build_s = _best_of(lambda: VisibilityTable.build(occ, radius), 5)
     table = VisibilityTable.build(occ, radius)
     params = LatencyParams()
-    field = LatencyField(table, params)
-    positions = random_free_cells(occ, ugvs, rng)
-    lin = table.linear(positions)
-    field.tick(positions)
-    tick_s = _per_call(lambda: field.tick_linear(lin), 2000)
-    tick_checked_s = _per_call(lambda: field.tick(positions), 2000)
+    walks = _random_walks(occ, ugvs, 2000, rng)  # (ticks, ugvs, 2): every UGV moves or waits
+    lins = [table.linear(p) for p in walks]
 
-    latency = field.values.copy()
+    sight = LatencyField(table, params).sight  # the per-map lists, built once
+
+    def episode() -> None:
+        field = LatencyField(table, params, sight)
+        field.observe(walks[0])
+        for lin in lins[1:]:
+            field.tick_linear(lin)
+            field.average()
+
+    episode()
+    tick_s = _best_of(episode, 5) / (len(lins) - 1)
+    field = LatencyField(table, params, sight)
+    field.observe(walks[0])
+    checked = iter(walks[1:])
+    tick_checked_s = _per_call(lambda: field.tick(next(checked)), 300, repeats=1)
+
+    latency = np.where(occ, 0.0, params.initial)
+    steps = iter(walks[1:])
 
     def numpy_tick() -> None:
         nonlocal latency
         visible = np.zeros_like(occ)
-        for p in positions:
+        for p in next(steps):
             visible |= numpy_visible_mask(occ, tuple(p), radius)
         latency = step_latency(latency, visible, occ, params)
 
@@ -97,7 +121,7 @@ def bench_visibility(
         "free_cells": int((~occ).sum()),
         "disk_offsets": int(len(table.offsets)),
         "table_build_s": round(build_s, 4),
-        "tick_us": round(tick_s * 1e6, 2),
+        "tick_us": round(tick_s * 1e6, 2),  # incl. the average latency, UGVs random-walking
         "tick_with_input_checks_us": round(tick_checked_s * 1e6, 2),
         "numpy_tick_us": round(numpy_tick_s * 1e6, 1),
         "speedup_vs_numpy": round(numpy_tick_s / tick_s, 1),

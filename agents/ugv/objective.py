@@ -21,7 +21,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from world.visibility import VisibilityTable, trailing_zeros
+from world.sight import Sight, step_direction
+from world.visibility import trailing_zeros
 
 MAX_TQ = 63
 # Unit-step directions in (dr, dc), in the order of world.grid's NORTH, SOUTH, EAST, WEST.
@@ -144,13 +145,7 @@ def path_visits(
             a, b = path[k - 1], path[k]
             if a == b:
                 continue
-            dr = free_rc[b, 0] - free_rc[a, 0]
-            dc = free_rc[b, 1] - free_rc[a, 1]
-            d = -1
-            if dc == 0 and (dr == -1 or dr == 1):
-                d = 0 if dr == -1 else 1
-            elif dr == 0 and (dc == -1 or dc == 1):
-                d = 2 if dc == 1 else 3
+            d = step_direction(free_rc, a, b)
         else:
             a, b, d = path[tq - 1], -1, -1  # the end: everything still in view closes
         if d >= 0:
@@ -254,109 +249,6 @@ def or_path(
         c = touched[q]
         base[c] |= visits[c]
         visits[c] = np.uint64(0)
-
-
-# --- Map preprocessing --------------------------------------------------------------------------
-
-
-@njit(cache=True)
-def _expand(masks: np.ndarray, off_lin: np.ndarray, free_lin: np.ndarray, free_index: np.ndarray):
-    n = masks.shape[0]
-    counts = np.zeros(n + 1, dtype=np.int64)
-    for i in range(n):
-        for w in range(masks.shape[1]):
-            word = masks[i, w]
-            while word:
-                counts[i + 1] += 1
-                word &= word - np.uint64(1)
-    ptr = np.cumsum(counts)
-    idx = np.empty(ptr[n], dtype=np.int64)
-    for i in range(n):
-        q = ptr[i]
-        o = free_lin[i]
-        for w in range(masks.shape[1]):
-            word = masks[i, w]
-            while word:
-                idx[q] = free_index[o + off_lin[w * 64 + np.int64(trailing_zeros(word))]]
-                q += 1
-                word &= word - np.uint64(1)
-    return ptr, idx
-
-
-@njit(cache=True)
-def _step_lists(free_rc, grid_index, vis_ptr, vis_idx):
-    """For each cell and direction: the cells coming into view and going out of view."""
-    n = free_rc.shape[0]
-    rows, cols = grid_index.shape
-    steps = np.array([[-1, 0], [1, 0], [0, 1], [0, -1]])
-    mark = np.full(n, -1, dtype=np.int64)
-    counts = np.zeros(n * 8 + 1, dtype=np.int64)
-    for stage in range(2):
-        if stage == 1:
-            ptr = np.cumsum(counts)
-            idx = np.empty(ptr[-1], dtype=np.int64)
-            fill = ptr[:-1].copy()
-        for a in range(n):
-            for d in range(4):
-                r, c = free_rc[a, 0] + steps[d, 0], free_rc[a, 1] + steps[d, 1]
-                if not (0 <= r < rows and 0 <= c < cols) or grid_index[r, c] < 0:
-                    continue
-                b = grid_index[r, c]
-                s = (a * 4 + d) * 2
-                stamp = s
-                for q in range(vis_ptr[a], vis_ptr[a + 1]):
-                    mark[vis_idx[q]] = stamp
-                for q in range(vis_ptr[b], vis_ptr[b + 1]):  # in view from b, not from a
-                    x = vis_idx[q]
-                    if mark[x] != stamp:
-                        if stage == 0:
-                            counts[s + 1] += 1
-                        else:
-                            idx[fill[s]] = x
-                            fill[s] += 1
-                stamp = s + 1
-                for q in range(vis_ptr[b], vis_ptr[b + 1]):
-                    mark[vis_idx[q]] = stamp
-                for q in range(vis_ptr[a], vis_ptr[a + 1]):  # in view from a, not from b
-                    x = vis_idx[q]
-                    if mark[x] != stamp:
-                        if stage == 0:
-                            counts[s + 2] += 1
-                        else:
-                            idx[fill[s + 1]] = x
-                            fill[s + 1] += 1
-    return ptr, idx
-
-
-class Sight:
-    """What the objective needs of a map: who sees whom, and what changes with each unit step."""
-
-    def __init__(self, table: VisibilityTable) -> None:
-        rows, cols = table.shape
-        self.n_free = len(table.free_lin)
-        self.free_rc = np.stack([table.free_lin // cols, table.free_lin % cols], axis=1)
-        self.grid_index = table.free_index.reshape(rows, cols)
-        self.vis_ptr, self.vis_idx = _expand(
-            table.masks, table.off_lin, table.free_lin, table.free_index
-        )
-        self.step_ptr, self.step_idx = _step_lists(
-            self.free_rc, self.grid_index, self.vis_ptr, self.vis_idx
-        )
-
-    @property
-    def arrays(self) -> tuple:
-        return (self.free_rc, self.vis_ptr, self.vis_idx, self.step_ptr, self.step_idx)
-
-    @property
-    def nbytes(self) -> int:
-        return int(sum(a.nbytes for a in self.arrays))
-
-    def scratch(self) -> tuple:
-        return (
-            np.zeros(self.n_free, dtype=np.uint64),
-            np.zeros(self.n_free, dtype=np.int64),
-            np.full(self.n_free, -1, dtype=np.int64),
-        )
 
 
 # --- Oracles ------------------------------------------------------------------------------------

@@ -73,3 +73,28 @@ def test_saturation_at_l_max():
 def test_bad_params(kwargs):
     with pytest.raises(ValueError):
         LatencyParams(**kwargs)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**31), rate=st.sampled_from([0.02, 0.07, 0.5]),
+       initial=st.sampled_from([0.0, 0.33, 1.0]))
+def test_random_walks_over_many_ticks(seed, rate, initial):
+    """Unit steps (the incremental path) past the saturation time, with a start observation."""
+    from world.grid import apply_move
+
+    rng = np.random.default_rng(seed)
+    occ = random_map(24, 24, 4, (2, 6), rng)
+    params = LatencyParams(l_max=1.0, initial=initial, rate=rate)
+    table = VisibilityTable.build(occ, 3.5)
+    free = np.argwhere(~occ)
+    pos = [tuple(p) for p in free[rng.integers(0, len(free), 3)]]
+    field = LatencyField(table, params)
+    field.observe(np.array(pos))
+    ref = np.where(occ | table.union(np.array(pos)), 0.0, initial)
+    np.testing.assert_array_equal(field.values, ref)
+    for _ in range(130):
+        pos = [apply_move(occ, p, int(rng.integers(0, 5))) for p in pos]
+        field.tick(np.array(pos))
+        ref = step_latency(ref, table.union(np.array(pos)), occ, params)
+        np.testing.assert_array_equal(field.values, ref)
+        assert field.average() == pytest.approx(average_latency(ref, occ), rel=1e-12, abs=1e-15)
