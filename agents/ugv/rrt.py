@@ -118,8 +118,11 @@ def rrt_paths(
     free_rc: np.ndarray,
     free_index_grid: np.ndarray,
 ) -> np.ndarray:
-    """(n_nodes, tq) table rows: where the robot stands at ticks 1..tq following the tree from its
-    root to each node, cut at tq ticks or padded by waiting at the node. Row 0 is staying put."""
+    """Candidate paths (k, tq), table rows: where the robot stands at ticks 1..tq following the
+    tree from its root to a node, cut at tq ticks or padded by waiting at the node. Row 0 is
+    staying put. A node whose parent is already tq steps from the root has its parent's path
+    exactly; such repeats are left out (at tq = 10 they are about three candidates in four), so
+    the first of equal candidates is unchanged."""
     n = nodes.shape[0]
     paths = np.empty((n, tq), dtype=np.int64)
     length = np.zeros(n, dtype=np.int64)  # unit steps from the root, capped at tq
@@ -140,4 +143,7 @@ def rrt_paths(
         length[q] = k
         last = paths[q, k - 1] if k > 0 else nodes[0]
         paths[q, k:] = last
-    return paths
+    keep = np.ones(n, dtype=np.bool_)
+    for q in range(1, n):
+        keep[q] = length[parent[q]] < tq
+    return paths[keep]
