@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import importlib
+import shutil
+import subprocess
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -146,6 +151,149 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- run ------------------------------------------------------------------------------------------
+
+
+def _run_arguments(parser: argparse.ArgumentParser) -> None:
+    add_scenario_arguments(parser, optional=True)
+    parser.add_argument("--out", metavar="DIR", help="output folder (default runs/SCENARIO-TIME)")
+    parser.add_argument(
+        "--inprocess", action="store_true", help="run every agent in this process instead"
+    )
+    parser.add_argument("--ticks", type=int, metavar="N", help="override the scenario's ticks")
+    parser.add_argument("--seed", type=int, metavar="S", help="override the scenario's seed")
+    parser.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        help="the world server's endpoint (default tcp/127.0.0.1:<a free port>)",
+    )
+    parser.add_argument("--rate", type=float, metavar="HZ", help="at most HZ ticks a second")
+    parser.add_argument(
+        "--deadline", type=float, default=10.0, metavar="S", help="seconds to wait for a command"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _run(args: argparse.Namespace) -> int:
+    overrides = list(args.set)
+    if args.ticks is not None:
+        overrides.append(f"ticks={args.ticks}")
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+    sc = load_scenario(args.scenario, overrides)
+    out = (
+        Path(args.out) if args.out else Path("runs") / f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    )
+    progress = not args.no_progress
+    if args.inprocess:
+        from deploy.local import run_inprocess
+
+        print(f"vpm: running {sc.name} (seed {sc.seed}, {sc.ticks} ticks) in-process", flush=True)
+        summary = run_inprocess(sc, out, progress=progress)
+    else:
+        from deploy.distributed import SupervisorError, default_endpoint, run_distributed
+
+        endpoint = args.listen or default_endpoint()
+        print(
+            f"vpm: running {sc.name} (seed {sc.seed}, {sc.ticks} ticks) distributed; "
+            f"world server listening on {endpoint}",
+            flush=True,
+        )
+        try:
+            summary = run_distributed(
+                sc, out, endpoint, args.rate, progress=progress, deadline_s=args.deadline
+            )
+        except ValueError as e:
+            print(f"vpm: error: --listen: {e}", file=sys.stderr)
+            return 2
+        except SupervisorError as e:
+            print(f"vpm: error: {e}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt:
+            print("vpm: interrupted; every process was stopped", file=sys.stderr)
+            return 130
+    print(
+        f"vpm: average latency {summary['avg_latency']:.4f} over {summary['ticks']} ticks "
+        f"in {summary['wall_s']:.1f} s; wrote {out / 'run.rrd'} and {out / 'summary.json'}"
+    )
+    return 0
+
+
+# --- replay ---------------------------------------------------------------------------------------
+
+
+def _replay_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", metavar="RUN.rrd", help="a recording written by vpm run")
+    parser.add_argument("--web", action="store_true", help="open the viewer in a browser")
+
+
+def rerun_binary() -> str | None:
+    """The `rerun` viewer that came with the rerun-sdk package (next to this Python), or on PATH."""
+    beside = Path(sys.executable).with_name("rerun")
+    return str(beside) if beside.is_file() else shutil.which("rerun")
+
+
+def _replay(args: argparse.Namespace) -> int:
+    path = Path(args.recording)
+    if not path.is_file():
+        print(f"vpm: error: {path}: no such recording", file=sys.stderr)
+        return 2
+    viewer = rerun_binary()
+    if viewer is None:
+        print(
+            "vpm: error: the rerun viewer is not installed (pip install rerun-sdk)", file=sys.stderr
+        )
+        return 2
+    command = [viewer, *(["--web-viewer"] if args.web else []), str(path)]
+    return subprocess.call(command)
+
+
+# --- experiment, train-uav: modules written elsewhere, imported only when asked for ---------------
+
+EXPERIMENTS = {"horizon": "deploy.experiment_horizon", "uav": "deploy.experiment_uav"}
+
+
+def _delegate(module_name: str, prog: str, argv: Sequence[str]) -> int:
+    """Import `module_name` now, let it add its arguments, parse `argv` and call its main."""
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as e:
+        if e.name != module_name:
+            raise
+        print(f"vpm: error: {prog} is not available ({module_name} is missing)", file=sys.stderr)
+        return 2
+    parser = argparse.ArgumentParser(prog=prog)
+    module.add_arguments(parser)
+    try:
+        args = parser.parse_args(list(argv))
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else 2
+    return module.main(args) or 0
+
+
+def _experiment_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("name", metavar="NAME", help=f"one of: {', '.join(EXPERIMENTS)}")
+    parser.add_argument("args", nargs=argparse.REMAINDER, help="the experiment's own arguments")
+
+
+def _experiment(args: argparse.Namespace) -> int:
+    if args.name not in EXPERIMENTS:
+        print(
+            f"vpm: error: unknown experiment {args.name!r} (known: {', '.join(EXPERIMENTS)})",
+            file=sys.stderr,
+        )
+        return 2
+    return _delegate(EXPERIMENTS[args.name], f"vpm experiment {args.name}", args.args)
+
+
+def _train_uav_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("args", nargs=argparse.REMAINDER, help="see vpm train-uav -- --help")
+
+
+def _train_uav(args: argparse.Namespace) -> int:
+    return _delegate("deploy.train_uav", "vpm train-uav", args.args)
+
+
 # --- bench ----------------------------------------------------------------------------------------
 
 
@@ -161,10 +309,14 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 COMMANDS: tuple[Command, ...] = (
+    Command("run", "run a scenario, distributed (default) or in-process", _run_arguments, _run),
     Command(
         "check", "validate a scenario, build its map and describe it", _check_arguments, _check
     ),
     Command("render", "draw a scenario's start as a PNG", _render_arguments, _render),
+    Command("replay", "open a recording in the Rerun viewer", _replay_arguments, _replay),
+    Command("experiment", "reproduce a figure of the paper", _experiment_arguments, _experiment),
+    Command("train-uav", "train the UAV's PPO policy", _train_uav_arguments, _train_uav),
     Command("bench", "run a benchmark and print its figures as JSON", _bench_arguments, _bench),
 )
 
@@ -183,6 +335,9 @@ def build_parser(commands: Sequence[Command] = COMMANDS) -> argparse.ArgumentPar
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one subcommand; a bad scenario or map prints one line and returns 2."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["train-uav"]:  # its --help is the module's, not ours
+        return _delegate("deploy.train_uav", "vpm train-uav", argv[1:])
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # argparse's own usage errors and --help

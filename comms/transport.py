@@ -1,0 +1,266 @@
+"""Typed publishers and subscribers over Zenoh; callbacks only hand bytes to a channel.
+
+A Zenoh callback runs on a Zenoh thread: it checks the payload size and enqueues (key, bytes), no
+more. The tick loop drains the channel, decoding every payload with the strict codec; a payload
+that is too big, not msgpack, or not the expected message kind is dropped, counted in `rejected`,
+and logged once per key. Publishers are reliable and block rather than drop under congestion, so
+lockstep traffic is never lost silently.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections.abc import Iterable
+from typing import Any
+
+import zenoh
+
+from comms.keys import WORLD, Keys
+from comms.messages import DEFAULT_MAX_BYTES, BadMessage, Observation, decode, encode
+
+log = logging.getLogger(__name__)
+
+CHANNEL_SIZE = 1 << 14
+POLL_S = 0.002  # how often a polled receiver looks
+
+
+class Channel:
+    """What a subscriber callback hands over: (key, payload bytes), bounded."""
+
+    def __init__(self, max_bytes: int = DEFAULT_MAX_BYTES, maxsize: int = CHANNEL_SIZE) -> None:
+        self.max_bytes = max_bytes
+        self._queue: queue.Queue[tuple[str, bytes | None]] = queue.Queue(maxsize)
+        self.oversized = 0  # counted in the callback, reported by the reader
+        self.overflowed = 0
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if len(sample.payload) > self.max_bytes:
+            self.oversized += 1
+            item = (key, None)  # the reader counts and logs it; the bytes are never copied
+        else:
+            item = (key, sample.payload.to_bytes())
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            if not self.overflowed:
+                log.error("channel for %s is full: dropping messages (reader too slow)", key)
+            self.overflowed += 1
+
+    def get(self, timeout: float | None) -> tuple[str, bytes | None] | None:
+        try:
+            if timeout is not None and timeout <= 0:
+                return self._queue.get_nowait()
+            return self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+
+class Receiver:
+    """A subscriber on `key_expr` whose messages must decode as `kind`.
+
+    By default a Python callback hands samples to the channel: a blocked reader wakes at once.
+    With `polled`, samples wait in a Zenoh FIFO instead and the reader polls it: receiving then
+    needs no GIL, so a reader busy with its own work (the recorder) never slows Zenoh's threads, and
+    through them the publishers, which block rather than drop.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        kind: type,
+        max_bytes: int = DEFAULT_MAX_BYTES,
+        maxsize: int = CHANNEL_SIZE,
+        polled: bool = False,
+    ) -> None:
+        self.kind = kind
+        self.key_expr = key_expr
+        self.channel = Channel(max_bytes, maxsize)
+        self.rejected = 0
+        self._logged: set[str] = set()
+        self._polled = polled
+        handler = zenoh.handlers.FifoChannel(maxsize) if polled else self.channel.on_sample
+        self._sub = session.declare_subscriber(key_expr, handler)
+
+    def _next(self, timeout: float | None) -> tuple[str, bytes | None] | None:
+        if not self._polled:
+            return self.channel.get(timeout)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            sample = self._sub.try_recv()
+            if sample is not None:
+                key = str(sample.key_expr)
+                if len(sample.payload) > self.channel.max_bytes:
+                    return key, None
+                return key, sample.payload.to_bytes()
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+            time.sleep(POLL_S)
+
+    def reject(self, key: str, why: str) -> None:
+        """Count a dropped payload; log the first one on each key."""
+        self.rejected += 1
+        if key not in self._logged:
+            self._logged.add(key)
+            log.warning("dropped a bad payload on %s: %s (further ones are only counted)", key, why)
+
+    def recv(self, timeout: float | None) -> tuple[str, Any] | None:
+        """The next valid (key, message), waiting up to `timeout` seconds (None: forever)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            item = self._next(left)
+            if item is None:
+                return None
+            key, payload = item
+            if payload is None:
+                self.reject(key, f"payload larger than {self.channel.max_bytes} bytes")
+                continue
+            try:
+                return key, decode(payload, self.kind, self.channel.max_bytes)
+            except BadMessage as e:
+                self.reject(key, str(e))
+
+    def drain(self) -> list[tuple[str, Any]]:
+        """Every valid message waiting now, in arrival order."""
+        out = []
+        while (item := self.recv(0)) is not None:
+            out.append(item)
+        return out
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class Sender:
+    """A reliable publisher of messages on one key."""
+
+    def __init__(self, session: zenoh.Session, key: str, express: bool = True) -> None:
+        self.key = key
+        self._pub = session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+            express=express,
+        )
+
+    def send(self, message: Any) -> None:
+        self._pub.put(encode(message))
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+class Presence:
+    """Who of a run is up, from liveliness tokens: its own token plus a watch on everyone's."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, name: str | None = None) -> None:
+        self.keys = keys
+        self._events: queue.Queue[tuple[str, bool]] = queue.Queue()
+        self.alive: set[str] = set()
+        self.seen: set[str] = set()  # every name that was ever up
+        self._sub = session.liveliness().declare_subscriber(
+            keys.all_alive, self._on_sample, history=True
+        )
+        # Declared after the caller's subscribers, so whoever sees this token can reach them.
+        self._token = None if name is None else session.liveliness().declare_token(keys.alive(name))
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._events.put(
+            (self.keys.last_chunk(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT)
+        )
+
+    def poll(self) -> list[tuple[str, bool]]:
+        """Changes since the last poll, in order: (name, up); `alive` and `seen` follow them."""
+        changes = []
+        while True:
+            try:
+                name, up = self._events.get_nowait()
+            except queue.Empty:
+                return changes
+            if up:
+                self.alive.add(name)
+                self.seen.add(name)
+            else:
+                self.alive.discard(name)
+            changes.append((name, up))
+
+    def wait_for(self, names: Iterable[str], timeout: float) -> set[str]:
+        """Wait until every name is up or `timeout` passes; returns the names still missing."""
+        names = set(names)
+        deadline = time.monotonic() + timeout
+        while True:
+            self.poll()
+            missing = names - self.alive
+            if not missing or time.monotonic() >= deadline:
+                return missing
+            time.sleep(0.01)
+
+    def wait_gone(self, name: str, timeout: float) -> bool:
+        """Wait until `name` is down; True if it is still up after `timeout`."""
+        deadline = time.monotonic() + timeout
+        while True:
+            self.poll()
+            if name not in self.alive:
+                return False
+            if time.monotonic() >= deadline:
+                return True
+            time.sleep(0.01)
+
+    def gone(self, name: str) -> bool:
+        """`name` was up once and is not now."""
+        self.poll()
+        return name in self.seen and name not in self.alive
+
+    def close(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+        self._sub.undeclare()
+
+
+class AgentLink:
+    """An agent process's side of the lockstep: its observations in, its command and telemetry out."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, name: str) -> None:
+        self.name = name
+        self._world = WORLD
+        self._obs_in = Receiver(session, keys.obs(name), Observation)
+        self._cmd_out = Sender(session, keys.cmd(name))
+        self._telemetry_out = Sender(session, keys.telemetry(name), express=False)
+        self.presence = Presence(session, keys, name)  # after the subscriber: then we are reachable
+
+    @property
+    def rejected(self) -> int:
+        """Observations dropped: bad payloads, and ones for another agent or an impossible tick."""
+        return self._obs_in.rejected
+
+    def observations(self, timeout: float) -> list:
+        """Every observation waiting, after waiting up to `timeout` for the first."""
+        first = self._obs_in.recv(timeout)
+        return [] if first is None else [first[1]] + [m for _, m in self._obs_in.drain()]
+
+    def ignore(self, why: str) -> None:
+        """Drop a well-formed observation the agent cannot use; counted and logged like bad ones."""
+        self._obs_in.reject(self._obs_in.key_expr, why)
+
+    def send_command(self, cmd: Any) -> None:
+        self._cmd_out.send(cmd)
+
+    def send_telemetry(self, telemetry: Any) -> None:
+        self._telemetry_out.send(telemetry)
+
+    def world_seen(self) -> bool:
+        self.presence.poll()
+        return self._world in self.presence.seen
+
+    def world_gone(self) -> bool:
+        return self.presence.gone(self._world)
+
+    def close(self) -> None:
+        self.presence.close()
+        self._obs_in.close()
+        self._cmd_out.close()
+        self._telemetry_out.close()

@@ -1,0 +1,185 @@
+"""`vpm bench transport`: what distribution costs, as figures (never asserted).
+
+- the wall time of one whole episode of the paper scenario, distributed vs in-process, both run here
+  and now (both record run.rrd); also the ratio over the ticks alone, start-up left out;
+- the per-tick overhead of lockstep over Zenoh with 11 agent processes (10 UGVs that stay, and the
+  UAV): the distributed run's median tick minus the in-process median tick of the same scenario,
+  beside the bare-lockstep figure measured on this machine (API-NOTES: one publisher and 11
+  processes with tiny payloads, ~1.0 ms a tick);
+- the start-up time: from the supervisor starting to tick 0's observations going out.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from agents.base import ugv_name
+from comms.keys import WORLD, Keys
+from comms.messages import Command, Observation, decode, encode
+from comms.session import open_client, open_router
+from comms.transport import AgentLink, Presence, Receiver, Sender
+from deploy.config import Scenario, load_scenario, with_changes
+from deploy.distributed import default_endpoint, run_distributed
+from deploy.local import run_inprocess
+from deploy.team import build_team, make_agent, make_lockstep
+
+BARE_LOCKSTEP_MS = 1.0  # API-NOTES, measured on this machine
+TARGETS = {"wall_ratio": 1.5, "overhead_ms_11_processes": 2.0, "startup_s": 5.0}
+
+
+def _planner_available(sc: Scenario) -> Scenario:
+    """The scenario, with random UGVs if the VPM planner has not been written yet."""
+    if sc.ugv.planner.startswith("vpm") and importlib.util.find_spec("agents.ugv.agent") is None:
+        return with_changes(sc, {"ugv.planner": "random"})
+    return sc
+
+
+def inprocess_tick_s(sc: Scenario) -> list[float]:
+    """Wall time of each tick of the in-process loop (deploy.local's loop, timed, no recording)."""
+    team = build_team(sc)
+    lock = make_lockstep(team)
+    agents = {name: make_agent(team, name) for name in lock.names}
+    out = []
+    for _ in range(sc.ticks):
+        t0 = time.perf_counter()
+        commands = {}
+        for name in lock.names:
+            obs = decode(encode(lock.observation(name)), Observation)
+            commands[name] = decode(encode(agents[name].step(obs)), Command)
+        lock.advance(commands)
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def bare_lockstep_tick_s(agents: int = 11, ticks: int = 300) -> list[float]:
+    """Lockstep with no world: tiny observations out to `agents` processes, their answers back.
+
+    The transport alone (Zenoh, the codec, the agent loop, process wake-ups) on this machine now.
+    """
+    endpoint, run = default_endpoint(), "bench-bare"
+    names = [ugv_name(i) for i in range(agents)]
+    keys = Keys(run)
+    procs = []
+    with open_router(endpoint) as session:
+        presence = Presence(session, keys, WORLD)
+        commands = Receiver(session, keys.all_cmd, Command)
+        out = {n: Sender(session, keys.obs(n)) for n in names}
+        try:
+            for name in names:
+                procs.append(
+                    subprocess.Popen(
+                        [
+                            sys.executable,
+                            "-m",
+                            "deploy.bench_transport",
+                            "--echo",
+                            endpoint,
+                            run,
+                            name,
+                            str(ticks),
+                        ],  # fmt: skip
+                        start_new_session=True,
+                    )
+                )
+            if presence.wait_for(names, 60):
+                raise RuntimeError("the echo processes did not come up")
+            times = []
+            for tick in range(ticks):
+                t0 = time.perf_counter()
+                for name in names:
+                    out[name].send(Observation(name, tick, (0, 0)))
+                waiting = set(names)
+                while waiting:
+                    got = commands.recv(10.0)
+                    if got is None:
+                        raise RuntimeError("an echo process stopped answering")
+                    waiting.discard(got[1].agent)
+                times.append(time.perf_counter() - t0)
+        finally:
+            presence.close()
+            for proc in procs:
+                try:
+                    proc.wait(5)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+    return times
+
+
+def _echo(endpoint: str, run: str, name: str, ticks: int) -> int:
+    from agents.process import run_agent
+    from agents.ugv.simple import StayUGV
+
+    with open_client(endpoint) as session:
+        link = AgentLink(session, Keys(run), name)
+        try:
+            return run_agent(StayUGV(name), link, ticks)
+        finally:
+            link.close()
+
+
+def _world_ticks(out: Path) -> list[float]:
+    return json.loads((out / "world.json").read_text())["tick_s"]
+
+
+def bench_transport(
+    scenario: str = "paper-ugv", overhead_ticks: int = 300, episode_ticks: int | None = None
+) -> dict:
+    """The figures as a dict (see the module's docstring); `episode_ticks` shortens the episode."""
+    sc = _planner_available(load_scenario(scenario))
+    if episode_ticks is not None:
+        sc = with_changes(sc, {"ticks": episode_ticks})
+    with tempfile.TemporaryDirectory(prefix="vpm-bench-") as tmp:
+        tmp = Path(tmp)
+        t0 = time.perf_counter()
+        local = run_inprocess(sc, tmp / "inprocess", progress=False)
+        local_wall = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        dist = run_distributed(sc, tmp / "distributed", progress=False)
+        dist_wall = time.perf_counter() - t0
+        dist_ticks = sum(_world_ticks(tmp / "distributed"))
+
+        many = with_changes(
+            sc,
+            {"ugv.count": 10, "ugv.planner": "stay", "uav.enabled": True, "ticks": overhead_ticks},
+        )
+        local_tick = statistics.median(inprocess_tick_s(many))
+        bare_tick = statistics.median(bare_lockstep_tick_s(11, overhead_ticks))
+        run_distributed(many, tmp / "many", progress=False)
+        many_ticks = _world_ticks(tmp / "many")
+    dist_tick = statistics.median(many_ticks)
+    figures = {
+        "benchmark": "transport",
+        "scenario": f"{sc.name}: {sc.ticks} ticks, {sc.ugv.count} UGVs ({sc.ugv.planner})"
+        + (f" + UAV ({sc.uav.policy})" if sc.uav.enabled else ""),
+        "same_latency": dist["latency_per_tick"] == local["latency_per_tick"],
+        "deadline_misses": dist["deadline_misses"],
+        "inprocess_wall_s": round(local_wall, 3),
+        "distributed_wall_s": round(dist_wall, 3),
+        "wall_ratio": round(dist_wall / local_wall, 3),
+        "distributed_ticks_s": round(dist_ticks, 3),
+        "ticks_ratio": round(dist_ticks / local_wall, 3),
+        "startup_s": dist.get("startup_s"),
+        "overhead_scenario": f"{overhead_ticks} ticks, 10 UGVs (stay) + UAV: 11 agent processes",
+        "inprocess_tick_ms": round(1e3 * local_tick, 3),
+        "distributed_tick_ms": round(1e3 * dist_tick, 3),
+        "distributed_tick_p90_ms": round(1e3 * statistics.quantiles(many_ticks, n=10)[-1], 3),
+        "overhead_ms_11_processes": round(1e3 * (dist_tick - local_tick), 3),
+        "bare_lockstep_ms": round(1e3 * bare_tick, 3),
+        "bare_lockstep_ms_api_notes": BARE_LOCKSTEP_MS,
+        "targets": TARGETS,
+    }
+    return figures
+
+
+if __name__ == "__main__":
+    if sys.argv[1:2] == ["--echo"]:
+        endpoint, run, name, ticks = sys.argv[2:6]
+        sys.exit(_echo(endpoint, run, name, int(ticks)))
+    print(json.dumps(bench_transport(), indent=2))

@@ -1,0 +1,72 @@
+"""What every process spawned by the supervisor shares: its scenario file, signals, and an orphan guard."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from agents.base import UAV_NAME, ugv_name
+from deploy.config import Scenario, scenario_from_dict, scenario_to_dict
+
+SCENARIO_FILE = "scenario.json"
+SWITCH_INTERVAL_S = 0.0005
+CONNECT_TIMEOUT_MS = 60_000  # children start with the world and keep trying to reach it
+PROCESSES_FILE = "processes.json"  # written by the supervisor: who runs now
+READY_FILE = "world.ready"  # written by the world server once it listens
+STATS_FILE = "world.json"  # written by the world server at the end: its timings
+
+
+def agent_names(sc: Scenario) -> list[str]:
+    """The agents of a run, as deploy.team.Team.names has them, without building the team."""
+    return [ugv_name(i) for i in range(sc.ugv.count)] + ([UAV_NAME] if sc.uav.enabled else [])
+
+
+def write_scenario(sc: Scenario, out_dir: Path) -> Path:
+    """The scenario as every child process will rebuild it (with the file it came from)."""
+    path = Path(out_dir) / SCENARIO_FILE
+    data = {"source": str(sc.source) if sc.source else None, "scenario": scenario_to_dict(sc)}
+    path.write_text(json.dumps(data, indent=1) + "\n")
+    return path
+
+
+def read_scenario(path: str | Path) -> Scenario:
+    data = json.loads(Path(path).read_text())
+    source = Path(data["source"]) if data.get("source") else None
+    return scenario_from_dict(data["scenario"], source)
+
+
+def add_child_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", required=True, help="scenario.json written by the supervisor")
+    parser.add_argument("--endpoint", required=True, help="the world server's endpoint")
+    parser.add_argument("--run", required=True, help="run id (the key prefix)")
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
+def start_child(name: str) -> None:
+    """Log to stderr, turn SIGTERM into a clean exit, and exit if the supervisor dies."""
+    logging.basicConfig(
+        level=logging.INFO,
+        stream=sys.stderr,
+        format=f"%(asctime)s {name} %(levelname)s %(message)s",
+    )
+    signal.signal(signal.SIGTERM, _terminate)
+    # Zenoh's callbacks need the GIL: a busy main thread should hand it over quickly.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    parent = os.getppid()
+
+    def guard() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os.kill(os.getpid(), signal.SIGTERM)  # the supervisor is gone: do not outlive it
+
+    threading.Thread(target=guard, name="orphan-guard", daemon=True).start()

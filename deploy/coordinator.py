@@ -1,0 +1,208 @@
+"""The coordinator process: records a distributed run into run.rrd and writes summary.json.
+
+It hears every TickReport on the metrics key and every agent's Telemetry on its own key, logs each
+tick through deploy.recorder.Recorder (a report together with the telemetry of the step behind
+it), shows progress, and when the last tick's report is in (or the world is gone) writes
+summary.json and leaves; its liveliness token going away tells the world the record is complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+from comms.keys import COORDINATOR, WORLD, Keys
+from comms.messages import Telemetry, TickReport
+from comms.session import open_client
+from comms.transport import Presence, Receiver
+from deploy.child import (
+    CONNECT_TIMEOUT_MS,
+    PROCESSES_FILE,
+    add_child_arguments,
+    agent_names,
+    read_scenario,
+    start_child,
+)
+from deploy.config import Scenario, build_map
+from deploy.recorder import Recorder
+from deploy.summary import make_summary, write_summary
+
+RECORDER_NICENESS = 10
+BACKLOG = 1 << 20  # messages the coordinator may fall behind by before any is lost
+TELEMETRY_WAIT_S = 0.2  # how long a report waits for the telemetry of its step
+log = logging.getLogger("vpm.coordinator")
+
+
+def read_processes(out_dir: Path) -> tuple[list[dict], int]:
+    """processes.json as the supervisor last wrote it: the process list and the total restarts."""
+    try:
+        data = json.loads((out_dir / PROCESSES_FILE).read_text())
+    except (OSError, ValueError):
+        return [], 0
+    procs = [{"name": p["name"], "pid": p["pid"]} for p in data]
+    return procs, sum(int(p.get("restarts", 0)) for p in data)
+
+
+class Coordinator:
+    def __init__(self, sc: Scenario, session, keys: Keys, out_dir: Path, run_id: str) -> None:
+        occupancy = build_map(sc)  # the recorder needs the map only, not the visibility table
+        self.sc = sc
+        self.names = agent_names(sc)
+        self.out_dir = out_dir
+        self.recorder = Recorder(
+            out_dir / "run.rrd",
+            run_id,
+            occupancy,
+            self.names,
+            sc.ugv.vis_range,
+            sc.uav.fov if sc.uav.enabled else None,
+        )
+        self.reports: dict[int, TickReport] = {}
+        self.telemetry: dict[int, dict[str, Telemetry]] = {}
+        self.agent_rejected: dict[str, int] = {}
+        self.ignored = 0  # well-formed reports or telemetry that cannot belong to this run
+        self.logged = 0  # the last tick handed to the recorder
+        self._waiting_since: float | None = None
+        self._metrics = Receiver(session, keys.metrics, TickReport, maxsize=BACKLOG, polled=True)
+        self._telemetry = Receiver(
+            session, keys.all_telemetry, Telemetry, maxsize=BACKLOG, polled=True
+        )
+        self.presence = Presence(session, keys, COORDINATOR)
+
+    @property
+    def rejected(self) -> int:
+        return self._metrics.rejected + self._telemetry.rejected
+
+    def _take(self, timeout: float) -> None:
+        got = self._metrics.recv(timeout)
+        items = ([got] if got else []) + self._metrics.drain()
+        for key, report in items:
+            if not 1 <= report.tick <= self.sc.ticks or report.tick in self.reports:
+                self._metrics.reject(key, f"report for tick {report.tick}")
+            else:
+                self.reports[report.tick] = report
+        for key, tel in self._telemetry.drain():
+            name = key.rsplit("/", 1)[-1]
+            if tel.agent != name or name not in self.names or not 0 <= tel.tick < self.sc.ticks:
+                self._telemetry.reject(key, f"telemetry of {tel.agent} at tick {tel.tick}")
+                continue
+            self.agent_rejected[name] = max(self.agent_rejected.get(name, 0), tel.rejected_bad)
+            if tel.tick >= self.logged:  # else it came after its tick was recorded
+                self.telemetry.setdefault(tel.tick, {})[name] = tel
+
+    def _flush(self, final: bool = False) -> int:
+        """Record every report whose telemetry is in (or waited long enough); returns how many."""
+        done = 0
+        while (tick := self.logged + 1) in self.reports:
+            step = self.telemetry.get(tick - 1, {})
+            ready = final or len(step) == len(self.names) or tick + 1 in self.reports
+            if not ready:
+                now = time.monotonic()
+                self._waiting_since = self._waiting_since or now
+                if now - self._waiting_since < TELEMETRY_WAIT_S:
+                    break
+            self.recorder.log_tick(self.reports[tick], [step[n] for n in self.names if n in step])
+            self.telemetry.pop(tick - 1, None)
+            self.logged = tick
+            self._waiting_since = None
+            done += 1
+        return done
+
+    def run(self, bar: tqdm, start_timeout_s: float = 120.0) -> None:
+        """Record until the last report is in, or the world went away and its reports are used up."""
+        started = time.monotonic()
+        while self.logged < self.sc.ticks:
+            self._take(0.05)
+            bar.update(self._flush())
+            if self.presence.gone(WORLD):
+                break
+            if WORLD not in self.presence.seen and time.monotonic() - started > start_timeout_s:
+                break
+        # Behind (recording is the slowest part): whatever is still queued was sent before the
+        # world left, so take it all.
+        count = -1
+        while len(self.reports) < self.sc.ticks and count != len(self.reports):
+            count = len(self.reports)
+            self._take(0.5)
+        bar.update(self._flush(final=True))
+
+    def summary(self, wall_s: float, endpoint: str) -> dict:
+        ticks = sorted(self.reports)
+        per_tick = [self.reports[t].avg_latency for t in ticks]
+        last = self.reports[ticks[-1]] if ticks else None
+        world_bad = last.rejected_bad if last is not None else 0
+        agents_bad = sum(self.agent_rejected.values())
+        if last is not None:
+            total = world_bad + self.rejected + agents_bad
+            last = dataclasses.replace(last, rejected_bad=total)
+        processes, restarts = read_processes(self.out_dir)
+        return make_summary(
+            self.sc,
+            "distributed",
+            per_tick,
+            last,
+            wall_s,
+            processes=processes,
+            restarts=restarts,
+            listen=endpoint,
+            complete=ticks == list(range(1, self.sc.ticks + 1)),
+            rejected_bad_by={
+                "world": world_bad,
+                "coordinator": self.rejected,
+                "agents": agents_bad,
+            },
+        )
+
+    def close(self) -> None:
+        self.recorder.close()
+        self._metrics.close()
+        self._telemetry.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m deploy.coordinator")
+    add_child_arguments(parser)
+    parser.add_argument("--out", required=True, type=Path)
+    parser.add_argument("--t0", type=float, default=None, help="time.time() the run started")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    start_child("coordinator")
+    # Recording is off the lockstep's critical path: let the world and the agents go first, and
+    # catch up (every report waits in the channel) whenever a core is free.
+    os.nice(RECORDER_NICENESS)
+    t0 = args.t0 or time.time()
+    sc = read_scenario(args.scenario)
+    with open_client(args.endpoint, CONNECT_TIMEOUT_MS) as session:
+        coord = Coordinator(sc, session, Keys(args.run), args.out, args.run)
+        log.info("up: recording to %s", args.out / "run.rrd")
+        bar = tqdm(
+            total=sc.ticks,
+            desc=f"{sc.name} distributed",
+            unit="tick",
+            disable=args.no_progress,
+            leave=False,
+        )
+        try:
+            coord.run(bar)
+        finally:
+            bar.close()
+            coord.close()
+        summary = coord.summary(time.time() - t0, args.endpoint)
+        write_summary(args.out, summary)
+        coord.presence.close()  # tells the world the record is complete
+    if not summary["complete"]:
+        log.error("recorded %d of %d ticks", summary["ticks"], sc.ticks)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+"""The distributed run: every agent, the world server and the coordinator in their own processes,
+talking over Zenoh on one endpoint (loopback unless told otherwise)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from comms.session import endpoint_address, free_port, loopback_endpoint
+from deploy.config import Scenario
+from deploy.local import run_id
+from deploy.supervisor import Supervisor, SupervisorError, SupervisorParams
+
+__all__ = ["SupervisorError", "default_endpoint", "run_distributed"]
+
+
+def default_endpoint() -> str:
+    """Loopback on a port that is free now."""
+    return loopback_endpoint(free_port())
+
+
+def run_distributed(
+    sc: Scenario,
+    out_dir: str | Path,
+    listen: str | None = None,
+    rate: float | None = None,
+    progress: bool = True,
+    deadline_s: float = 10.0,
+    max_restarts: int = 3,
+) -> dict:
+    """Run `sc` as one process per agent plus world server and coordinator; returns the summary.
+
+    `listen` is the world server's endpoint (default: loopback, a free port); `rate` caps ticks a
+    second. Writes DIR/run.rrd, DIR/summary.json, DIR/processes.json and DIR/logs/. Raises
+    SupervisorError when the run cannot be carried out.
+    """
+    endpoint = listen or default_endpoint()
+    endpoint_address(endpoint)  # a clear ValueError before anything starts
+    params = SupervisorParams(
+        deadline_s=deadline_s, rate_hz=rate, max_restarts=max_restarts, progress=progress
+    )
+    return Supervisor(sc, Path(out_dir), endpoint, run_id(sc, "distributed"), params).run()

@@ -1,0 +1,277 @@
+"""The supervisor: one OS process for the world server, one for the coordinator, one per agent.
+
+Children are started with `python -m ...` (never forked with a Zenoh session open), each in its own
+process group so that a terminal's Ctrl-C reaches only the supervisor, which then stops them all.
+The world server starts first (its router is the run's endpoint); once it says it listens, the
+coordinator and the agents connect to it. A crashed agent is restarted, with bounded retries and a
+growing backoff, and rejoins at the current tick; DIR/processes.json always lists who runs now.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from deploy.child import PROCESSES_FILE, READY_FILE, STATS_FILE, agent_names, write_scenario
+from deploy.config import Scenario, build_map, start_positions
+
+STOP_GRACE_S = 3.0  # SIGTERM, then SIGKILL after this long
+COORDINATOR_FINISH_S = 600.0  # the recorder may lag the ticks; it has every report queued
+
+
+class SupervisorError(RuntimeError):
+    """The run could not be carried out; the message says which process and where its log is."""
+
+
+@dataclass(frozen=True)
+class SupervisorParams:
+    deadline_s: float = 10.0
+    rate_hz: float | None = None
+    max_restarts: int = 3  # per agent
+    backoff_s: float = 0.5  # doubled at each restart of the same agent
+    start_timeout_s: float = 60.0
+    progress: bool = True
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path | None
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    restart_at: float | None = None
+    exits: list[int] = field(default_factory=list)
+
+
+def _failed(child: Child, what: str) -> SupervisorError:
+    """An error naming the process, its exit code, the end of its log and where the log is."""
+    rc = child.proc.returncode if child.proc is not None else None
+    text = f"{what} (exit code {rc})"
+    path = child.log_path
+    if path is None:
+        return SupervisorError(text + "; see its output above")
+    if path.is_file():
+        tail = path.read_text(errors="replace").strip().splitlines()[-3:]
+        text += ": " + " | ".join(tail)
+    return SupervisorError(f"{text} (log: {path})")
+
+
+class Supervisor:
+    def __init__(self, sc: Scenario, out_dir: Path, endpoint: str, run_id: str,
+                 params: SupervisorParams = SupervisorParams()) -> None:  # fmt: skip
+        self.sc = sc
+        self.out = Path(out_dir)
+        self.endpoint = endpoint
+        self.run_id = run_id
+        self.params = params
+        self.children: dict[str, Child] = {}
+        self.logs = self.out / "logs"
+
+    # --- processes ---------------------------------------------------------------------------
+
+    def _common(self, scenario: Path) -> list[str]:
+        return ["--scenario", str(scenario), "--endpoint", self.endpoint, "--run", self.run_id]
+
+    def _spawn(self, child: Child) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0")
+        # Eight processes import the same modules: let the first compile them for the others.
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+        out = open(child.log_path, "ab") if child.log_path else None  # noqa: SIM115
+        try:
+            child.proc = subprocess.Popen(
+                [sys.executable, "-m", *child.argv],
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=subprocess.STDOUT if out else None,
+                env=env,
+                start_new_session=True,
+            )
+        finally:
+            if out:
+                out.close()
+        self._write_processes()
+
+    def _write_processes(self) -> None:
+        rows = [{"name": "supervisor", "pid": os.getpid(), "restarts": 0}]
+        rows += [
+            {"name": c.name, "pid": c.proc.pid, "restarts": c.restarts}
+            for c in self.children.values()
+            if c.proc is not None
+        ]
+        tmp = self.out / (PROCESSES_FILE + ".tmp")
+        tmp.write_text(json.dumps(rows, indent=1) + "\n")
+        tmp.replace(self.out / PROCESSES_FILE)
+
+    def _stop_all(self) -> None:
+        """SIGTERM every child's group, then SIGKILL whatever is left after the grace time."""
+        live = [c.proc for c in self.children.values() if c.proc and c.proc.poll() is None]
+        for proc in live:
+            _signal_group(proc, signal.SIGTERM)
+        deadline = time.monotonic() + STOP_GRACE_S
+        for proc in live:
+            try:
+                proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                _signal_group(proc, signal.SIGKILL)
+                proc.wait()
+
+    # --- the run -----------------------------------------------------------------------------
+
+    def run(self) -> dict:
+        """Carry out the run; returns summary.json's content. Raises SupervisorError."""
+        t0 = time.time()
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.logs.mkdir(exist_ok=True)
+        for stale in (READY_FILE, STATS_FILE, "summary.json"):
+            (self.out / stale).unlink(missing_ok=True)
+        scenario = write_scenario(self.sc, self.out)
+        start_positions(self.sc, build_map(self.sc))  # a bad map or start fails here, at once
+        names = agent_names(self.sc)
+        p = self.params
+        world_args = ["--out", str(self.out), "--deadline", str(p.deadline_s)]
+        world_args += ["--start-timeout", str(p.start_timeout_s)]
+        if p.rate_hz:
+            world_args += ["--rate", str(p.rate_hz)]
+        common = self._common(scenario)
+        self.children["world"] = Child(
+            "world", ["deploy.world_main", *common, *world_args], self.logs / "world.log"
+        )
+        coord_args = ["--out", str(self.out), "--t0", repr(t0)]
+        if not p.progress:
+            coord_args.append("--no-progress")
+        # With a progress bar the coordinator writes to this terminal; else to its log.
+        coord_log = None if p.progress else self.logs / "coordinator.log"
+        self.children["coordinator"] = Child(
+            "coordinator", ["deploy.coordinator", *common, *coord_args], coord_log
+        )
+        for name in names:
+            self.children[name] = Child(
+                name, ["deploy.agent_main", *common, "--name", name], self.logs / f"{name}.log"
+            )
+        previous = {s: signal.getsignal(s) for s in (signal.SIGTERM,)}
+        in_main = _in_main_thread()
+        if in_main:
+            signal.signal(signal.SIGTERM, _interrupt)
+        try:
+            self._start()
+            self._watch()
+        finally:
+            self._stop_all()
+            if in_main:
+                for s, handler in previous.items():
+                    signal.signal(s, handler)
+        return self._finish(t0)
+
+    def _start(self) -> None:
+        """Start everyone at once (clients keep trying to connect while the world comes up), then
+        wait for the world to say it listens."""
+        for child in self.children.values():
+            self._spawn(child)
+        world = self.children["world"]
+        deadline = time.monotonic() + self.params.start_timeout_s
+        while not (self.out / READY_FILE).is_file():
+            if world.proc.poll() is not None:
+                raise _failed(world, "the world server could not start")
+            if time.monotonic() > deadline:
+                raise SupervisorError(
+                    f"the world server did not start within {self.params.start_timeout_s:g} s "
+                    f"(log: {world.log_path})"
+                )
+            time.sleep(0.02)
+
+    def _watch(self) -> None:
+        world, coord = self.children["world"], self.children["coordinator"]
+        while True:
+            rc = world.proc.poll()
+            if rc is not None:
+                if rc != 0:
+                    raise _failed(world, "the world server failed")
+                break
+            rc = coord.proc.poll()
+            if rc is not None and rc != 0:
+                raise _failed(coord, "the coordinator failed")
+            for child in self.children.values():
+                if child.name not in ("world", "coordinator"):
+                    self._tend(child)
+            time.sleep(0.05)
+        try:
+            coord.proc.wait(COORDINATOR_FINISH_S)
+        except subprocess.TimeoutExpired:
+            raise SupervisorError(
+                f"the coordinator did not finish within {COORDINATOR_FINISH_S:g} s of the world"
+            ) from None
+        if coord.proc.returncode != 0:
+            raise _failed(coord, "the coordinator failed")
+        deadline = time.monotonic() + STOP_GRACE_S
+        for child in self.children.values():
+            if child.proc.poll() is None:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    child.proc.wait(max(0.0, deadline - time.monotonic()))
+
+    def _tend(self, child: Child) -> None:
+        """Restart a crashed agent after its backoff; fail the run after max_restarts restarts."""
+        now = time.monotonic()
+        if child.restart_at is not None:
+            if now >= child.restart_at:
+                child.restart_at = None
+                child.restarts += 1
+                _say(f"restarting {child.name} ({child.restarts}/{self.params.max_restarts})")
+                self._spawn(child)
+            return
+        rc = child.proc.poll()
+        if rc is None or rc == 0:
+            return
+        child.exits.append(rc)
+        if child.restarts >= self.params.max_restarts:  # a run without it would mean nothing
+            raise _failed(child, f"{child.name} kept failing ({child.restarts} restarts)")
+        child.restart_at = now + self.params.backoff_s * 2**child.restarts
+        _say(f"{child.name} exited with code {rc} (log: {child.log_path})")
+
+    def _finish(self, t0: float) -> dict:
+        path = self.out / "summary.json"
+        if not path.is_file():
+            raise SupervisorError(f"the coordinator wrote no summary (log: {self.logs})")
+        summary = json.loads(path.read_text())
+        summary["processes"] = [{"name": "supervisor", "pid": os.getpid()}] + [
+            {"name": c.name, "pid": c.proc.pid} for c in self.children.values()
+        ]
+        summary["restarts"] = sum(c.restarts for c in self.children.values())
+        summary["restarts_by_agent"] = {
+            c.name: c.restarts for c in self.children.values() if c.restarts
+        }
+        try:
+            world = json.loads((self.out / STATS_FILE).read_text())
+            summary["startup_s"] = round(world["first_tick_at"] - t0, 3)
+            summary["rejoined"] = world["rejoined"]
+            summary["late_commands"] = world["late"]
+        except (OSError, ValueError, KeyError):
+            pass
+        summary["wall_s"] = round(time.time() - t0, 3)
+        path.write_text(json.dumps(summary, indent=2) + "\n")
+        return summary
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, sig)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def _in_main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
+
+
+def _say(text: str) -> None:
+    print(f"vpm: {text}", file=sys.stderr, flush=True)

@@ -1,0 +1,65 @@
+"""Entry of the world server process: build the Lockstep from the scenario and serve the run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from comms.keys import Keys
+from comms.session import open_router
+from deploy.child import READY_FILE, STATS_FILE, add_child_arguments, read_scenario, start_child
+from deploy.team import build_team, make_lockstep
+from world.server import ServerError, ServerParams, WorldServer
+
+log = logging.getLogger("vpm.world")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m deploy.world_main")
+    add_child_arguments(parser)
+    parser.add_argument("--out", required=True, type=Path)
+    parser.add_argument("--deadline", type=float, default=10.0)
+    parser.add_argument("--start-timeout", type=float, default=60.0)
+    parser.add_argument("--rate", type=float, default=None)
+    args = parser.parse_args(argv)
+    start_child("world")
+    sc = read_scenario(args.scenario)
+    lock = make_lockstep(build_team(sc))
+    params = ServerParams(args.deadline, args.start_timeout, rate_hz=args.rate)
+    try:
+        session = open_router(args.endpoint)
+    except Exception as e:  # zenoh raises ZError for a busy or bad endpoint
+        log.error("cannot listen on %s: %s", args.endpoint, e)
+        return 1
+    with session:
+        server = WorldServer(lock, session, Keys(args.run), params)
+        (args.out / READY_FILE).write_text(args.endpoint + "\n")
+        log.info("up: listening on %s", args.endpoint)
+        try:
+            stats = server.run(sc.ticks)
+        except ServerError as e:
+            log.error("%s", e)
+            return 1
+        finally:
+            server.close()
+    (args.out / STATS_FILE).write_text(
+        json.dumps(
+            {
+                "ready_at": stats.ready_at,
+                "first_tick_at": stats.first_tick_at,
+                "tick_s": stats.tick_s,
+                "late": stats.late,
+                "rejected": stats.rejected,
+                "rejoined": stats.rejoined,
+            }
+        )
+        + "\n"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

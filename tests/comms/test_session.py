@@ -1,0 +1,86 @@
+"""Zenoh sessions from explicit arguments: real sessions on loopback, multicast scouting off."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from comms.session import (
+    endpoint_address,
+    free_port,
+    loopback_endpoint,
+    make_config,
+    open_client,
+    open_router,
+    open_session,
+)
+
+
+def _get(conf, key):
+    return json.loads(conf.get_json(key))
+
+
+def test_config_says_exactly_what_was_asked():
+    conf = make_config("client", connect=["tcp/127.0.0.1:7448"])
+    assert _get(conf, "mode") == "client"
+    assert _get(conf, "connect/endpoints") == ["tcp/127.0.0.1:7448"]
+    assert _get(conf, "listen/endpoints") == []
+    assert _get(conf, "scouting/multicast/enabled") is False
+    assert _get(conf, "scouting/gossip/enabled") is False
+
+
+@pytest.mark.parametrize("mode", ["peer", "client", "router"])
+def test_multicast_is_off_in_every_mode(mode):
+    conf = make_config(mode, listen=[loopback_endpoint(7449)] if mode != "client" else [])
+    assert _get(conf, "scouting/multicast/enabled") is False
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(ValueError, match="mode"):
+        make_config("broker")
+    with pytest.raises(ValueError, match="endpoint"):
+        make_config("peer", listen=["udp/1.2.3.4"])
+    assert endpoint_address("tcp/127.0.0.1:7447") == ("127.0.0.1", 7447)
+    with pytest.raises(ValueError):
+        endpoint_address("tcp/127.0.0.1")
+
+
+@pytest.mark.timeout(60)
+def test_router_and_client_talk_on_loopback():
+    endpoint = loopback_endpoint(free_port())
+    with open_router(endpoint) as router, open_client(endpoint) as client:
+        got = []
+        sub = router.declare_subscriber("vpm/test/**", lambda s: got.append(s.payload.to_bytes()))
+        time.sleep(0.2)
+        client.put("vpm/test/a", b"hello")
+        deadline = time.monotonic() + 5
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.01)
+        sub.undeclare()
+    assert got == [b"hello"]
+
+
+@pytest.mark.timeout(60)
+def test_two_peers_on_explicit_endpoints():
+    a, b = loopback_endpoint(free_port()), loopback_endpoint(free_port())
+    with (
+        open_session("peer", listen=[a]) as pa,
+        open_session("peer", listen=[b], connect=[a]) as pb,
+    ):
+        got = []
+        sub = pa.declare_subscriber("vpm/test/p", lambda s: got.append(s.payload.to_bytes()))
+        time.sleep(0.3)
+        pb.put("vpm/test/p", b"x")
+        deadline = time.monotonic() + 5
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.01)
+        sub.undeclare()
+    assert got == [b"x"]
+
+
+@pytest.mark.timeout(60)
+def test_client_without_router_fails_fast():
+    with pytest.raises(Exception):  # noqa: B017  (zenoh raises its own ZError)
+        open_client(loopback_endpoint(free_port()), connect_timeout_ms=300)

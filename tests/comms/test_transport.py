@@ -1,0 +1,162 @@
+"""Typed channels over real Zenoh sessions on loopback: garbage dropped and counted, presence, and
+the agent loop of agents/process.py over an AgentLink."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from agents.process import run_agent, usable
+from comms.keys import COORDINATOR, WORLD, Keys
+from comms.messages import Beacon, Command, Envelope, Observation, Telemetry, encode
+from comms.session import free_port, loopback_endpoint, open_client, open_router
+from comms.transport import AgentLink, Presence, Receiver, Sender
+
+KEYS = Keys("test-run")
+
+
+@pytest.fixture
+def pair():
+    endpoint = loopback_endpoint(free_port())
+    with open_router(endpoint) as router, open_client(endpoint) as client:
+        yield router, client
+
+
+def _settle() -> None:
+    time.sleep(0.2)  # let declarations reach the other side
+
+
+def test_keys_are_built_in_one_place():
+    assert KEYS.obs("ugv-0") == "vpm/test-run/obs/ugv-0"
+    assert KEYS.cmd("uav") == "vpm/test-run/cmd/uav"
+    assert KEYS.telemetry("ugv-3") == "vpm/test-run/telemetry/ugv-3"
+    assert KEYS.alive(WORLD) == "vpm/test-run/alive/world"
+    assert KEYS.metrics == "vpm/test-run/metrics"
+    assert KEYS.all_cmd == "vpm/test-run/cmd/*"
+    assert KEYS.last_chunk(KEYS.obs("ugv-2")) == "ugv-2"
+    for bad in ("a/b", "*", "", "x y"):
+        with pytest.raises(ValueError):
+            KEYS.obs(bad)
+    with pytest.raises(ValueError):
+        Keys("run/1")
+
+
+@pytest.mark.timeout(60)
+def test_receiver_passes_good_and_drops_bad(pair, caplog):
+    router, client = pair
+    rx = Receiver(router, KEYS.all_cmd, Command, max_bytes=4096)
+    _settle()
+    good = Command("ugv-0", 3, (1,), (Envelope("ugv-0", 3, Beacon((1, 2))),))
+    bad = [
+        b"\xc1\xff random",
+        encode(good)[:10],
+        msgpack.packb({"v": 1, "m": {"__kind__": "Command", "agent": 1, "tick": 0}}),
+        encode(Observation("ugv-0", 3, (0, 0))),  # a valid message of the wrong kind
+        b"\x00" * 5000,  # over the cap
+    ]
+    with caplog.at_level(logging.WARNING, logger="comms.transport"):
+        for payload in bad:
+            client.put(KEYS.cmd("ugv-0"), payload)
+        client.put(KEYS.cmd("ugv-1"), b"junk")
+        client.put(KEYS.cmd("ugv-0"), encode(good))
+        got = rx.recv(5)
+    assert got == (KEYS.cmd("ugv-0"), good)
+    assert rx.rejected == len(bad) + 1
+    logged = [r for r in caplog.records if "dropped a bad payload" in r.getMessage()]
+    assert len(logged) == 2  # once per key
+    assert rx.recv(0.05) is None
+    rx.close()
+
+
+@pytest.mark.timeout(60)
+def test_sender_round_trip_keeps_order(pair):
+    router, client = pair
+    rx = Receiver(client, KEYS.obs("ugv-0"), Observation)
+    tx = Sender(router, KEYS.obs("ugv-0"))
+    _settle()
+    for t in range(200):
+        tx.send(Observation("ugv-0", t, (t % 7, 1)))
+    ticks = []
+    while len(ticks) < 200:
+        got = rx.recv(5)
+        assert got is not None
+        ticks.append(got[1].tick)
+    assert ticks == list(range(200))
+
+
+@pytest.mark.timeout(60)
+def test_presence_sees_up_and_down(pair):
+    router, client = pair
+    world = Presence(router, KEYS, WORLD)
+    coord = Presence(client, KEYS, COORDINATOR)
+    assert world.wait_for([WORLD, COORDINATOR], 5) == set()
+    assert coord.wait_for([WORLD], 5) == set()
+    coord.close()
+    assert world.wait_gone(COORDINATOR, 5) is False
+    assert world.gone(COORDINATOR) and not world.gone(WORLD)
+    world.close()
+
+
+def test_usable_observations():
+    obs = Observation("ugv-0", 5, (0, 0))
+    assert usable(obs, "ugv-0", -1, 10) and usable(obs, "ugv-0", 4, 10)
+    assert not usable(obs, "ugv-1", -1, 10)
+    assert not usable(obs, "ugv-0", 5, 10)  # not newer
+    assert not usable(Observation("ugv-0", 10, (0, 0)), "ugv-0", -1, 10)  # past the run
+
+
+class Echo:
+    """An agent that moves east and says where it is."""
+
+    name = "ugv-0"
+
+    def __init__(self) -> None:
+        self.ticks: list[int] = []
+
+    def step(self, obs: Observation) -> Command:
+        self.ticks.append(obs.tick)
+        return Command(
+            self.name, obs.tick, (3,), (Envelope(self.name, obs.tick, Beacon(obs.position)),)
+        )
+
+    def telemetry(self) -> Telemetry:
+        return Telemetry(self.name, self.ticks[-1], path=np.zeros((1, 2), np.int32))
+
+
+@pytest.mark.timeout(60)
+def test_agent_loop_over_a_real_link(pair):
+    router, client = pair
+    ticks = 5
+    world = Presence(router, KEYS, WORLD)
+    obs_out = Sender(router, KEYS.obs("ugv-0"))
+    cmd_in = Receiver(router, KEYS.all_cmd, Command)
+    tel_in = Receiver(router, KEYS.all_telemetry, Telemetry)
+    agent, result = Echo(), {}
+    link = AgentLink(client, KEYS, "ugv-0")
+
+    def loop() -> None:
+        result["rc"] = run_agent(agent, link, ticks, poll_s=0.05)
+
+    thread = threading.Thread(target=loop)
+    thread.start()
+    assert world.wait_for(["ugv-0"], 5) == set()
+    obs_out.send(Observation("ugv-0", 10**6, (0, 0)))  # far future: ignored, counted
+    obs_out.send(Observation("ugv-1", 0, (0, 0)))  # not its own: ignored, counted
+    obs_out.send(Observation("ugv-0", 0, (0, 0)))
+    router.put(KEYS.obs("ugv-0"), b"\xc1 garbage")
+    for t in range(ticks):
+        if t:
+            obs_out.send(Observation("ugv-0", t, (0, t)))
+        key, cmd = cmd_in.recv(5)
+        assert key == KEYS.cmd("ugv-0") and cmd.tick == t and cmd.moves == (3,)
+        assert tel_in.recv(5)[1].tick == t
+    world.close()  # the world going away ends the loop
+    thread.join(10)
+    assert result == {"rc": 0} and agent.ticks == list(range(ticks))
+    assert link.rejected == 3
+    link.close()

@@ -1,0 +1,119 @@
+"""`vpm run`, `vpm replay`, `vpm experiment` and `vpm train-uav` from the command line."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import pytest
+
+from deploy import cli
+from deploy.cli import main
+
+QUICK = ["--set", 'ugv.planner="random"', "--ticks", "20"]
+
+
+def _vpm() -> list[str]:
+    script = Path(sys.executable).with_name("vpm")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "deploy.cli"]
+
+
+@pytest.mark.timeout(120)
+def test_run_inprocess(tmp_path, capsys):
+    out = tmp_path / "ip"
+    assert (
+        main(["run", *QUICK, "--seed", "3", "--inprocess", "--out", str(out), "--no-progress"]) == 0
+    )
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mode"] == "inprocess" and summary["ticks"] == 20 and summary["seed"] == 3
+    assert (out / "run.rrd").is_file()
+    assert str(out / "summary.json") in capsys.readouterr().out
+
+
+@pytest.mark.timeout(180)
+def test_run_distributed_as_a_process(tmp_path):
+    out = tmp_path / "dist"
+    done = subprocess.run(
+        [*_vpm(), "run", *QUICK, "--out", str(out), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=150,
+        env={**os.environ, "RERUN_ANALYTICS": "0"},
+        start_new_session=True,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "listening on tcp/127.0.0.1:" in done.stdout and str(out / "run.rrd") in done.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mode"] == "distributed" and summary["ticks"] == 20
+    assert summary["listen"].startswith("tcp/127.0.0.1:")
+
+
+def test_run_default_out_dir(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", *QUICK, "--ticks", "3", "--inprocess", "--no-progress"]) == 0
+    (made,) = (tmp_path / "runs").iterdir()
+    assert made.name.startswith("paper-ugv-") and (made / "summary.json").is_file()
+
+
+def test_run_bad_scenario_and_endpoint(capsys):
+    assert main(["run", "--set", "ugv.tq=1", "--inprocess"]) == 2
+    assert "ugv.tq" in capsys.readouterr().err
+    assert main(["run", *QUICK, "--listen", "udp/nowhere"]) == 2
+    assert "--listen" in capsys.readouterr().err
+
+
+def test_replay_missing_file(tmp_path, capsys):
+    assert main(["replay", str(tmp_path / "none.rrd")]) == 2
+    assert "none.rrd: no such recording" in capsys.readouterr().err
+
+
+def test_replay_opens_the_viewer(tmp_path, monkeypatch):
+    rrd = tmp_path / "run.rrd"
+    rrd.write_bytes(b"x")
+    calls = []
+    monkeypatch.setattr(cli, "rerun_binary", lambda: "/bin/rerun-viewer")
+    monkeypatch.setattr(cli.subprocess, "call", lambda cmd: calls.append(cmd) or 0)
+    assert main(["replay", str(rrd)]) == 0
+    assert main(["replay", str(rrd), "--web"]) == 0
+    assert calls == [
+        ["/bin/rerun-viewer", str(rrd)],
+        ["/bin/rerun-viewer", "--web-viewer", str(rrd)],
+    ]
+
+
+def test_rerun_binary_is_found():
+    assert cli.rerun_binary() is not None
+
+
+def _fake_module(monkeypatch, name: str, seen: dict) -> None:
+    module = types.ModuleType(name)
+    module.add_arguments = lambda p: p.add_argument("--seeds", type=int, default=1)
+    module.main = lambda args: seen.update(module=name, seeds=args.seeds) or 0
+    monkeypatch.setitem(sys.modules, name, module)
+
+
+@pytest.mark.parametrize(
+    ("argv", "module"),
+    [
+        (["experiment", "horizon", "--seeds", "4"], "deploy.experiment_horizon"),
+        (["experiment", "uav", "--seeds", "4"], "deploy.experiment_uav"),
+        (["train-uav", "--seeds", "4"], "deploy.train_uav"),
+    ],
+)
+def test_lazy_commands_dispatch(monkeypatch, argv, module):
+    seen = {}
+    _fake_module(monkeypatch, module, seen)
+    assert main(argv) == 0
+    assert seen == {"module": module, "seeds": 4}
+
+
+def test_missing_experiment_module(monkeypatch, capsys):
+    monkeypatch.setitem(cli.EXPERIMENTS, "horizon", "deploy.no_such_experiment")
+    assert main(["experiment", "horizon"]) == 2
+    assert "not available" in capsys.readouterr().err
+    assert main(["experiment", "nope"]) == 2
+    assert "unknown experiment" in capsys.readouterr().err

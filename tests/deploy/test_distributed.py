@@ -1,0 +1,397 @@
+"""End to end: `vpm run` as real processes on loopback, watched and poked by an outside Zenoh client."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from comms.messages import BadMessage, Command, Observation, TickReport, decode, encode
+from deploy.config import load_scenario
+from deploy.local import run_inprocess
+
+QUICK = ['ugv.planner="random"', 'uav.policy="greedy"', "ticks=60"]
+RUN = "vpm/*"  # every run's keys start vpm/<run>/
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env() -> dict:
+    return {**os.environ, "RERUN_ANALYTICS": "0"}
+
+
+def _vpm() -> list[str]:
+    script = Path(sys.executable).with_name("vpm")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "deploy.cli"]
+
+
+def _kill_run(proc: subprocess.Popen, out: Path) -> None:
+    """Whatever happened, leave no process of the run behind."""
+    pids = [proc.pid]
+    with contextlib.suppress(OSError, ValueError):
+        pids += [p["pid"] for p in json.loads((out / "processes.json").read_text())]
+    for pid in pids:
+        for kill in (os.killpg, os.kill):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                kill(pid, signal.SIGKILL)
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(5)
+
+
+@pytest.fixture
+def launch(tmp_path):
+    """Start `vpm run ... --out DIR --listen ENDPOINT` as a process; always cleaned up."""
+    started: list[tuple[subprocess.Popen, Path]] = []
+
+    def start(*args: str, name: str = "run") -> tuple[subprocess.Popen, Path, str]:
+        out = tmp_path / name
+        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        proc = subprocess.Popen(
+            [*_vpm(), "run", *args, "--out", str(out), "--listen", endpoint, "--no-progress"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=_env(),
+            start_new_session=True,
+        )
+        started.append((proc, out))
+        return proc, out, endpoint
+
+    yield start
+    for proc, out in started:
+        _kill_run(proc, out)
+
+
+def _sets(*sets: str) -> list[str]:
+    return [a for s in sets for a in ("--set", s)]
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 150) -> tuple[str, str]:
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, f"rc {proc.returncode}\n{out}\n{err}"
+    return out, err
+
+
+def _summary(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())
+
+
+def _inprocess(*sets: str) -> dict:
+    return run_inprocess(load_scenario("paper-ugv", list(sets)), None, progress=False)
+
+
+def _client(endpoint: str) -> zenoh.Session:
+    """A plain Zenoh client, built here without the project's code."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+def _connect(endpoint: str, out: Path, timeout: float = 60) -> zenoh.Session:
+    deadline = time.monotonic() + timeout
+    while not (out / "world.ready").is_file():
+        assert time.monotonic() < deadline, "the world server never came up"
+        time.sleep(0.05)
+    return _client(endpoint)
+
+
+class Tap:
+    """Everything a run publishes, as seen from outside: (key, payload bytes)."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str = "vpm/**") -> None:
+        self.samples: list[tuple[str, bytes]] = []
+        self.lock = threading.Lock()
+        # Only what came from the run: not what this session publishes itself.
+        self.sub = session.declare_subscriber(
+            key_expr, self._on, allowed_origin=zenoh.Locality.REMOTE
+        )
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.samples.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def take(self) -> list[tuple[str, bytes]]:
+        with self.lock:
+            return list(self.samples)
+
+    def last_tick(self) -> int:
+        """The run's latest tick; our own garbage (tick 10**6 or undecodable) is not the run's."""
+        ticks = [0]
+        for key, payload in self.take():
+            if key.endswith("/metrics"):
+                with contextlib.suppress(BadMessage):
+                    ticks.append(decode(payload, TickReport).tick)
+        return max(t for t in ticks if t < 10**6)
+
+    def wait_tick(self, tick: int, timeout: float = 90) -> None:
+        deadline = time.monotonic() + timeout
+        while self.last_tick() < tick:
+            assert time.monotonic() < deadline, f"tick {tick} never came"
+            time.sleep(0.05)
+
+
+def _rrd(*args: str) -> subprocess.CompletedProcess:
+    rerun = Path(sys.executable).with_name("rerun")
+    return subprocess.run(
+        [str(rerun), "rrd", *args], capture_output=True, text=True, timeout=60, env=_env()
+    )
+
+
+@pytest.mark.timeout(240)
+def test_distributed_equals_inprocess_and_records(launch, tmp_path):
+    from deploy.cli import main
+
+    proc, out, endpoint = launch(*_sets(*QUICK))
+    stdout, _ = _finish(proc)
+    assert endpoint in stdout and str(out / "summary.json") in stdout
+    dist = _summary(out)
+    assert (
+        main(["run", *_sets(*QUICK), "--inprocess", "--no-progress", "--out", str(tmp_path / "ip")])
+        == 0
+    )
+    local = _summary(tmp_path / "ip")
+    assert dist["mode"] == "distributed" and dist["complete"] and dist["ticks"] == 60
+    assert dist["latency_per_tick"] == local["latency_per_tick"]  # bit-identical floats
+    assert dist["messages"] == local["messages"]
+    assert dist["messages"]["dropped_range"] > 0 and dist["messages"]["delivered"] > 0
+    assert dist["deadline_misses"] == 0 and dist["restarts"] == 0
+    assert dist["listen"] == endpoint
+    names = {p["name"] for p in dist["processes"]}
+    assert {"world", "coordinator", "uav", *(f"ugv-{i}" for i in range(5))} <= names
+    assert _rrd("verify", str(out / "run.rrd")).returncode == 0
+    stats = _rrd("stats", str(out / "run.rrd")).stdout
+    for path in ("world/occupancy", "world/latency", "ugv/0", "ugv/4/trail", "uav/fov",
+                 "uav/particles", "metrics/avg_latency", "metrics/dropped"):  # fmt: skip
+        assert path in stats, path
+
+
+@pytest.mark.timeout(240)
+def test_outside_client_sees_one_obs_and_cmd_key_per_agent(launch):
+    proc, out, endpoint = launch(*_sets(*QUICK, "ticks=90"), "--rate", "30")
+    with _connect(endpoint, out) as session:
+        tap = Tap(session)
+        _finish(proc)
+        time.sleep(0.2)
+        samples = tap.take()
+    agents = {"uav", *(f"ugv-{i}" for i in range(5))}
+    obs_keys = {k.rsplit("/", 1)[1] for k, _ in samples if k.split("/")[2] == "obs"}
+    cmd_keys = {k.rsplit("/", 1)[1] for k, _ in samples if k.split("/")[2] == "cmd"}
+    assert obs_keys == agents and cmd_keys == agents
+    assert {k.split("/")[2] for k, _ in samples} == {"obs", "cmd", "metrics", "telemetry"}
+    seen_ticks = set()
+    for key, payload in samples:
+        raw = msgpack.unpackb(payload, raw=False)  # every payload is plain msgpack
+        assert raw["v"] == 1
+        kind, agent = key.split("/")[2], key.rsplit("/", 1)[1]
+        if kind == "obs":
+            obs = decode(payload, Observation)
+            assert obs.agent == agent
+            assert all(env.sender != agent and env.to in (None, agent) for env in obs.inbox)
+            assert obs.teammates == ()
+            if agent != "uav":
+                assert obs.detections == ()
+            seen_ticks.add((agent, obs.tick))
+        elif kind == "cmd":
+            assert decode(payload, Command).agent == agent
+    # The client joins as the run starts: it may miss the first ticks, never later ones.
+    for agent in agents:
+        ticks = sorted(t for a, t in seen_ticks if a == agent)
+        assert ticks == list(range(ticks[0], 90)) and ticks[0] < 60
+
+
+@pytest.mark.timeout(240)
+def test_ugvs_out_of_range_never_hear_each_other(launch):
+    far = ["ugv.planner=\"stay\"", "ugv.count=2", "ugv.start=[[0, 0], [49, 49]]",
+           "map.obstacles=0", "uav.enabled=false", "ticks=90"]  # fmt: skip
+    proc, out, endpoint = launch(*_sets(*far), "--rate", "30")
+    with _connect(endpoint, out) as session:
+        tap = Tap(session, "vpm/*/obs/*")
+        _finish(proc)
+        time.sleep(0.2)
+        samples = tap.take()
+    summary = _summary(out)
+    assert summary["messages"]["delivered"] == 0  # over the whole run
+    assert summary["messages"]["dropped_range"] == summary["messages"]["sent"] == 2 * 90
+    assert len(samples) >= 2 * 30  # what the outside client saw, once it had joined
+    for _, payload in samples:
+        assert decode(payload, Observation).inbox == ()
+
+
+@pytest.mark.timeout(240)
+def test_killed_agent_is_restarted_and_rejoins(launch):
+    proc, out, endpoint = launch(*_sets(*QUICK, "ticks=150"), "--rate", "25")
+    with _connect(endpoint, out) as session:
+        tap = Tap(session, "vpm/*/metrics")
+        tap.wait_tick(20)
+        before = {p["name"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
+        os.kill(before["ugv-1"], signal.SIGKILL)
+        _, err = _finish(proc)
+    summary = _summary(out)
+    after = {p["name"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
+    assert after["ugv-1"] != before["ugv-1"]
+    assert summary["restarts"] == 1 and summary["restarts_by_agent"] == {"ugv-1": 1}
+    assert summary["complete"] and summary["ticks"] == 150
+    assert [name for name, _ in summary["rejoined"]] == ["ugv-1"]
+    assert 0 < summary["deadline_misses"] < 150
+    assert "restarting ugv-1" in err
+
+
+def _garbage(agent_keys: list[str], run: str) -> list[tuple[str, bytes]]:
+    """Bad payloads for every key of the run: random, truncated, oversized, wrong kind, future."""
+    rng = np.random.default_rng(0)
+    good_cmd = encode(Command("ugv-0", 10**6, (1,)))
+    good_obs = encode(Observation("ugv-0", 10**6, (0, 0)))  # another agent's, far in the future
+    junk = [
+        rng.bytes(64),
+        good_cmd[: len(good_cmd) // 2],
+        msgpack.packb({"v": 1, "m": {"__kind__": "Command", "agent": 3, "tick": "x"}}),
+        msgpack.packb({"v": 1, "m": "x" * 300_000}),  # over the size cap
+        msgpack.packb([1, 2, 3]),
+        encode(
+            TickReport(
+                10**6,
+                0.5,
+                np.zeros((5, 2), np.int32),
+                None,
+                np.zeros((2, 2), np.uint8),
+                (),
+                0,
+                0,
+                0,
+                0,
+            )
+        ),  # fmt: skip
+    ]
+    out = []
+    for key in agent_keys + [f"vpm/{run}/metrics"]:
+        for payload in junk:
+            out.append((key, payload))
+        if "/cmd/" in key:  # well-formed, but for a far-future tick
+            out.append((key, encode(Command(key.rsplit("/", 1)[1], 10**6, (1,)))))
+        if "/obs/" in key:
+            out.append((key, encode(Observation(key.rsplit("/", 1)[1], 10**6, (0, 0)))))
+            out.append((key, good_obs))
+    return out
+
+
+@pytest.mark.timeout(300)
+def test_garbage_on_every_key_changes_nothing(launch):
+    sets = [*QUICK, "ticks=80"]
+    proc, out, endpoint = launch(*_sets(*sets), "--rate", "20")
+    run = "paper-ugv-s0-distributed"
+    agents = ["uav", *(f"ugv-{i}" for i in range(5))]
+    keys = [f"vpm/{run}/{kind}/{a}" for a in agents for kind in ("obs", "cmd", "telemetry")]
+    garbage = _garbage(keys, run)
+    with _connect(endpoint, out) as session:
+        tap = Tap(session, "vpm/*/metrics")
+        tap.wait_tick(5)
+        sent = 0
+        while proc.poll() is None and tap.last_tick() < 70:
+            for key, payload in garbage:
+                session.put(key, payload)
+                sent += 1
+            time.sleep(0.1)
+        _finish(proc)
+    assert sent >= len(garbage)
+    summary = _summary(out)
+    assert summary["complete"] and summary["deadline_misses"] == 0
+    assert summary["latency_per_tick"] == _inprocess(*sets)["latency_per_tick"]
+    by = summary["rejected_bad_by"]
+    assert by["world"] > 0 and by["coordinator"] > 0 and by["agents"] > 0
+    assert summary["messages"]["rejected_bad"] == sum(by.values())
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_stops_every_process(launch, sig):
+    proc, out, _ = launch(*_sets(*QUICK, "ticks=100000"), "--rate", "50")
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            procs = json.loads((out / "processes.json").read_text())
+        except (OSError, ValueError):
+            procs = []
+        if len(procs) == 9:
+            break
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.1)
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    os.kill(proc.pid, sig)
+    proc.wait(10)
+    assert time.monotonic() - t0 < 6
+    time.sleep(0.2)
+    for p in procs:
+        with pytest.raises(ProcessLookupError):
+            os.kill(p["pid"], 0)
+
+
+@pytest.mark.timeout(120)
+def test_busy_endpoint_fails_clearly(tmp_path):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = subprocess.run(
+            [*_vpm(), "run", *_sets(*QUICK), "--listen", f"tcp/127.0.0.1:{port}",
+             "--no-progress", "--out", str(tmp_path / "run")],
+            capture_output=True, text=True, timeout=60, env=_env(),
+        )  # fmt: skip
+    assert proc.returncode == 1
+    assert "world server could not start" in proc.stderr
+
+
+@pytest.mark.timeout(60)
+def test_world_waits_for_everyone_then_gives_up():
+    from comms.keys import Keys
+    from comms.session import free_port, loopback_endpoint, open_router
+    from deploy.team import build_team, make_lockstep
+    from world.server import ServerError, ServerParams, WorldServer
+
+    lock = make_lockstep(build_team(load_scenario("paper-ugv", QUICK)))
+    with open_router(loopback_endpoint(free_port())) as session:
+        server = WorldServer(lock, session, Keys("t"), ServerParams(start_timeout_s=0.5))
+        with pytest.raises(ServerError, match="coordinator, uav, ugv-0"):
+            server.run(3)
+        server.close()
+    assert lock.tick == 0
+
+
+@pytest.mark.timeout(300)
+def test_bench_transport_smoke():
+    from deploy.bench_transport import bench_transport
+
+    figures = bench_transport(overhead_ticks=20, episode_ticks=20)
+    assert figures["same_latency"] is True
+    for key in ("wall_ratio", "overhead_ms_11_processes", "startup_s", "bare_lockstep_ms"):
+        assert isinstance(figures[key], float), key
+    json.dumps(figures)
+
+
+@pytest.mark.timeout(180)
+def test_agent_that_keeps_crashing_fails_the_run(tmp_path):
+    from deploy.distributed import SupervisorError, run_distributed
+
+    sc = load_scenario(
+        "paper-ugv", [*QUICK, 'uav.policy="ppo"', f'uav.checkpoint="{tmp_path}/none.pt"']
+    )
+    with pytest.raises(SupervisorError, match="uav kept failing"):
+        run_distributed(sc, tmp_path / "run", progress=False, max_restarts=1)
