@@ -147,6 +147,12 @@ def main(name: str, args=None) -> int:
             file=sys.stderr,
         )
         return 2
+    if args:
+        print(
+            f"vpm: error: benchmark {name!r} takes no arguments, got {' '.join(args)}",
+            file=sys.stderr,
+        )
+        return 2
     print(json.dumps(BENCHMARKS[name](), indent=2))
     return 0
 
@@ -239,4 +245,18 @@ def bench_planner(reference: bool = True) -> dict:
     return out
 
 
+def bench_uav() -> dict:
+    from deploy.bench_uav import bench_uav as run
+
+    return run()
+
+
+def bench_transport() -> dict:
+    from deploy.bench_transport import bench_transport as run
+
+    return run()
+
+
 BENCHMARKS["planner"] = bench_planner
+BENCHMARKS["uav"] = bench_uav
+BENCHMARKS["transport"] = bench_transport
