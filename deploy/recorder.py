@@ -83,16 +83,65 @@ class Recorder:
         )
 
     def _log_static(self) -> None:
-        rows, cols = self.occupancy.shape
+        """The map, and every entity's styling once: per tick only positions change (logging
+        colours and radii every tick cost most of the recorder's time)."""
+        rec = self.rec
         occ = np.where(self.occupancy, 255, 0).astype(np.uint8)
-        self.rec.log("world/occupancy", rr.Image(occ, draw_order=-2.0), static=True)
+        rec.log("world/occupancy", rr.Image(occ, draw_order=-2.0), static=True)
         for name, label in (
             ("avg_latency", "average latency"),
-            ("belief_error", "belief error"),
-            ("dropped", "messages dropped (range)"),
+            ("belief_error", "UGVs' position belief error (cells)"),
+            ("uav_belief_error", "UAV's position belief error (cells)"),
+            ("dropped", "messages dropped out of range (total)"),
             ("planning_ms", "planning time, ms (max over agents)"),
         ):
-            self.rec.log(f"metrics/{name}", rr.SeriesLines(names=label), static=True)
+            rec.log(f"metrics/{name}", rr.SeriesLines(names=label), static=True)
+        for name in self.names:
+            if not name.startswith("ugv-"):
+                continue
+            base = f"ugv/{name[4:]}"
+            rec.log(
+                base,
+                rr.Points2D.from_fields(radii=0.6, colors=UGV_COLOUR, labels=[name[4:]]),
+                static=True,
+            )
+            rec.log(
+                f"{base}/trail",
+                rr.LineStrips2D.from_fields(colors=UGV_COLOUR, radii=0.12),
+                static=True,
+            )
+            rec.log(
+                f"{base}/vision",
+                rr.Ellipses2D.from_fields(
+                    half_sizes=[[self.vis_range, self.vis_range]], colors=(0, 0, 0), line_radii=0.08
+                ),
+                static=True,
+            )
+            rec.log(
+                f"{base}/plan",
+                rr.LineStrips2D.from_fields(colors=(160, 60, 200), radii=0.15),
+                static=True,
+            )
+            rec.log(
+                f"{base}/belief",
+                rr.Points2D.from_fields(radii=0.25, colors=(255, 0, 255)),
+                static=True,
+            )
+        rec.log("uav", rr.Points2D.from_fields(radii=0.9, colors=UAV_COLOUR), static=True)
+        if self.fov:
+            rec.log(
+                "uav/fov",
+                rr.Boxes2D.from_fields(sizes=[[self.fov, self.fov]], colors=UAV_COLOUR),
+                static=True,
+            )
+        rec.log(
+            "uav/particles", rr.Points2D.from_fields(radii=0.3, colors=(255, 140, 0)), static=True
+        )
+        rec.log(
+            "comms/links",
+            rr.LineStrips2D.from_fields(colors=(255, 255, 255), radii=0.1),
+            static=True,
+        )
 
     def log_tick(self, report: TickReport, telemetry: Sequence[Telemetry] = ()) -> None:
         rec = self.rec
@@ -112,7 +161,7 @@ class Recorder:
                 for a, b in report.links
                 if a in where and b in where
             ]
-            rec.log("comms/links", rr.LineStrips2D(strips, colors=(255, 255, 255), radii=0.1))
+            rec.log("comms/links", rr.LineStrips2D.from_fields(strips=strips))
         else:
             rec.log("comms/links", rr.Clear(recursive=False))
         rec.log("metrics/avg_latency", rr.Scalars(report.avg_latency))
@@ -138,56 +187,30 @@ class Recorder:
 
     def _log_ugv(self, i: int, pos: np.ndarray) -> None:
         trail = self._trails.setdefault(i, [])
-        trail.append(_centre(pos)[0])
-        del trail[:-TRAIL_TICKS]
         centre = _centre(pos)
-        self.rec.log(f"ugv/{i}", rr.Points2D(centre, radii=0.6, colors=UGV_COLOUR, labels=[str(i)]))
-        self.rec.log(
-            f"ugv/{i}/trail", rr.LineStrips2D([np.array(trail)], colors=UGV_COLOUR, radii=0.12)
-        )
-        self.rec.log(
-            f"ugv/{i}/vision",
-            rr.Ellipses2D(
-                centers=centre,
-                half_sizes=[[self.vis_range, self.vis_range]],
-                colors=(0, 0, 0),
-                line_radii=0.08,
-            ),
-        )
+        trail.append(centre[0])
+        del trail[:-TRAIL_TICKS]
+        self.rec.log(f"ugv/{i}", rr.Points2D.from_fields(positions=centre))
+        self.rec.log(f"ugv/{i}/trail", rr.LineStrips2D.from_fields(strips=[np.array(trail)]))
+        self.rec.log(f"ugv/{i}/vision", rr.Ellipses2D.from_fields(centers=centre))
 
     def _log_uav(self, pos: tuple[int, int]) -> None:
-        self.rec.log("uav", rr.Points2D(_centre(np.array(pos)), radii=0.9, colors=UAV_COLOUR))
+        self.rec.log("uav", rr.Points2D.from_fields(positions=_centre(np.array(pos))))
         if self.fov:
             half = self.fov // 2
-            self.rec.log(
-                "uav/fov",
-                rr.Boxes2D(
-                    mins=[[pos[1] - half, pos[0] - half]],
-                    sizes=[[self.fov, self.fov]],
-                    colors=UAV_COLOUR,
-                ),
-            )
+            self.rec.log("uav/fov", rr.Boxes2D.from_fields(mins=[[pos[1] - half, pos[0] - half]]))
 
     def _log_telemetry(self, t: Telemetry) -> None:
         if t.agent.startswith("ugv-"):
             base = f"ugv/{t.agent[4:]}"
             if len(t.path):
-                self.rec.log(
-                    f"{base}/plan",
-                    rr.LineStrips2D([_centre(t.path)], colors=(160, 60, 200), radii=0.15),
-                )
+                self.rec.log(f"{base}/plan", rr.LineStrips2D.from_fields(strips=[_centre(t.path)]))
             if t.particles.size:
-                self.rec.log(
-                    f"{base}/belief",
-                    rr.Points2D(
-                        _centre(t.particles.reshape(-1, 2)), radii=0.25, colors=(255, 0, 255)
-                    ),
-                )
+                points = _centre(t.particles.reshape(-1, 2))
+                self.rec.log(f"{base}/belief", rr.Points2D.from_fields(positions=points))
         elif t.particles.size:
-            self.rec.log(
-                "uav/particles",
-                rr.Points2D(_centre(t.particles.reshape(-1, 2)), radii=0.3, colors=(255, 140, 0)),
-            )
+            points = _centre(t.particles.reshape(-1, 2))
+            self.rec.log("uav/particles", rr.Points2D.from_fields(positions=points))
 
     def close(self) -> None:
         self.rec.flush()
