@@ -131,7 +131,9 @@ class Recorder:
         if self.fov:
             rec.log(
                 "uav/fov",
-                rr.Boxes2D.from_fields(sizes=[[self.fov, self.fov]], colors=UAV_COLOUR),
+                rr.Boxes2D.from_fields(
+                    half_sizes=[[self.fov / 2, self.fov / 2]], colors=UAV_COLOUR
+                ),
                 static=True,
             )
         rec.log(
@@ -198,7 +200,12 @@ class Recorder:
         self.rec.log("uav", rr.Points2D.from_fields(positions=_centre(np.array(pos))))
         if self.fov:
             half = self.fov // 2
-            self.rec.log("uav/fov", rr.Boxes2D.from_fields(mins=[[pos[1] - half, pos[0] - half]]))
+            self.rec.log(
+                "uav/fov",
+                rr.Boxes2D.from_fields(
+                    centers=[[pos[1] - half + self.fov / 2, pos[0] - half + self.fov / 2]]
+                ),
+            )
 
     def _log_telemetry(self, t: Telemetry) -> None:
         if t.agent.startswith("ugv-"):
