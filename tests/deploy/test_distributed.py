@@ -184,6 +184,19 @@ def test_distributed_equals_inprocess_and_records(launch, tmp_path):
 
 
 @pytest.mark.timeout(240)
+def test_vpm_planners_distributed_equal_inprocess(launch):
+    """The central claim with the real planner: beliefs, latency shares, gossip and the UAV's
+    sightings all cross process boundaries, and the run is still bit-identical."""
+    sets = ['ugv.planner="vpm"', "ticks=40", "map.rows=30", "map.cols=30", "map.obstacles=4",
+            "ugv.comm_range=10", "ugv.tq=15"]  # fmt: skip
+    proc, out, _ = launch(*_sets(*sets))
+    _finish(proc)
+    dist, local = _summary(out), _inprocess(*sets)
+    assert dist["latency_per_tick"] == local["latency_per_tick"]
+    assert dist["messages"] == local["messages"] and dist["messages"]["delivered"] > 0
+
+
+@pytest.mark.timeout(240)
 def test_outside_client_sees_one_obs_and_cmd_key_per_agent(launch):
     proc, out, endpoint = launch(*_sets(*QUICK, "ticks=90"), "--rate", "30")
     with _connect(endpoint, out) as session:
