@@ -17,7 +17,7 @@ from deploy.config import Scenario, scenario_from_dict, scenario_to_dict
 
 SCENARIO_FILE = "scenario.json"
 SWITCH_INTERVAL_S = 0.0005
-CONNECT_TIMEOUT_MS = 60_000  # children start with the world and keep trying to reach it
+CONNECT_TIMEOUT_MS = 180_000  # children start with the world and keep trying to reach it
 PROCESSES_FILE = "processes.json"  # written by the supervisor: who runs now
 READY_FILE = "world.ready"  # written by the world server once it listens
 STATS_FILE = "world.json"  # written by the world server at the end: its timings

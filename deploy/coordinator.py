@@ -116,7 +116,7 @@ class Coordinator:
             done += 1
         return done
 
-    def run(self, bar: tqdm, start_timeout_s: float = 120.0) -> None:
+    def run(self, bar: tqdm, start_timeout_s: float = 180.0) -> None:
         """Record until the last report is in, or the world went away and its reports are used up."""
         started = time.monotonic()
         while self.logged < self.sc.ticks:

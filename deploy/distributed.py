@@ -3,11 +3,12 @@ talking over Zenoh on one endpoint (loopback unless told otherwise)."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 from comms.session import endpoint_address, free_port, loopback_endpoint
-from deploy.config import Scenario
-from deploy.local import run_id
+from deploy.config import Scenario, with_changes
+from deploy.local import run_id, run_inprocess
 from deploy.supervisor import Supervisor, SupervisorError, SupervisorParams
 
 __all__ = ["SupervisorError", "default_endpoint", "run_distributed"]
@@ -16,6 +17,18 @@ __all__ = ["SupervisorError", "default_endpoint", "run_distributed"]
 def default_endpoint() -> str:
     """Loopback on a port that is free now."""
     return loopback_endpoint(free_port())
+
+
+def warm_kernels(sc: Scenario, progress: bool = True) -> float:
+    """Compile (or load from numba's cache) every kernel the run's processes will use, here,
+    once: on a fresh install, seven processes compiling the same kernels at once on two cores
+    took longer than the start-up timeout. One tick in-process walks every code path the
+    scenario's agents and world take; returns the seconds it took."""
+    t0 = time.perf_counter()
+    if progress:
+        print("vpm: preparing kernels (compiled on the first run, then cached)...", flush=True)
+    run_inprocess(with_changes(sc, {"ticks": 1}), None, progress=False, record=False)
+    return time.perf_counter() - t0
 
 
 def run_distributed(
@@ -35,6 +48,7 @@ def run_distributed(
     """
     endpoint = listen or default_endpoint()
     endpoint_address(endpoint)  # a clear ValueError before anything starts
+    warm_kernels(sc, progress)
     params = SupervisorParams(
         deadline_s=deadline_s, rate_hz=rate, max_restarts=max_restarts, progress=progress
     )

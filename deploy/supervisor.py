@@ -37,7 +37,7 @@ class SupervisorParams:
     rate_hz: float | None = None
     max_restarts: int = 3  # per agent
     backoff_s: float = 0.5  # doubled at each restart of the same agent
-    start_timeout_s: float = 60.0
+    start_timeout_s: float = 180.0
     progress: bool = True
 
 

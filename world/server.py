@@ -31,7 +31,7 @@ class ServerError(RuntimeError):
 @dataclass(frozen=True)
 class ServerParams:
     deadline_s: float = 10.0  # how long to wait for the commands of one tick
-    start_timeout_s: float = 60.0  # how long to wait for everyone to come up
+    start_timeout_s: float = 180.0  # how long to wait for everyone to come up
     end_timeout_s: float = 60.0  # how long to wait for the coordinator to finish recording
     rate_hz: float | None = None  # at most this many ticks a second (None: as fast as they come)
 
