@@ -8,8 +8,9 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+from numba import njit
 
-from world.latency import LatencyField, LatencyParams, step_latency
+from world.latency import LatencyField, LatencyParams, _tick, step_latency
 from world.maps import random_free_cells, random_map
 from world.visibility import VisibilityTable, disk_offsets
 
@@ -72,6 +73,70 @@ def _random_walks(occ: np.ndarray, n: int, ticks: int, rng: np.random.Generator)
     return np.array(out)
 
 
+@njit(cache=True)
+def _tick_loop(
+    lins,
+    positions,
+    free_index,
+    life,
+    free_rc,
+    vis_ptr,
+    vis_idx,
+    step_ptr,
+    step_idx,
+    viewers,
+    seen,
+    cnt,
+    totals,
+    grown,
+    initial_grown,
+) -> float:
+    total = 0.0
+    for t in range(1, lins.shape[0]):
+        total += _tick(
+            t,
+            positions,
+            lins[t],
+            free_index,
+            life,
+            free_rc,
+            vis_ptr,
+            vis_idx,
+            step_ptr,
+            step_idx,
+            viewers,
+            seen,
+            cnt,
+            totals,
+            grown,
+            initial_grown,
+        )
+    return total
+
+
+def _compiled_episode(table, params, sight, walks, lins) -> None:
+    field = LatencyField(table, params, sight)
+    field.observe(walks[0])
+    field.cnt = np.zeros(len(lins) + 1, dtype=np.int64)
+    _tick_loop(
+        np.array(lins),
+        field.positions,
+        table.free_index,
+        field.life,
+        sight.free_rc,
+        sight.vis_ptr,
+        sight.vis_idx,
+        sight.step_ptr,
+        sight.step_idx,
+        field.viewers,
+        field.seen,
+        field.cnt,
+        field.totals,
+        field.grown,
+        field.initial_grown,
+    )
+
+
 def bench_visibility(
     size: int = 120, obstacles: int = 60, radius: float = 15, ugvs: int = 10, seed: int = 0
 ) -> dict:
@@ -95,6 +160,8 @@ def bench_visibility(
 
     episode()
     tick_s = _best_of(episode, 5) / (len(lins) - 1)
+    loop_s = _best_of(lambda: _compiled_episode(table, params, sight, walks, lins), 5)
+    loop_s /= len(lins) - 1
     field = LatencyField(table, params, sight)
     field.observe(walks[0])
     checked = iter(walks[1:])
@@ -121,7 +188,10 @@ def bench_visibility(
         "free_cells": int((~occ).sum()),
         "disk_offsets": int(len(table.offsets)),
         "table_build_s": round(build_s, 4),
-        "tick_us": round(tick_s * 1e6, 2),  # incl. the average latency, UGVs random-walking
+        # A tick with the UGVs random-walking, including the average latency: through the Python
+        # API (one numba dispatch a tick), and from a compiled loop (the kernel alone).
+        "tick_us": round(tick_s * 1e6, 2),
+        "tick_compiled_loop_us": round(loop_s * 1e6, 2),
         "tick_with_input_checks_us": round(tick_checked_s * 1e6, 2),
         "numpy_tick_us": round(numpy_tick_s * 1e6, 1),
         "speedup_vs_numpy": round(numpy_tick_s / tick_s, 1),
