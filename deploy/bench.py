@@ -238,34 +238,58 @@ def _paper_planner(size: int, obstacles: int, radius: float, ugvs: int, seed: in
     return pm, PlannerParams(tp=10, tq=30), belief, rng
 
 
-def _us_per_path(pm, params, rng, repeats: int = 20) -> float:
-    """Mean time of one candidate path's evaluation, over an RRT's candidates, against the
-    visits of four already assigned teammates (as in the greedy assignment)."""
-    from agents.ugv.objective import base_costs, horizon_tables, saturation
-    from agents.ugv.planner import _best_path, grow_rrt
+def _us_per_path(pm, params, rng, repeats: int = 20) -> tuple[float, float]:
+    """Microseconds per candidate path evaluated, over RRTs' candidates, against the visits of
+    four teammates already given paths (as in the greedy assignment): the planner's tree walk,
+    and each path scored on its own (objective.path_gain)."""
+    from agents.ugv.objective import add_path, base_costs, horizon_tables, path_gain, saturation
+    from agents.ugv.planner import grow_tree
+    from agents.ugv.tree import tree_gains
 
     l0 = rng.random(pm.n_free)
-    horizon = (
-        horizon_tables(l0, params.tq, params.rate, params.l_max),
-        params.tq,
-        params.rate,
-        params.l_max,
-        saturation(params.rate, params.l_max),
-    )
+    prefix = horizon_tables(l0, params.tq, params.rate, params.l_max)
+    horizon = (prefix, params.tq, params.rate, params.l_max, saturation(params.rate, params.l_max))
     base = np.zeros(pm.n_free, dtype=np.uint64)
     scratch = pm.sight.scratch()
-    from agents.ugv.objective import add_path
-
     costs = base_costs(base, *horizon)
     for _ in range(4):
-        team = grow_rrt(pm, int(rng.integers(pm.n_free)), params, rng)
+        team = grow_tree(pm, int(rng.integers(pm.n_free)), params, rng)[2]
         add_path(team[-1], *pm.sight.arrays, base, costs, *horizon, *scratch)
-    trees = [grow_rrt(pm, int(rng.integers(pm.n_free)), params, rng) for _ in range(repeats)]
-    _best_path(trees[0], *pm.sight.arrays, base, costs, *horizon, *scratch)
-    t0 = time.perf_counter()
-    for paths in trees:
-        _best_path(paths, *pm.sight.arrays, base, costs, *horizon, *scratch)
-    return (time.perf_counter() - t0) / sum(len(p) for p in trees) * 1e6
+    trees = [grow_tree(pm, int(rng.integers(pm.n_free)), params, rng) for _ in range(repeats)]
+    n = sum(len(t[0]) for t in trees)
+
+    def walk_trees() -> None:
+        for nodes, parent, paths, length in trees:
+            tree_gains(
+                nodes,
+                parent,
+                paths,
+                length,
+                params.tq,
+                *pm.sight.arrays,
+                base[None],
+                costs[None],
+                prefix,
+                *horizon[2:],
+                pm.sight.max_step,
+            )
+
+    def each_path() -> None:
+        for _, _, paths, _ in trees:
+            for path in paths:
+                path_gain(path, *pm.sight.arrays, base, costs, *horizon, *scratch)
+
+    walk_trees()
+    each_path()
+    return _best_of(walk_trees, 5) / n * 1e6, _best_of(each_path, 5) / n * 1e6
+
+
+def _path_figures(size: str, figures: tuple[float, float]) -> dict:
+    tree, single = figures
+    return {
+        f"us_per_path_{size}": round(tree, 2),
+        f"us_per_path_scored_alone_{size}": round(single, 2),
+    }
 
 
 def bench_planner(reference: bool = True) -> dict:
@@ -282,7 +306,7 @@ def bench_planner(reference: bool = True) -> dict:
         "setup": "paper: 50x50, 10 obstacles, radius 5, 5 UGVs, tq=30, 10 simulations, "
         "RRT 50 nodes, 10 particles",
         "round_ms": round(round_s * 1e3, 2),
-        "us_per_path_50x50_r5": round(_us_per_path(pm, params, rng), 2),
+        **_path_figures("50x50_r5", _us_per_path(pm, params, rng)),
     }
     if reference:
         from agents.ugv.reference import masks_by_cell, reference_round
@@ -299,7 +323,7 @@ def bench_planner(reference: bool = True) -> dict:
     out["episode_s"] = episode["wall_s"]
     out["episode_avg_latency"] = round(episode["avg_latency"], 4)
     pm2, params2, _, rng2 = _paper_planner(120, 60, 15, 10)
-    out["us_per_path_120x120_r15"] = round(_us_per_path(pm2, params2, rng2), 2)
+    out.update(_path_figures("120x120_r15", _us_per_path(pm2, params2, rng2)))
     fig2 = load_scenario("paper-fig2", ["ticks=60"])
     t0 = time.perf_counter()
     run_inprocess(fig2, None, progress=False, record=False)

@@ -115,6 +115,11 @@ class Sight:
         )
 
     @property
+    def max_step(self) -> int:
+        """The longest enter or leave list of a unit step."""
+        return int(np.diff(self.step_ptr).max()) if len(self.step_ptr) > 1 else 0
+
+    @property
     def arrays(self) -> tuple:
         return (self.free_rc, self.vis_ptr, self.vis_idx, self.step_ptr, self.step_idx)
 

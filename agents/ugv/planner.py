@@ -18,18 +18,15 @@ from numba import njit, prange
 from agents.ugv.objective import (
     MAX_TQ,
     Sight,
-    _after_first_sighting,
     add_path,
     base_costs,
-    first_unseen,
     horizon_tables,
     latency_after,
     or_path,
-    path_gain,
-    path_visits,
     saturation,
 )
-from agents.ugv.rrt import build_rrt, rrt_paths
+from agents.ugv.rrt import build_rrt, distinct_candidates, rrt_tree_paths
+from agents.ugv.tree import tree_gains
 from world.visibility import VisibilityTable, disk_offsets
 
 
@@ -74,8 +71,8 @@ class PlannerMap:
         return self.free_rc[np.asarray(rows, dtype=np.int64)]
 
 
-def grow_rrt(pm: PlannerMap, root: int, params: PlannerParams, rng: np.random.Generator):
-    """Candidate paths (n, tq) of an RRT rooted at `root`; row 0 is staying put."""
+def grow_tree(pm: PlannerMap, root: int, params: PlannerParams, rng: np.random.Generator):
+    """An RRT rooted at `root`: (nodes, parent, paths (n, tq), length); path 0 is staying put."""
     samples = rng.integers(0, pm.n_free, size=20 * params.rrt_nodes)
     nodes, parent = build_rrt(
         root,
@@ -88,58 +85,20 @@ def grow_rrt(pm: PlannerMap, root: int, params: PlannerParams, rng: np.random.Ge
         pm.offset_k,
         pm.reach,
     )
-    return rrt_paths(nodes, parent, params.tq, pm.free_rc, pm.free_index_grid)
+    paths, length = rrt_tree_paths(nodes, parent, params.tq, pm.free_rc, pm.free_index_grid)
+    return nodes, parent, paths, length
+
+
+def grow_rrt(pm: PlannerMap, root: int, params: PlannerParams, rng: np.random.Generator):
+    """The distinct candidate paths (k, tq) of an RRT rooted at `root`; row 0 is staying put."""
+    nodes, parent, paths, length = grow_tree(pm, root, params, rng)
+    return paths[distinct_candidates(parent, length, params.tq)]
 
 
 def sample(position_belief: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """One particle per robot from (N, P) particles (table rows) -> (N,) positions."""
     n, p = position_belief.shape
     return position_belief[np.arange(n), rng.integers(0, p, size=n)]
-
-
-@njit(cache=True)
-def _best_path(
-    paths,
-    free_rc,
-    vis_ptr,
-    vis_idx,
-    step_ptr,
-    step_idx,
-    base,
-    base_cost,
-    prefix,
-    tq,
-    rate,
-    l_max,
-    sat,
-    visits,
-    touched,
-    since,
-) -> int:
-    """Index of the candidate that lowers the objective most; the first of equals (0: stay)."""
-    best, best_gain = 0, -1.0
-    for q in range(paths.shape[0]):
-        gain = path_gain(
-            paths[q],
-            free_rc,
-            vis_ptr,
-            vis_idx,
-            step_ptr,
-            step_idx,
-            base,
-            base_cost,
-            prefix,
-            tq,
-            rate,
-            l_max,
-            sat,
-            visits,
-            touched,
-            since,
-        )
-        if gain > best_gain:
-            best, best_gain = q, gain
-    return best
 
 
 @njit(cache=True, parallel=True)
@@ -165,6 +124,7 @@ def _simulate_all(
     rate,
     l_max,
     sat,
+    max_step,
 ):
     """Every simulation (in parallel: they are independent, so results do not depend on the
     thread count): RRTs from x[s], greedy assignment in the order orders[s]. Returns the paths
@@ -192,25 +152,27 @@ def _simulate_all(
                 offset_k,
                 reach,
             )
-            paths = rrt_paths(nodes, parent, tq, free_rc, grid_index)
-            best = _best_path(
+            paths, length = rrt_tree_paths(nodes, parent, tq, free_rc, grid_index)
+            gains = tree_gains(
+                nodes,
+                parent,
                 paths,
+                length,
+                tq,
                 free_rc,
                 vis_ptr,
                 vis_idx,
                 step_ptr,
                 step_idx,
-                base,
-                base_cost,
+                base.reshape(1, n_free),
+                base_cost.reshape(1, n_free),
                 prefix,
-                tq,
                 rate,
                 l_max,
                 sat,
-                visits,
-                touched,
-                since,
+                max_step,
             )
+            best = np.argmax(gains)  # the first of equals: staying put (0) wins ties
             positions[s, j] = paths[best]
             add_path(
                 paths[best],
@@ -278,6 +240,7 @@ def simulate(
         prefix,
         prefix[:, params.tq].copy(),
         *horizon[1:],
+        pm.sight.max_step,
     )
 
 
@@ -305,47 +268,6 @@ def update_position(
     return np.take_along_axis(at_tp, pick, axis=1)
 
 
-@njit(cache=True)
-def _mean_gains(
-    paths,
-    free_rc,
-    vis_ptr,
-    vis_idx,
-    step_ptr,
-    step_idx,
-    bases,
-    costs,
-    prefix,
-    tq,
-    rate,
-    l_max,
-    sat,
-    visits,
-    touched,
-    since,
-) -> np.ndarray:
-    """Gain of every candidate path averaged over the simulations' team visits."""
-    gains = np.zeros(paths.shape[0])
-    sims = bases.shape[0]
-    for q in range(paths.shape[0]):
-        n = path_visits(
-            paths[q], tq, free_rc, vis_ptr, vis_idx, step_ptr, step_idx, visits, touched, since
-        )
-        total = 0.0
-        for i in range(n):
-            c = touched[i]
-            v = visits[c]
-            for s in range(sims):
-                merged = bases[s, c] | v
-                if merged != bases[s, c]:
-                    r0 = first_unseen(merged, tq)
-                    total += costs[s, c] - prefix[c, r0]
-                    total -= _after_first_sighting(merged, r0, tq, rate, l_max, sat)
-            visits[c] = np.uint64(0)
-        gains[q] = total / sims
-    return gains
-
-
 def find_best_path(
     pm: PlannerMap,
     root: int,
@@ -353,14 +275,28 @@ def find_best_path(
     horizon: tuple,
     params: PlannerParams,
     rng: np.random.Generator,
-    scratch: tuple,
 ) -> tuple[np.ndarray, float]:
     """The robot's own RRT from its true position; the path of length tq that lowers the
     objective most on average over the simulations. Returns (positions (tq,), mean gain)."""
-    paths = grow_rrt(pm, root, params, rng)
+    nodes, parent, paths, length = grow_tree(pm, root, params, rng)
     costs = np.stack([base_costs(b, *horizon) for b in bases])
-    gains = _mean_gains(paths, *pm.sight.arrays, bases, costs, *horizon, *scratch)
-    best = int(np.argmax(gains))  # the first of equals: staying put (row 0) wins ties
+    prefix, tq, rate, l_max, sat = horizon
+    gains = tree_gains(
+        nodes,
+        parent,
+        paths,
+        length,
+        tq,
+        *pm.sight.arrays,
+        bases,
+        costs,
+        prefix,
+        rate,
+        l_max,
+        sat,
+        pm.sight.max_step,
+    )
+    best = int(np.argmax(gains))  # the first of equals: staying put (0) wins ties
     return paths[best], float(gains[best])
 
 
@@ -381,12 +317,10 @@ def plan_round(
     rng: np.random.Generator,
     n_particles: int = 10,
     alone: bool = False,
-    scratch: tuple | None = None,
 ) -> RoundResult:
     """One planning round of Algorithm 1 for robot `me`, whose own row of `position_belief`
     (N, P) holds its true position. `alone` (VPM-O): no belief about the teammates, so no
     simulations: the robot plans as if it were the only one."""
-    scratch = scratch or pm.sight.scratch()
     horizon = (
         horizon_tables(l0, params.tq, params.rate, params.l_max),
         params.tq,
@@ -397,11 +331,11 @@ def plan_round(
     root = int(position_belief[me, 0])
     if alone:
         empty = np.zeros((1, pm.n_free), dtype=np.uint64)
-        path, gain = find_best_path(pm, root, empty, horizon, params, rng, scratch)
+        path, gain = find_best_path(pm, root, empty, horizon, params, rng)
         return RoundResult(path, gain, None, None)
     xs = np.stack([sample(position_belief, rng) for _ in range(params.simulations)])
     positions, bases = simulate(pm, xs, me, horizon, params, rng)
     expected = update_latency(bases, l0, params)
     particles = update_position(positions, n_particles, params.tp, rng)
-    path, gain = find_best_path(pm, root, bases, horizon, params, rng, scratch)
+    path, gain = find_best_path(pm, root, bases, horizon, params, rng)
     return RoundResult(path, gain, particles, expected)

@@ -111,27 +111,18 @@ def edge_walk(r0: int, c0: int, r1: int, c1: int, out: np.ndarray) -> int:
 
 
 @njit(cache=True)
-def rrt_paths(
-    nodes: np.ndarray,
-    parent: np.ndarray,
-    tq: int,
-    free_rc: np.ndarray,
-    free_index_grid: np.ndarray,
-) -> np.ndarray:
-    """Candidate paths (k, tq), table rows: where the robot stands at ticks 1..tq following the
-    tree from its root to a node, cut at tq ticks or padded by waiting at the node. Row 0 is
-    staying put. A node whose parent is already tq steps from the root has its parent's path
-    exactly; such repeats are left out (at tq = 10 they are about three candidates in four), so
-    the first of equal candidates is unchanged."""
+def rrt_tree_paths(nodes, parent, tq, free_rc, free_index_grid):
+    """(n, tq) paths of every node (as objective paths: the cell at ticks 1..tq) and each node's
+    length in unit steps, capped at tq; row 0 is the root (staying put)."""
     n = nodes.shape[0]
     paths = np.empty((n, tq), dtype=np.int64)
-    length = np.zeros(n, dtype=np.int64)  # unit steps from the root, capped at tq
+    length = np.zeros(n, dtype=np.int64)
     paths[0, :] = nodes[0]
     walk = np.empty((free_index_grid.shape[0] + free_index_grid.shape[1] + 2, 2), dtype=np.int64)
     for q in range(1, n):
         p = parent[q]
-        paths[q, : length[p]] = paths[p, : length[p]]
         k = length[p]
+        paths[q, :k] = paths[p, :k]
         if k < tq:
             a, b = nodes[p], nodes[q]
             steps = edge_walk(free_rc[a, 0], free_rc[a, 1], free_rc[b, 0], free_rc[b, 1], walk)
@@ -141,9 +132,13 @@ def rrt_paths(
                 paths[q, k] = free_index_grid[walk[s, 0], walk[s, 1]]
                 k += 1
         length[q] = k
-        last = paths[q, k - 1] if k > 0 else nodes[0]
-        paths[q, k:] = last
-    keep = np.ones(n, dtype=np.bool_)
-    for q in range(1, n):
-        keep[q] = length[parent[q]] < tq
-    return paths[keep]
+        paths[q, k:] = paths[q, k - 1] if k > 0 else nodes[0]
+    return paths, length
+
+
+def distinct_candidates(parent: np.ndarray, length: np.ndarray, tq: int) -> np.ndarray:
+    """Which nodes add a candidate of their own: a node whose parent is already tq steps from
+    the root has its parent's path exactly (about three nodes in four at tq = 10)."""
+    keep = np.ones(len(parent), dtype=bool)
+    keep[1:] = length[parent[1:]] < tq
+    return keep

@@ -1,0 +1,70 @@
+"""The tree walk gives every RRT candidate exactly the gain of scoring its path on its own."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agents.ugv.objective import base_costs, horizon_tables, path_gain, path_visits, saturation
+from agents.ugv.planner import PlannerMap, PlannerParams, grow_tree
+from agents.ugv.tree import tree_gains
+from world.maps import random_map
+from world.visibility import VisibilityTable
+
+
+@pytest.fixture(scope="module")
+def pm():
+    occ = random_map(40, 40, 8, (3, 9), np.random.default_rng(5))
+    return PlannerMap(VisibilityTable.build(occ, 5), 4.0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31),
+    tq=st.integers(1, 63),
+    sims=st.integers(1, 3),
+    rate=st.sampled_from([0.02, 0.1]),
+)
+def test_tree_gains_equal_path_gains(pm, seed, tq, sims, rate):
+    rng = np.random.default_rng(seed)
+    sight = pm.sight
+    l0 = rng.random(pm.n_free)
+    prefix = horizon_tables(l0, tq, rate, 1.0)
+    horizon = (prefix, tq, rate, 1.0, saturation(rate, 1.0))
+    bases = np.zeros((sims, pm.n_free), dtype=np.uint64)
+    visits, touched, since = sight.scratch()
+    for s in range(sims):
+        for _ in range(2):
+            other = grow_tree(pm, int(rng.integers(pm.n_free)), PlannerParams(tp=1, tq=tq), rng)
+            n = path_visits(other[2][-1], tq, *sight.arrays, visits, touched, since)
+            bases[s, touched[:n]] |= visits[touched[:n]]
+            visits[:] = 0
+    costs = np.stack([base_costs(b, *horizon) for b in bases])
+    nodes, parent, paths, length = grow_tree(
+        pm, int(rng.integers(pm.n_free)), PlannerParams(tp=1, tq=tq), rng
+    )
+    got = tree_gains(
+        nodes,
+        parent,
+        paths,
+        length,
+        tq,
+        *sight.arrays,
+        bases,
+        costs,
+        prefix,
+        rate,
+        1.0,
+        saturation(rate, 1.0),
+        sight.max_step,
+    )
+    for q, path in enumerate(paths):
+        expected = np.mean(
+            [
+                path_gain(path, *sight.arrays, bases[s], costs[s], *horizon, visits, touched, since)
+                for s in range(sims)
+            ]
+        )
+        assert got[q] == pytest.approx(expected, abs=1e-8)
