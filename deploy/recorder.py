@@ -63,6 +63,7 @@ class Recorder:
         self.vis_range = vis_range
         self.fov = fov
         self._trails: dict[int, list[np.ndarray]] = {}
+        self._last: dict[str, bytes] = {}  # what each entity showed when last logged
         self.rec = rr.RecordingStream("vpm", recording_id=run_id)
         self.rec.save(str(self.path))
         self.rec.send_blueprint(self._blueprint())
@@ -164,7 +165,8 @@ class Recorder:
                 if a in where and b in where
             ]
             rec.log("comms/links", rr.LineStrips2D.from_fields(strips=strips))
-        else:
+            self._last.pop("comms/links", None)
+        elif self._changed("comms/links", np.zeros(0)):
             rec.log("comms/links", rr.Clear(recursive=False))
         rec.log("metrics/avg_latency", rr.Scalars(report.avg_latency))
         rec.log("metrics/dropped", rr.Scalars(report.dropped_range))
@@ -181,6 +183,16 @@ class Recorder:
         for t in telemetry:
             self._log_telemetry(t)
 
+    def _changed(self, entity: str, data: np.ndarray) -> bool:
+        """Whether `data` differs from what `entity` last showed (and remember it). Rerun shows
+        the latest value logged, so logging an unchanged one again only costs time: most robots
+        hold still, or keep their plan and particles, on most ticks."""
+        key = np.ascontiguousarray(data).tobytes()
+        if self._last.get(entity) == key:
+            return False
+        self._last[entity] = key
+        return True
+
     def _positions(self, report: TickReport) -> dict[str, tuple[int, int]]:
         out = {f"ugv-{i}": tuple(p) for i, p in enumerate(report.ugv_positions)}
         if report.uav_position is not None:
@@ -188,8 +200,10 @@ class Recorder:
         return out
 
     def _log_ugv(self, i: int, pos: np.ndarray) -> None:
-        trail = self._trails.setdefault(i, [])
         centre = _centre(pos)
+        if not self._changed(f"ugv/{i}", centre):
+            return
+        trail = self._trails.setdefault(i, [])  # the last TRAIL_TICKS cells it stood on
         trail.append(centre[0])
         del trail[:-TRAIL_TICKS]
         self.rec.log(f"ugv/{i}", rr.Points2D.from_fields(positions=centre))
@@ -197,6 +211,8 @@ class Recorder:
         self.rec.log(f"ugv/{i}/vision", rr.Ellipses2D.from_fields(centers=centre))
 
     def _log_uav(self, pos: tuple[int, int]) -> None:
+        if not self._changed("uav", np.asarray(pos)):
+            return
         self.rec.log("uav", rr.Points2D.from_fields(positions=_centre(np.array(pos))))
         if self.fov:
             half = self.fov // 2
@@ -210,12 +226,12 @@ class Recorder:
     def _log_telemetry(self, t: Telemetry) -> None:
         if t.agent.startswith("ugv-"):
             base = f"ugv/{t.agent[4:]}"
-            if len(t.path):
+            if len(t.path) and self._changed(f"{base}/plan", t.path):
                 self.rec.log(f"{base}/plan", rr.LineStrips2D.from_fields(strips=[_centre(t.path)]))
-            if t.particles.size:
+            if t.particles.size and self._changed(f"{base}/belief", t.particles):
                 points = _centre(t.particles.reshape(-1, 2))
                 self.rec.log(f"{base}/belief", rr.Points2D.from_fields(positions=points))
-        elif t.particles.size:
+        elif t.particles.size and self._changed("uav/particles", t.particles):
             points = _centre(t.particles.reshape(-1, 2))
             self.rec.log("uav/particles", rr.Points2D.from_fields(positions=points))
 
