@@ -27,7 +27,10 @@ def warm_kernels(sc: Scenario, progress: bool = True) -> float:
     t0 = time.perf_counter()
     if progress:
         print("vpm: preparing kernels (compiled on the first run, then cached)...", flush=True)
-    run_inprocess(with_changes(sc, {"ticks": 1}), None, progress=False, record=False)
+    try:
+        run_inprocess(with_changes(sc, {"ticks": 1}), None, progress=False, record=False)
+    except (OSError, ValueError) as exc:  # e.g. a missing checkpoint: every process would fail
+        raise SupervisorError(f"the run cannot start: {exc}") from exc
     return time.perf_counter() - t0
 
 

@@ -400,11 +400,36 @@ def test_bench_transport_smoke():
 
 
 @pytest.mark.timeout(180)
-def test_agent_that_keeps_crashing_fails_the_run(tmp_path):
+def test_agent_that_keeps_crashing_fails_the_run(tmp_path, monkeypatch):
+    import shutil
+
+    import deploy.distributed as distributed
+    from agents.uav.policies import DEFAULT_CHECKPOINT
+
+    checkpoint = tmp_path / "ppo.pt"
+    shutil.copy(DEFAULT_CHECKPOINT, checkpoint)
+    warm = distributed.warm_kernels
+
+    def warm_then_lose_checkpoint(*args, **kwargs):
+        # The UAV process finds no checkpoint, however often it is restarted.
+        took = warm(*args, **kwargs)
+        checkpoint.unlink()
+        return took
+
+    monkeypatch.setattr(distributed, "warm_kernels", warm_then_lose_checkpoint)
+    sc = load_scenario("paper-ugv", [*QUICK, 'uav.policy="ppo"', f'uav.checkpoint="{checkpoint}"'])
+    with pytest.raises(distributed.SupervisorError, match="uav kept failing"):
+        distributed.run_distributed(sc, tmp_path / "run", progress=False, max_restarts=1)
+    assert (tmp_path / "run" / "logs").is_dir()
+
+
+@pytest.mark.timeout(60)
+def test_a_run_that_cannot_start_fails_before_spawning(tmp_path):
     from deploy.distributed import SupervisorError, run_distributed
 
     sc = load_scenario(
         "paper-ugv", [*QUICK, 'uav.policy="ppo"', f'uav.checkpoint="{tmp_path}/none.pt"']
     )
-    with pytest.raises(SupervisorError, match="uav kept failing"):
+    with pytest.raises(SupervisorError, match="cannot start.*none.pt"):
         run_distributed(sc, tmp_path / "run", progress=False, max_restarts=1)
+    assert not (tmp_path / "run").exists()
