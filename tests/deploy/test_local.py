@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -41,10 +43,11 @@ def test_inprocess_run_writes_summary_and_recording(tmp_path):
     assert set(msgs) == {"sent", "delivered", "dropped_range", "dropped_other", "rejected_bad"}
     assert msgs["sent"] == msgs["delivered"] + msgs["dropped_range"] + msgs["dropped_other"]
     rrd = tmp_path / "run.rrd"
-    verify = subprocess.run(["rerun", "rrd", "verify", str(rrd)], capture_output=True, timeout=120)
+    rerun = str(Path(sys.executable).with_name("rerun"))  # this environment's, not PATH's
+    verify = subprocess.run([rerun, "rrd", "verify", str(rrd)], capture_output=True, timeout=120)
     assert verify.returncode == 0, verify.stderr
     stats = subprocess.run(
-        ["rerun", "rrd", "stats", str(rrd)], capture_output=True, text=True, timeout=120
+        [rerun, "rrd", "stats", str(rrd)], capture_output=True, text=True, timeout=120
     ).stdout
     for path in (
         "/world/occupancy",
