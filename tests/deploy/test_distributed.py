@@ -347,10 +347,11 @@ def test_signal_stops_every_process(launch, sig):
         assert time.monotonic() < deadline and proc.poll() is None
         time.sleep(0.1)
     time.sleep(1.0)
-    t0 = time.monotonic()
     os.kill(proc.pid, sig)
-    proc.wait(10)
-    assert time.monotonic() - t0 < 6
+    # The supervisor gives its children 3 s before SIGKILL; the bound is generous because a
+    # loaded CI machine once took over 10 s to tear everything down (not a speed test).
+    proc.wait(45)
+    assert proc.returncode == 130, proc.stderr.read()
     time.sleep(0.2)
     for p in procs:
         with pytest.raises(ProcessLookupError):
