@@ -165,12 +165,27 @@ def _pack_array(a: np.ndarray) -> dict:
     return packed
 
 
+_PLAIN = (int, float, str, bool, bytes, type(None))
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}  # per message class, its fields in order
+
+
+def _field_names(cls: type) -> tuple[str, ...]:
+    names = _FIELD_NAMES.get(cls)
+    if names is None:
+        names = _FIELD_NAMES[cls] = tuple(f.name for f in dataclasses.fields(cls))
+    return names
+
+
 def _to_plain(obj: Any) -> Any:
+    if type(obj) in _PLAIN:  # the common case first: this runs for every field of every message
+        return obj
     if isinstance(obj, np.ndarray):
         return {"__nd__": _pack_array(obj)}
-    if dataclasses.is_dataclass(obj):
-        fields = {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-        return {"__kind__": type(obj).__name__, **fields}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        plain = {"__kind__": type(obj).__name__}
+        for name in _field_names(type(obj)):
+            plain[name] = _to_plain(getattr(obj, name))
+        return plain
     if isinstance(obj, tuple | list):
         return [_to_plain(v) for v in obj]
     if isinstance(obj, dict):
@@ -218,10 +233,10 @@ def _build(raw: Any) -> Any:
     kind = _KINDS.get(raw["__kind__"])
     if kind is None:
         raise BadMessage(f"unknown message kind {raw['__kind__']!r}")
-    names = {f.name for f in dataclasses.fields(kind)}
-    given = set(raw) - {"__kind__"}
-    if not given <= names:
-        raise BadMessage(f"{kind.__name__}: unknown fields {sorted(given - names)}")
+    names = _field_names(kind)
+    unknown = [k for k in raw if k != "__kind__" and k not in names]
+    if unknown:
+        raise BadMessage(f"{kind.__name__}: unknown fields {sorted(unknown)}")
     return _VALIDATORS[kind](raw)
 
 
