@@ -164,8 +164,8 @@ class Recorder:
                 for a, b in report.links
                 if a in where and b in where
             ]
-            rec.log("comms/links", rr.LineStrips2D.from_fields(strips=strips))
-            self._last.pop("comms/links", None)
+            if self._changed("comms/links", np.array(strips, dtype=np.float32)):
+                rec.log("comms/links", rr.LineStrips2D.from_fields(strips=strips))
         elif self._changed("comms/links", np.zeros(0)):
             rec.log("comms/links", rr.Clear(recursive=False))
         rec.log("metrics/avg_latency", rr.Scalars(report.avg_latency))
