@@ -4,8 +4,9 @@
   and now (both record run.rrd); also the ratio over the ticks alone, start-up left out;
 - the per-tick overhead of lockstep over Zenoh with 11 agent processes (10 UGVs that stay, and the
   UAV): the distributed run's median tick minus the in-process median tick of the same scenario,
-  beside the bare-lockstep figure measured on this machine (API-NOTES: one publisher and 11
-  processes with tiny payloads, ~1.0 ms a tick);
+  beside two bare locksteps measured in the same run: this project's transport and agent loop
+  with tiny messages and no world, and plain Zenoh with 16-byte payloads (API-NOTES: one
+  publisher and 11 processes, ~1.0 ms a tick);
 - the start-up time: from the supervisor starting to tick 0's observations going out.
 """
 
@@ -112,6 +113,69 @@ def bare_lockstep_tick_s(agents: int = 11, ticks: int = 300) -> list[float]:
     return times
 
 
+def raw_lockstep_tick_s(agents: int = 11, ticks: int = 300) -> list[float]:
+    """The same lockstep in plain Zenoh: 16-byte payloads echoed by `agents` processes, no codec,
+    no agent loop, no telemetry. What the transport itself costs on this machine now (API-NOTES'
+    ~1.0 ms figure); the gap to `bare_lockstep_tick_s` is this project's per-message Python."""
+    import zenoh
+
+    endpoint, names = default_endpoint(), [f"raw-{i}" for i in range(agents)]
+    procs = []
+    with open_router(endpoint) as session:
+        up = session.liveliness().declare_subscriber(
+            "bench/raw/alive/*", zenoh.handlers.FifoChannel(4 * agents), history=True
+        )
+        answers = session.declare_subscriber("bench/raw/cmd/*", zenoh.handlers.FifoChannel(4096))
+        pubs = [session.declare_publisher(f"bench/raw/obs/{n}") for n in names]
+        try:
+            for name in names:
+                procs.append(
+                    subprocess.Popen(
+                        [sys.executable, "-m", "deploy.bench_transport", "--raw-echo", endpoint,
+                         name, str(ticks)],
+                        start_new_session=True,
+                    )  # fmt: skip
+                )
+            seen: set[str] = set()
+            deadline = time.monotonic() + 60
+            while len(seen) < agents:
+                sample = up.try_recv()
+                if sample is None:
+                    if time.monotonic() > deadline:
+                        raise RuntimeError("the raw echo processes did not come up")
+                    time.sleep(0.01)
+                    continue
+                seen.add(str(sample.key_expr))
+            times = []
+            for _ in range(ticks):
+                t0 = time.perf_counter()
+                for pub in pubs:
+                    pub.put(b"0123456789abcdef")
+                for _ in names:
+                    answers.recv()
+                times.append(time.perf_counter() - t0)
+        finally:
+            for proc in procs:
+                try:
+                    proc.wait(5)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+    return times
+
+
+def _raw_echo(endpoint: str, name: str, ticks: int) -> int:
+    import zenoh
+
+    with open_client(endpoint) as session:
+        obs = session.declare_subscriber(f"bench/raw/obs/{name}", zenoh.handlers.FifoChannel(64))
+        pub = session.declare_publisher(f"bench/raw/cmd/{name}")
+        token = session.liveliness().declare_token(f"bench/raw/alive/{name}")
+        for _ in range(ticks):
+            pub.put(obs.recv().payload.to_bytes())
+        token.undeclare()
+    return 0
+
+
 def _echo(endpoint: str, run: str, name: str, ticks: int) -> int:
     from agents.process import run_agent
     from agents.ugv.simple import StayUGV
@@ -151,6 +215,7 @@ def bench_transport(
         )
         local_tick = statistics.median(inprocess_tick_s(many))
         bare_tick = statistics.median(bare_lockstep_tick_s(11, overhead_ticks))
+        raw_tick = statistics.median(raw_lockstep_tick_s(11, overhead_ticks))
         run_distributed(many, tmp / "many", progress=False)
         many_ticks = _world_ticks(tmp / "many")
     dist_tick = statistics.median(many_ticks)
@@ -172,6 +237,7 @@ def bench_transport(
         "distributed_tick_p90_ms": round(1e3 * statistics.quantiles(many_ticks, n=10)[-1], 3),
         "overhead_ms_11_processes": round(1e3 * (dist_tick - local_tick), 3),
         "bare_lockstep_ms": round(1e3 * bare_tick, 3),
+        "raw_zenoh_lockstep_ms": round(1e3 * raw_tick, 3),
         "bare_lockstep_ms_api_notes": BARE_LOCKSTEP_MS,
         "targets": TARGETS,
     }
@@ -179,6 +245,9 @@ def bench_transport(
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["--raw-echo"]:
+        endpoint, name, ticks = sys.argv[2:5]
+        sys.exit(_raw_echo(endpoint, name, int(ticks)))
     if sys.argv[1:2] == ["--echo"]:
         endpoint, run, name, ticks = sys.argv[2:6]
         sys.exit(_echo(endpoint, run, name, int(ticks)))

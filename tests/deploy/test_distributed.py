@@ -395,7 +395,13 @@ def test_bench_transport_smoke():
 
     figures = bench_transport(overhead_ticks=20, episode_ticks=20)
     assert figures["same_latency"] is True
-    for key in ("wall_ratio", "overhead_ms_11_processes", "startup_s", "bare_lockstep_ms"):
+    for key in (
+        "wall_ratio",
+        "overhead_ms_11_processes",
+        "startup_s",
+        "bare_lockstep_ms",
+        "raw_zenoh_lockstep_ms",
+    ):
         assert isinstance(figures[key], float), key
     json.dumps(figures)
 
