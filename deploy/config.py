@@ -118,6 +118,18 @@ def _one_of(options: Sequence[str]) -> Check:
     return check
 
 
+# A plug-in planner: "package.module:factory" (deploy/plugins.py).
+PLUGIN_SPEC = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*$")
+
+
+def _planner(value: Any) -> str:
+    if isinstance(value, str) and (value in UGV_PLANNERS or PLUGIN_SPEC.match(value)):
+        return value
+    raise _expected(
+        "one of " + ", ".join(json.dumps(o) for o in UGV_PLANNERS) + ' or "module:factory"', value
+    )
+
+
 def _path(value: Any) -> str:
     if not isinstance(value, str) or not value:
         raise _expected("a non-empty path string", value)
@@ -206,7 +218,7 @@ class UGVConfig:
     vis_range: float = _key(5.0, _number(0.0, lo_open=True))
     comm_range: float = _key(5.0, _number(0.0))
     speed: int = _key(1, _integer(1))  # unit moves per tick
-    planner: str = _key("vpm", _one_of(UGV_PLANNERS))
+    planner: str = _key("vpm", _planner)  # or a plug-in, "package.module:factory"
     tp: int = _key(10, _integer(1))  # ticks executed per planning round
     tq: int = _key(30, _integer(1))  # planned path length (extended horizon), >= tp
     simulations: int = _key(10, _integer(1))
@@ -216,6 +228,9 @@ class UGVConfig:
     # Beyond the paper: beacons carry the sender's planned cell at the next round start and the
     # freshest position it knows of every teammate, relayed from robot to robot.
     gossip: bool = _key(True, _boolean)
+    # Beyond the paper: every RRT also offers a greedy rollout (agents/ugv/rrt.py greedy_chain);
+    # false is the paper's candidate set exactly.
+    rollout: bool = _key(True, _boolean)
     start: str | tuple[tuple[int, int], ...] = _key("random", _ugv_start)
 
 

@@ -70,6 +70,7 @@ def ugv_params(sc_ugv, latency) -> UGVParams:
             rrt_edge=sc_ugv.rrt_edge,
             rate=latency.rate,
             l_max=latency.l_max,
+            rollout=sc_ugv.rollout,
         ),
     )
 

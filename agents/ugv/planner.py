@@ -25,7 +25,13 @@ from agents.ugv.objective import (
     or_path,
     saturation,
 )
-from agents.ugv.rrt import build_rrt, distinct_candidates, rrt_tree_paths
+from agents.ugv.rrt import (
+    build_rrt,
+    distinct_candidates,
+    greedy_chain,
+    rrt_tree_paths,
+    with_chain,
+)
 from agents.ugv.tree import tree_gains
 from world.visibility import VisibilityTable, disk_offsets
 
@@ -39,6 +45,7 @@ class PlannerParams:
     rrt_edge: float = 4.0
     rate: float = 0.02
     l_max: float = 1.0
+    rollout: bool = False  # beyond the paper: add a greedy rollout to every RRT's candidates
 
     def __post_init__(self) -> None:
         if not 1 <= self.tp <= self.tq <= MAX_TQ:
@@ -71,8 +78,15 @@ class PlannerMap:
         return self.free_rc[np.asarray(rows, dtype=np.int64)]
 
 
-def grow_tree(pm: PlannerMap, root: int, params: PlannerParams, rng: np.random.Generator):
-    """An RRT rooted at `root`: (nodes, parent, paths (n, tq), length); path 0 is staying put."""
+def grow_tree(
+    pm: PlannerMap,
+    root: int,
+    params: PlannerParams,
+    rng: np.random.Generator,
+    l0: np.ndarray | None = None,
+):
+    """An RRT rooted at `root`: (nodes, parent, paths (n, tq), length); path 0 is staying put.
+    With `params.rollout` and the believed latency `l0`, a greedy rollout hangs from the root."""
     samples = rng.integers(0, pm.n_free, size=20 * params.rrt_nodes)
     nodes, parent = build_rrt(
         root,
@@ -85,6 +99,13 @@ def grow_tree(pm: PlannerMap, root: int, params: PlannerParams, rng: np.random.G
         pm.offset_k,
         pm.reach,
     )
+    if params.rollout and l0 is not None:
+        vis_ptr, vis_idx = pm.sight.arrays[1:3]
+        chain = greedy_chain(
+            root, params.tq, l0, params.rate, params.l_max, pm.free_rc, pm.free_index_grid,
+            vis_ptr, vis_idx,
+        )  # fmt: skip
+        nodes, parent = with_chain(nodes, parent, chain)
     paths, length = rrt_tree_paths(nodes, parent, params.tq, pm.free_rc, pm.free_index_grid)
     return nodes, parent, paths, length
 
@@ -125,6 +146,8 @@ def _simulate_all(
     l_max,
     sat,
     max_step,
+    l0,
+    rollout,
 ):
     """Every simulation (in parallel: they are independent, so results do not depend on the
     thread count): RRTs from x[s], greedy assignment in the order orders[s]. Returns the paths
@@ -152,6 +175,11 @@ def _simulate_all(
                 offset_k,
                 reach,
             )
+            if rollout:
+                chain = greedy_chain(
+                    x[s, j], tq, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx
+                )
+                nodes, parent = with_chain(nodes, parent, chain)
             paths, length = rrt_tree_paths(nodes, parent, tq, free_rc, grid_index)
             gains = tree_gains(
                 nodes,
@@ -216,6 +244,7 @@ def simulate(
     horizon: tuple,
     params: PlannerParams,
     rng: np.random.Generator,
+    l0: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The paper's simulate, for each row of sampled positions xs (I, N): RRTs from the sampled
     positions, then in a random robot order each robot greedily gets the path that lowers the
@@ -241,6 +270,8 @@ def simulate(
         prefix[:, params.tq].copy(),
         *horizon[1:],
         pm.sight.max_step,
+        np.zeros(pm.n_free) if l0 is None else l0,
+        params.rollout and l0 is not None,
     )
 
 
@@ -275,10 +306,11 @@ def find_best_path(
     horizon: tuple,
     params: PlannerParams,
     rng: np.random.Generator,
+    l0: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float]:
     """The robot's own RRT from its true position; the path of length tq that lowers the
     objective most on average over the simulations. Returns (positions (tq,), mean gain)."""
-    nodes, parent, paths, length = grow_tree(pm, root, params, rng)
+    nodes, parent, paths, length = grow_tree(pm, root, params, rng, l0)
     costs = np.stack([base_costs(b, *horizon) for b in bases])
     prefix, tq, rate, l_max, sat = horizon
     gains = tree_gains(
@@ -331,11 +363,11 @@ def plan_round(
     root = int(position_belief[me, 0])
     if alone:
         empty = np.zeros((1, pm.n_free), dtype=np.uint64)
-        path, gain = find_best_path(pm, root, empty, horizon, params, rng)
+        path, gain = find_best_path(pm, root, empty, horizon, params, rng, l0)
         return RoundResult(path, gain, None, None)
     xs = np.stack([sample(position_belief, rng) for _ in range(params.simulations)])
-    positions, bases = simulate(pm, xs, me, horizon, params, rng)
+    positions, bases = simulate(pm, xs, me, horizon, params, rng, l0)
     expected = update_latency(bases, l0, params)
     particles = update_position(positions, n_particles, params.tp, rng)
-    path, gain = find_best_path(pm, root, bases, horizon, params, rng)
+    path, gain = find_best_path(pm, root, bases, horizon, params, rng, l0)
     return RoundResult(path, gain, particles, expected)

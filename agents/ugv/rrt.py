@@ -142,3 +142,60 @@ def distinct_candidates(parent: np.ndarray, length: np.ndarray, tq: int) -> np.n
     keep = np.ones(len(parent), dtype=bool)
     keep[1:] = length[parent[1:]] < tq
     return keep
+
+
+@njit(cache=True)
+def _view_value(cell, k, l0, seen_at, rate, l_max, vis_ptr, vis_idx) -> float:
+    """Believed latency in view of `cell` at tick k of a rollout, given what it saw already."""
+    total = 0.0
+    for q in range(vis_ptr[cell], vis_ptr[cell + 1]):
+        c = vis_idx[q]
+        v = l0[c] + rate * k if seen_at[c] < 0 else rate * (k - seen_at[c])
+        total += min(v, l_max)
+    return total
+
+
+@njit(cache=True)
+def greedy_chain(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx):
+    """A greedy rollout from `root` (beyond the paper): up to `steps` unit moves, each to the
+    4-neighbour whose view then holds the most believed latency (`l0` grown by `rate`; a cell
+    seen earlier in the rollout counts only what it regrew since), ties to the first of north,
+    south, east, west. It stops where standing still would see as much. Returns table rows."""
+    rows, cols = grid_index.shape
+    seen_at = np.full(l0.shape[0], -1, dtype=np.int64)
+    for q in range(vis_ptr[root], vis_ptr[root + 1]):
+        seen_at[vis_idx[q]] = 0
+    chain = np.empty(steps, dtype=np.int64)
+    here = root
+    for k in range(1, steps + 1):
+        best = here
+        best_value = _view_value(here, k, l0, seen_at, rate, l_max, vis_ptr, vis_idx)
+        r, c = free_rc[here, 0], free_rc[here, 1]
+        for dr, dc in ((-1, 0), (1, 0), (0, 1), (0, -1)):
+            nr, nc = r + dr, c + dc
+            if 0 <= nr < rows and 0 <= nc < cols and grid_index[nr, nc] >= 0:
+                b = grid_index[nr, nc]
+                value = _view_value(b, k, l0, seen_at, rate, l_max, vis_ptr, vis_idx)
+                if value > best_value:
+                    best, best_value = b, value
+        if best == here:
+            return chain[: k - 1]
+        here = best
+        chain[k - 1] = here
+        for q in range(vis_ptr[here], vis_ptr[here + 1]):
+            seen_at[vis_idx[q]] = k
+    return chain
+
+
+@njit(cache=True)
+def with_chain(nodes, parent, chain):
+    """The tree with `chain` hung from its root as a path of unit edges (appended nodes)."""
+    n, m = nodes.shape[0], chain.shape[0]
+    out_nodes = np.empty(n + m, dtype=np.int64)
+    out_parent = np.empty(n + m, dtype=np.int64)
+    out_nodes[:n] = nodes
+    out_parent[:n] = parent
+    for i in range(m):
+        out_nodes[n + i] = chain[i]
+        out_parent[n + i] = 0 if i == 0 else n + i - 1
+    return out_nodes, out_parent

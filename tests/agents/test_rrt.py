@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.ugv.planner import PlannerMap, PlannerParams, grow_rrt
-from agents.ugv.rrt import build_rrt, edge_walk
+from agents.ugv.rrt import build_rrt, edge_walk, greedy_chain, rrt_tree_paths, with_chain
 from world.maps import random_map
 from world.visibility import VisibilityTable, reference_visible_mask
 
@@ -42,3 +42,65 @@ def test_edge_walk_steps_through_corners_row_first():
     assert out[:n].tolist() == [[1, 0], [1, 1], [2, 1], [2, 2]]
     n = edge_walk(3, 3, 3, 0, out)
     assert out[:n].tolist() == [[3, 2], [3, 1], [3, 0]]
+
+
+def _reference_chain(table, free_rc, grid_index, root, steps, l0, rate, l_max):
+    """greedy_chain by hand, from the visibility table's own masks (not the planner's lists)."""
+    rows, cols = grid_index.shape
+    seen_at = {}
+
+    def view(cell, k):
+        total = 0.0
+        for r, c in zip(*np.nonzero(table.mask(tuple(free_rc[cell]))), strict=True):
+            i = grid_index[r, c]
+            v = l0[i] + rate * k if i not in seen_at else rate * (k - seen_at[i])
+            total += min(v, l_max)
+        return total
+
+    def see(cell, k):
+        for r, c in zip(*np.nonzero(table.mask(tuple(free_rc[cell]))), strict=True):
+            seen_at[grid_index[r, c]] = k
+
+    see(root, 0)
+    here, chain = root, []
+    for k in range(1, steps + 1):
+        options = [here]
+        r, c = free_rc[here]
+        for dr, dc in ((-1, 0), (1, 0), (0, 1), (0, -1)):
+            if 0 <= r + dr < rows and 0 <= c + dc < cols and grid_index[r + dr, c + dc] >= 0:
+                options.append(grid_index[r + dr, c + dc])
+        values = [view(o, k) for o in options]
+        best = options[int(np.argmax(values))]  # the first of equals: standing still
+        if best == here:
+            break
+        here = best
+        chain.append(here)
+        see(here, k)
+    return chain
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31), steps=st.integers(1, 30), rate=st.sampled_from([0.02, 0.1]))
+def test_greedy_chain_matches_its_definition(seed, steps, rate):
+    rng = np.random.default_rng(seed)
+    occ = random_map(20, 20, 4, (2, 6), rng)
+    table = VisibilityTable.build(occ, 3.5)
+    pm = PlannerMap(table, 4.0)
+    l0 = np.round(rng.random(pm.n_free), 2)  # ties happen, and must go the same way
+    root = int(rng.integers(pm.n_free))
+    vis_ptr, vis_idx = pm.sight.arrays[1:3]
+    chain = greedy_chain(root, steps, l0, rate, 1.0, pm.free_rc, pm.free_index_grid,
+                         vis_ptr, vis_idx)  # fmt: skip
+    expected = _reference_chain(table, pm.free_rc, pm.free_index_grid, root, steps, l0, rate, 1.0)
+    assert chain.tolist() == expected
+    cells = pm.free_rc[np.concatenate([[root], chain])]
+    assert (np.abs(np.diff(cells, axis=0)).sum(axis=1) == 1).all()  # unit moves, never a stay
+    nodes, parent = build_rrt(root, rng.integers(0, pm.n_free, 400), 20, 4.0, pm.free_rc,
+                              pm.free_index_grid, pm.edge_masks, pm.offset_k, pm.reach)  # fmt: skip
+    more_nodes, more_parent = with_chain(nodes, parent, chain)
+    assert (more_nodes[: len(nodes)] == nodes).all() and (more_parent[: len(nodes)] == parent).all()
+    assert (more_parent < np.arange(len(more_nodes))).all()  # parents come before children
+    paths, length = rrt_tree_paths(more_nodes, more_parent, steps, pm.free_rc, pm.free_index_grid)
+    if len(chain):
+        assert paths[-1, : len(chain)].tolist() == chain.tolist()  # the rollout is a candidate
+        assert length[-1] == len(chain)

@@ -42,9 +42,8 @@ def test_tree_gains_equal_path_gains(pm, seed, tq, sims, rate):
             bases[s, touched[:n]] |= visits[touched[:n]]
             visits[:] = 0
     costs = np.stack([base_costs(b, *horizon) for b in bases])
-    nodes, parent, paths, length = grow_tree(
-        pm, int(rng.integers(pm.n_free)), PlannerParams(tp=1, tq=tq), rng
-    )
+    params = PlannerParams(tp=1, tq=tq, rollout=True)  # the greedy rollout hangs from the root
+    nodes, parent, paths, length = grow_tree(pm, int(rng.integers(pm.n_free)), params, rng, l0)
     got = tree_gains(
         nodes,
         parent,
