@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Protocol
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
 
 from comms.messages import Command, Observation, Telemetry
+from world.visibility import VisibilityTable
 
 
 class Agent(Protocol):
@@ -16,6 +20,20 @@ class Agent(Protocol):
     def step(self, obs: Observation) -> Command: ...
 
     def telemetry(self) -> Telemetry: ...
+
+
+@dataclass(frozen=True, eq=False)
+class UGVContext:
+    """What a UGV planner is built from: `factory(ctx, rng) -> Agent` for a plug-in planner
+    (scenario key `ugv.planner = "module:factory"`). All of it is common knowledge: the map, the
+    team's start, the scenario. Nothing here is the truth of a running world."""
+
+    name: str  # "ugv-<index>": the name its commands must carry
+    index: int
+    occupancy: np.ndarray  # (rows, cols) bool, True = blocked
+    table: VisibilityTable  # exact visibility at ugv.vis_range: table.mask((r, c)) -> bool grid
+    ugv_starts: np.ndarray  # (N, 2) every UGV's start cell (row, col), this one's included
+    scenario: Any  # the whole deploy.config.Scenario, e.g. scenario.ugv.tq, scenario.latency.rate
 
 
 def ugv_name(index: int) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import shutil
 import subprocess
 import sys
@@ -22,6 +23,7 @@ from deploy.config import (
     resolve_path,
     start_positions,
 )
+from deploy.plugins import is_plugin, load_factory
 from world.maps import MapError
 
 DEFAULT_SCENARIO = "paper-ugv"
@@ -113,6 +115,10 @@ def _ugv_text(sc: Scenario) -> str:
 
 def _planner_text(sc: Scenario) -> str:
     ugv = sc.ugv
+    if is_plugin(ugv.planner):
+        factory = load_factory(sc)  # a planner that cannot be imported fails the check here
+        where = getattr(inspect.getmodule(factory), "__file__", None) or "?"
+        return f"{ugv.planner}  (plug-in, from {where})"
     return (
         f"{ugv.planner}  tp {ugv.tp}  tq {ugv.tq}  simulations {ugv.simulations}  "
         f"rrt {ugv.rrt_nodes} nodes, edge {ugv.rrt_edge:g}  particles {ugv.particles}"

@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from comms.session import endpoint_address, free_port, loopback_endpoint
-from deploy.config import Scenario, with_changes
+from deploy.config import Scenario, ScenarioError, with_changes
 from deploy.local import run_id, run_inprocess
 from deploy.supervisor import Supervisor, SupervisorError, SupervisorParams
 
@@ -29,6 +29,8 @@ def warm_kernels(sc: Scenario, progress: bool = True) -> float:
         print("vpm: preparing kernels (compiled on the first run, then cached)...", flush=True)
     try:
         run_inprocess(with_changes(sc, {"ticks": 1}), None, progress=False, record=False)
+    except ScenarioError:
+        raise  # the scenario's own fault: the CLI prints it as one line, exit code 2
     except (OSError, ValueError) as exc:  # e.g. a missing checkpoint: every process would fail
         raise SupervisorError(f"the run cannot start: {exc}") from exc
     return time.perf_counter() - t0

@@ -21,6 +21,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from deploy.config import load_scenario
+from deploy.plugins import is_plugin
 
 PLANNERS = ("vpm", "vpm-t", "vpm-o")
 TQS = (10, 15, 20, 25, 30)
@@ -144,9 +145,15 @@ def write_outputs(out: Path, rows: list[dict]) -> None:
     plot(stats, out / "horizon.png")
 
 
+def _planners_in(stats) -> list[str]:
+    """The planners of `stats`: the paper's three in their order, then plug-ins as they came."""
+    seen = list(dict.fromkeys(p for p, _ in stats))
+    return [p for p in PLANNERS if p in seen] + [p for p in seen if p not in PLANNERS]
+
+
 def markdown_table(stats) -> str:
     tqs = sorted({tq for _, tq in stats})
-    planners = [p for p in PLANNERS if any(k[0] == p for k in stats)]
+    planners = _planners_in(stats)
     head = "| planner | " + " | ".join(f"tq={tq}" for tq in tqs) + " |"
     lines = [head, "|" + "---|" * (len(tqs) + 1)]
     for p in planners:
@@ -181,25 +188,28 @@ def plot(stats, path: Path) -> None:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     colours = {"vpm": "tab:blue", "vpm-t": "tab:green", "vpm-o": "tab:red"}
-    for p in PLANNERS:
+    others = iter(["tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:gray", "tab:olive"])
+    for p in _planners_in(stats):
         tqs = sorted(tq for q, tq in stats if q == p)
-        if not tqs:
-            continue
+        colour = colours.get(p) or next(others, "black")
         m = [stats[(p, tq)][0] for tq in tqs]
         ci = [0.0 if math.isnan(stats[(p, tq)][1]) else stats[(p, tq)][1] for tq in tqs]
-        ax.plot(tqs, m, "o-", color=colours[p], label=f"{p.upper()} (ours)")
+        label = f"{p.upper()} (ours)" if p in PAPER else p.rpartition(":")[2]
+        ax.plot(tqs, m, "o-", color=colour, label=label)
         ax.fill_between(
             tqs,
             [a - b for a, b in zip(m, ci, strict=True)],
             [a + b for a, b in zip(m, ci, strict=True)],
-            color=colours[p],
+            color=colour,
             alpha=0.2,
         )
+        if p not in PAPER:
+            continue
         ax.plot(
             sorted(PAPER[p]),
             [PAPER[p][k] for k in sorted(PAPER[p])],
             "--",
-            color=colours[p],
+            color=colour,
             alpha=0.7,
             label=f"{p.upper()} (paper)",
         )
@@ -238,10 +248,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     tqs = [int(v) for v in str(args.tq).split(",") if v]
     planners = [p for p in str(args.planners).split(",") if p]
-    bad = [p for p in planners if p not in PLANNERS]
+    bad = [p for p in planners if p not in PLANNERS and not is_plugin(p)]
     if bad:
         print(
-            f"vpm: error: --planners: unknown {bad}; expected some of {PLANNERS}", file=sys.stderr
+            f"vpm: error: --planners: unknown {bad}; expected some of {PLANNERS} "
+            "or plug-ins (module:factory)",
+            file=sys.stderr,
         )
         return 2
     rows = run_horizon(

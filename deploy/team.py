@@ -11,9 +11,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.base import UAV_NAME, Agent, ugv_index, ugv_name
+from agents.base import UAV_NAME, Agent, UGVContext, ugv_index, ugv_name
 from comms.radio import RadioParams
-from deploy.config import Scenario, build_map, resolve_path, start_positions
+from deploy.config import Scenario, ScenarioError, build_map, resolve_path, start_positions
+from deploy.plugins import is_plugin, load_factory
 from world.latency import LatencyParams
 from world.lockstep import Lockstep
 from world.sim import World, WorldParams
@@ -93,6 +94,8 @@ def make_agent(team: Team, name: str) -> Agent:
         raise ValueError(f"no agent {name!r} in this scenario (agents: {', '.join(team.names)})")
     rng = np.random.default_rng([sc.seed, 2, index])
     planner = sc.ugv.planner
+    if is_plugin(planner):
+        return _make_plugin(team, name, index, rng)
     if planner == "stay":
         from agents.ugv.simple import StayUGV
 
@@ -116,6 +119,21 @@ def make_agent(team: Team, name: str) -> Agent:
         initial_latency=sc.latency.initial_latency,
         planner_map=team.shared["planner_map"],
     )
+
+
+def _make_plugin(team: Team, name: str, index: int, rng: np.random.Generator) -> Agent:
+    """A plug-in planner's agent, checked for the interface every runner relies on."""
+    sc = team.scenario
+    ctx = UGVContext(name, index, team.occupancy, team.table, team.ugv_starts.copy(), sc)
+    agent = load_factory(sc)(ctx, rng)
+    missing = [a for a in ("step", "telemetry") if not callable(getattr(agent, a, None))]
+    if missing or getattr(agent, "name", None) != name:
+        what = f"no {' or '.join(missing)}()" if missing else f"name {getattr(agent, 'name', None)!r}"
+        raise ScenarioError(
+            f"{sc.source}: ugv.planner: {sc.ugv.planner!r} made an agent with {what}; "
+            f"it needs name == {name!r}, step(observation) and telemetry()"
+        )
+    return agent
 
 
 def _make_uav(team: Team) -> Agent:

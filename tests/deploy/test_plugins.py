@@ -1,0 +1,111 @@
+"""Plug-in UGV planners: `ugv.planner = "module:factory"`, in-process and distributed."""
+
+from __future__ import annotations
+
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from deploy.cli import main
+from deploy.config import ScenarioError, load_scenario
+from deploy.local import run_inprocess
+from deploy.team import build_team, make_agent
+
+EXAMPLE = "agents.ugv.examples:GreedyLatencyUGV"
+SMALL = ["map.rows=24", "map.cols=24", "map.obstacles=3", "ugv.count=3", "ticks=40"]
+
+# A user's planner in a module of their own: walks east until it cannot, then west, and so on.
+USER_MODULE = '''
+from comms.messages import Beacon, Command, Envelope, Telemetry
+from world.grid import apply_move
+
+EAST, WEST = 3, 4
+
+
+class Pendulum:
+    def __init__(self, ctx, rng):
+        self.name = ctx.name
+        self.occupancy = ctx.occupancy
+        self.move = EAST if rng.random() < 0.5 else WEST
+        self.tick = 0
+
+    def step(self, obs):
+        self.tick = obs.tick
+        if apply_move(self.occupancy, obs.position, self.move) == obs.position:
+            self.move = WEST if self.move == EAST else EAST
+        beacon = Envelope(self.name, obs.tick, Beacon(obs.position))
+        return Command(self.name, obs.tick, (self.move,), (beacon,))
+
+    def telemetry(self):
+        return Telemetry(self.name, self.tick)
+
+
+def nameless(ctx, rng):
+    agent = Pendulum(ctx, rng)
+    agent.name = "someone-else"
+    return agent
+'''
+
+
+@pytest.fixture
+def user_module(tmp_path, monkeypatch):
+    """`user_planner` importable here and in every process a run starts."""
+    (tmp_path / "user_planner.py").write_text(textwrap.dedent(USER_MODULE))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
+    yield "user_planner"
+    sys.modules.pop("user_planner", None)
+
+
+@pytest.mark.parametrize("spec", ["user.mod", "a:b:c", "1x:Y", "mod:", ":Y", "mod:a.b"])
+def test_malformed_specs_are_scenario_errors(spec, capsys):
+    assert main(["check", "paper-ugv", "--set", f'ugv.planner="{spec}"']) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "ugv.planner" in err and "module:factory" in err
+
+
+@pytest.mark.parametrize(
+    ("spec", "says"),
+    [("no_such_module_here:Planner", "cannot import"), ("agents.ugv.examples:Nope", "no callable")],
+)
+def test_unimportable_planner_fails_check_in_one_line(spec, says, capsys):
+    assert main(["check", "paper-ugv", "--set", f'ugv.planner="{spec}"']) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "ugv.planner" in err and says in err
+
+
+def test_check_names_the_plugin_and_its_file(capsys):
+    assert main(["check", "paper-ugv", "--set", f'ugv.planner="{EXAMPLE}"']) == 0
+    out = capsys.readouterr().out
+    assert "plug-in" in out and "examples.py" in out
+
+
+def test_agent_with_the_wrong_name_is_refused(user_module):
+    sc = load_scenario("paper-ugv", [*SMALL, f'ugv.planner="{user_module}:nameless"'])
+    with pytest.raises(ScenarioError, match="name == 'ugv-0'"):
+        make_agent(build_team(sc), "ugv-0")
+
+
+def test_example_planner_runs_deterministically_and_patrols():
+    sc = load_scenario("paper-ugv", [*SMALL, f'ugv.planner="{EXAMPLE}"', "uav.enabled=false"])
+    first = run_inprocess(sc, None, progress=False, record=False)
+    again = run_inprocess(sc, None, progress=False, record=False)
+    assert first["latency_per_tick"] == again["latency_per_tick"]
+    # It sees new ground: far below staying put (latency at l_max nearly everywhere unseen).
+    still = load_scenario("paper-ugv", [*SMALL, 'ugv.planner="stay"', "uav.enabled=false"])
+    stay = run_inprocess(still, None, progress=False, record=False)
+    assert first["avg_latency"] < stay["avg_latency"]
+
+
+@pytest.mark.timeout(240)
+def test_user_planner_distributed_equals_in_process(user_module, tmp_path):
+    from deploy.distributed import run_distributed
+
+    sc = load_scenario("paper-ugv", [*SMALL, f'ugv.planner="{user_module}:Pendulum"'])
+    local = run_inprocess(sc, None, progress=False, record=False)
+    dist = run_distributed(sc, tmp_path / "run", progress=False)
+    assert dist["latency_per_tick"] == local["latency_per_tick"]
+    assert dist["restarts"] == 0
+    assert np.isfinite(dist["avg_latency"])
