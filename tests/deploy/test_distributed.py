@@ -69,6 +69,7 @@ def launch(tmp_path):
             text=True,
             env=_env(),
             start_new_session=True,
+            preexec_fn=_like_a_terminal,
         )
         started.append((proc, out))
         return proc, out, endpoint
@@ -76,6 +77,13 @@ def launch(tmp_path):
     yield start
     for proc, out in started:
         _kill_run(proc, out)
+
+
+def _like_a_terminal() -> None:
+    """Ctrl-C as a user at a terminal sends it. A suite started in the background by a
+    non-interactive shell (`.ci/run &`) ignores SIGINT and SIGQUIT, and children inherit an
+    ignored signal: Python then never turns SIGINT into KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _sets(*sets: str) -> list[str]:
@@ -348,9 +356,7 @@ def test_signal_stops_every_process(launch, sig):
         time.sleep(0.1)
     time.sleep(1.0)
     os.kill(proc.pid, sig)
-    # The supervisor gives its children 3 s before SIGKILL; the bound is generous because a
-    # loaded CI machine once took over 10 s to tear everything down (not a speed test).
-    proc.wait(45)
+    proc.wait(45)  # the supervisor gives its children 3 s before SIGKILL; not a speed test
     assert proc.returncode == 130, proc.stderr.read()
     time.sleep(0.2)
     for p in procs:
