@@ -57,13 +57,12 @@ class Coordinator:
         self.sc = sc
         self.names = agent_names(sc)
         self.out_dir = out_dir
-        self.recorder = Recorder(
+        self.recorder = Recorder.for_scenario(
             out_dir / "run.rrd",
             run_id,
+            sc,
             occupancy,
             self.names,
-            sc.ugv.vis_range,
-            sc.uav.fov if sc.uav.enabled else None,
         )
         self.reports: dict[int, TickReport] = {}
         self.telemetry: dict[int, dict[str, Telemetry]] = {}

@@ -35,13 +35,12 @@ def run_inprocess(
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         if record:
-            recorder = Recorder(
+            recorder = Recorder.for_scenario(
                 out / "run.rrd",
                 run_id(sc, "inprocess"),
+                sc,
                 team.occupancy,
                 lock.names,
-                sc.ugv.vis_range,
-                sc.uav.fov if sc.uav.enabled else None,
             )
     per_tick: list[float] = []
     report = None

@@ -28,6 +28,24 @@ def latency_image(latency_q: np.ndarray, occupancy: np.ndarray) -> np.ndarray:
     return img
 
 
+def heatmap_image(
+    particles: np.ndarray, weights: np.ndarray, cell: int, shape: tuple[int, int]
+) -> np.ndarray:
+    """RGBA at map resolution of the sums of particle weights per coarse `cell` x `cell` square
+    (each of robot r's particles carries W_r); alpha up to 160 at the hottest square, 0 at none."""
+    rows, cols = shape
+    coarse = np.zeros((-(-rows // cell), -(-cols // cell)))
+    flat = np.asarray(particles).reshape(-1, 2) // cell
+    np.add.at(coarse, (flat[:, 0], flat[:, 1]), np.repeat(weights, particles.shape[1]))
+    top = coarse.max()
+    level = coarse / top if top > 0 else coarse
+    fine = np.kron(level, np.ones((cell, cell)))[:rows, :cols]
+    img = np.zeros((rows, cols, 4), dtype=np.uint8)
+    img[..., 0], img[..., 1] = 255, 120
+    img[..., 3] = np.round(160 * fine).astype(np.uint8)
+    return img
+
+
 def _centre(cells: np.ndarray) -> np.ndarray:
     """(row, col) cells to Rerun 2D points (x, y) at the cell centres."""
     cells = np.asarray(cells, dtype=np.float32).reshape(-1, 2)
@@ -56,18 +74,34 @@ class Recorder:
         names: Sequence[str],
         vis_range: float,
         fov: int | None,
+        heatmap_cell: int = 10,
     ) -> None:
         self.path = Path(path)
         self.occupancy = occupancy
         self.names = list(names)
         self.vis_range = vis_range
         self.fov = fov
-        self._trails: dict[int, list[np.ndarray]] = {}
+        self.heatmap_cell = heatmap_cell
+        self._trails: dict[int | str, list[np.ndarray]] = {}
         self._last: dict[str, bytes] = {}  # what each entity showed when last logged
         self.rec = rr.RecordingStream("vpm", recording_id=run_id)
         self.rec.save(str(self.path))
         self.rec.send_blueprint(self._blueprint())
         self._log_static()
+
+    @classmethod
+    def for_scenario(cls, path: str | Path, run_id: str, sc, occupancy: np.ndarray, names):
+        """The recorder of a run of scenario `sc` (both runners build it the same way)."""
+        uav = sc.uav if sc.uav.enabled else None
+        return cls(
+            path,
+            run_id,
+            occupancy,
+            names,
+            sc.ugv.vis_range,
+            uav.fov if uav else None,
+            uav.heatmap_cell if uav else 10,
+        )
 
     def _blueprint(self) -> rrb.Blueprint:
         return rrb.Blueprint(
@@ -129,6 +163,9 @@ class Recorder:
                 static=True,
             )
         rec.log("uav", rr.Points2D.from_fields(radii=0.9, colors=UAV_COLOUR), static=True)
+        rec.log(
+            "uav/trail", rr.LineStrips2D.from_fields(colors=UAV_COLOUR, radii=0.2), static=True
+        )
         if self.fov:
             rec.log(
                 "uav/fov",
@@ -199,21 +236,26 @@ class Recorder:
             out["uav"] = report.uav_position
         return out
 
+    def _log_trail(self, entity: str, centre: np.ndarray) -> None:
+        trail = self._trails.setdefault(entity, [])  # the last TRAIL_TICKS cells it stood on
+        trail.append(centre[0])
+        del trail[:-TRAIL_TICKS]
+        self.rec.log(f"{entity}/trail", rr.LineStrips2D.from_fields(strips=[np.array(trail)]))
+
     def _log_ugv(self, i: int, pos: np.ndarray) -> None:
         centre = _centre(pos)
         if not self._changed(f"ugv/{i}", centre):
             return
-        trail = self._trails.setdefault(i, [])  # the last TRAIL_TICKS cells it stood on
-        trail.append(centre[0])
-        del trail[:-TRAIL_TICKS]
         self.rec.log(f"ugv/{i}", rr.Points2D.from_fields(positions=centre))
-        self.rec.log(f"ugv/{i}/trail", rr.LineStrips2D.from_fields(strips=[np.array(trail)]))
+        self._log_trail(f"ugv/{i}", centre)
         self.rec.log(f"ugv/{i}/vision", rr.Ellipses2D.from_fields(centers=centre))
 
     def _log_uav(self, pos: tuple[int, int]) -> None:
-        if not self._changed("uav", np.asarray(pos)):
+        centre = _centre(np.array(pos))
+        if not self._changed("uav", centre):
             return
-        self.rec.log("uav", rr.Points2D.from_fields(positions=_centre(np.array(pos))))
+        self.rec.log("uav", rr.Points2D.from_fields(positions=centre))
+        self._log_trail("uav", centre)
         if self.fov:
             half = self.fov // 2
             self.rec.log(
@@ -231,9 +273,19 @@ class Recorder:
             if t.particles.size and self._changed(f"{base}/belief", t.particles):
                 points = _centre(t.particles.reshape(-1, 2))
                 self.rec.log(f"{base}/belief", rr.Points2D.from_fields(positions=points))
-        elif t.particles.size and self._changed("uav/particles", t.particles):
-            points = _centre(t.particles.reshape(-1, 2))
-            self.rec.log("uav/particles", rr.Points2D.from_fields(positions=points))
+        elif t.particles.size:
+            if self._changed("uav/particles", t.particles):
+                points = _centre(t.particles.reshape(-1, 2))
+                self.rec.log("uav/particles", rr.Points2D.from_fields(positions=points))
+            if t.weights.shape == t.particles.shape[:1]:
+                self._log_heatmap(t.particles, t.weights)
+
+    def _log_heatmap(self, particles: np.ndarray, weights: np.ndarray) -> None:
+        """The UAV's heatmap (DESIGN section 1: per coarse cell, the latency weights of the
+        particles in it), drawn over the map as translucent orange, brighter where hotter."""
+        heat = heatmap_image(particles, weights, self.heatmap_cell, self.occupancy.shape)
+        if self._changed("uav/heatmap", heat):
+            self.rec.log("uav/heatmap", rr.Image(heat, draw_order=-0.5))
 
     def close(self) -> None:
         self.rec.flush()

@@ -55,6 +55,8 @@ def test_inprocess_run_writes_summary_and_recording(tmp_path):
         "/ugv/0/trail",
         "/ugv/0/belief",
         "/uav/particles",
+        "/uav/heatmap",
+        "/uav/trail",
         "/metrics/avg_latency",
         "/metrics/belief_error",
     ):
