@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -294,18 +295,24 @@ def _path_figures(size: str, figures: tuple[float, float]) -> dict:
 
 def bench_planner(reference: bool = True) -> dict:
     from agents.ugv.planner import plan_round
-    from deploy.config import load_scenario
+    from deploy.config import load_scenario, with_changes
     from deploy.local import run_inprocess
 
     pm, params, belief, rng = _paper_planner(50, 10, 5, 5)
     l0 = rng.random(pm.n_free)
-    plan_round(pm, 0, belief, l0, params, rng)  # compile / load the cache
+    rolled = dataclasses.replace(params, rollout=True)
+    for p in (params, rolled):
+        plan_round(pm, 0, belief, l0, p, rng)  # compile / load the cache
     round_s = _best_of(lambda: plan_round(pm, 0, belief, l0, params, rng), 10)
     out = {
         "benchmark": "planner",
         "setup": "paper: 50x50, 10 obstacles, radius 5, 5 UGVs, tq=30, 10 simulations, "
-        "RRT 50 nodes, 10 particles",
+        "RRT 50 nodes, 10 particles; round and per-path figures with the paper's candidate set "
+        "(as the reference has it), episodes as shipped (greedy rollout on) and without it",
         "round_ms": round(round_s * 1e3, 2),
+        "round_ms_with_rollout": round(
+            _best_of(lambda: plan_round(pm, 0, belief, l0, rolled, rng), 10) * 1e3, 2
+        ),
         **_path_figures("50x50_r5", _us_per_path(pm, params, rng)),
     }
     if reference:
@@ -322,6 +329,9 @@ def bench_planner(reference: bool = True) -> dict:
     episode = run_inprocess(sc, None, progress=False, record=False)
     out["episode_s"] = episode["wall_s"]
     out["episode_avg_latency"] = round(episode["avg_latency"], 4)
+    plain = run_inprocess(with_changes(sc, {"ugv.rollout": False}), None, False, record=False)
+    out["episode_s_paper_candidates"] = plain["wall_s"]
+    out["episode_avg_latency_paper_candidates"] = round(plain["avg_latency"], 4)
     pm2, params2, _, rng2 = _paper_planner(120, 60, 15, 10)
     out.update(_path_figures("120x120_r15", _us_per_path(pm2, params2, rng2)))
     fig2 = load_scenario("paper-fig2", ["ticks=60"])

@@ -209,6 +209,8 @@ def _run(args: argparse.Namespace) -> int:
             summary = run_distributed(
                 sc, out, endpoint, args.rate, progress=progress, deadline_s=args.deadline
             )
+        except (ScenarioError, MapError):
+            raise  # one line and exit code 2, from main()
         except ValueError as e:
             print(f"vpm: error: --listen: {e}", file=sys.stderr)
             return 2

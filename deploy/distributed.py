@@ -10,6 +10,7 @@ from comms.session import endpoint_address, free_port, loopback_endpoint
 from deploy.config import Scenario, ScenarioError, with_changes
 from deploy.local import run_id, run_inprocess
 from deploy.supervisor import Supervisor, SupervisorError, SupervisorParams
+from world.maps import MapError
 
 __all__ = ["SupervisorError", "default_endpoint", "run_distributed"]
 
@@ -29,7 +30,7 @@ def warm_kernels(sc: Scenario, progress: bool = True) -> float:
         print("vpm: preparing kernels (compiled on the first run, then cached)...", flush=True)
     try:
         run_inprocess(with_changes(sc, {"ticks": 1}), None, progress=False, record=False)
-    except ScenarioError:
+    except (ScenarioError, MapError):
         raise  # the scenario's own fault: the CLI prints it as one line, exit code 2
     except (OSError, ValueError) as exc:  # e.g. a missing checkpoint: every process would fail
         raise SupervisorError(f"the run cannot start: {exc}") from exc

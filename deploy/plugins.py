@@ -10,6 +10,8 @@ directory (distributed runs start their processes in the directory `vpm` was sta
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 from collections.abc import Callable
 
 from deploy.config import PLUGIN_SPEC, Scenario, ScenarioError
@@ -20,12 +22,21 @@ def is_plugin(planner: str) -> bool:
     return bool(PLUGIN_SPEC.match(planner))
 
 
+def source_prefix(sc: Scenario) -> str:
+    """ "FILE: " for a scenario read from a file, "" for one built in code."""
+    return f"{sc.source}: " if sc.source else ""
+
+
 def load_factory(sc: Scenario) -> Callable:
     """Import the factory the scenario's `ugv.planner` names; a ScenarioError (one line naming
     the file, the key and what went wrong) if it cannot be imported or is not callable."""
     spec = sc.ugv.planner
     module_name, _, attr = spec.partition(":")
-    where = f"{sc.source}: " if sc.source else ""
+    where = source_prefix(sc)
+    # As `python -m` does for every process of a distributed run: the working directory first.
+    # (The `vpm` console script puts its own bin folder there instead.)
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.insert(0, os.getcwd())
     try:
         module = importlib.import_module(module_name)
     except Exception as e:  # an import runs arbitrary code: report whatever it raised

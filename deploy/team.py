@@ -7,6 +7,7 @@ they agree on every seed: the map from [seed, 0], the starts from [seed, 1], UGV
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,7 +15,7 @@ import numpy as np
 from agents.base import UAV_NAME, Agent, UGVContext, ugv_index, ugv_name
 from comms.radio import RadioParams
 from deploy.config import Scenario, ScenarioError, build_map, resolve_path, start_positions
-from deploy.plugins import is_plugin, load_factory
+from deploy.plugins import is_plugin, load_factory, source_prefix
 from world.latency import LatencyParams
 from world.lockstep import Lockstep
 from world.sim import World, WorldParams
@@ -124,13 +125,25 @@ def make_agent(team: Team, name: str) -> Agent:
 def _make_plugin(team: Team, name: str, index: int, rng: np.random.Generator) -> Agent:
     """A plug-in planner's agent, checked for the interface every runner relies on."""
     sc = team.scenario
-    ctx = UGVContext(name, index, team.occupancy, team.table, team.ugv_starts.copy(), sc)
-    agent = load_factory(sc)(ctx, rng)
+    where = f"{source_prefix(sc)}ugv.planner: {sc.ugv.planner!r}"
+    # Copies: a plug-in that writes into what it is given must not change the world's truth
+    # (in-process the world shares the team's arrays; in its own process it would not).
+    occupancy = team.occupancy.copy()
+    occupancy.flags.writeable = False
+    ctx = UGVContext(name, index, occupancy, copy.deepcopy(team.table), team.ugv_starts.copy(), sc)
+    factory = load_factory(sc)
+    try:
+        agent = factory(ctx, rng)
+    except Exception as e:  # user code: say whose and what, in one line
+        raise ScenarioError(
+            f"{where}: building {name} failed: {type(e).__name__}: {e} "
+            "(a factory is called as factory(ctx, rng))"
+        ) from e
     missing = [a for a in ("step", "telemetry") if not callable(getattr(agent, a, None))]
     if missing or getattr(agent, "name", None) != name:
         what = f"no {' or '.join(missing)}()" if missing else f"name {getattr(agent, 'name', None)!r}"
         raise ScenarioError(
-            f"{sc.source}: ugv.planner: {sc.ugv.planner!r} made an agent with {what}; "
+            f"{where} made an agent with {what}; "
             f"it needs name == {name!r}, step(observation) and telemetry()"
         )
     return agent

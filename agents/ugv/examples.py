@@ -44,7 +44,9 @@ class GreedyLatencyUGV:
         self._tick = t
         self.last_seen[self.table.mask(here)] = t  # what it sees now
         belief = self._belief(t + 1)  # after this tick's move
-        options = {apply_move(self.occupancy, here, m): m for m in range(len(DELTAS))}
+        options: dict[tuple[int, int], int] = {}
+        for m in range(len(DELTAS)):  # a blocked move lands on `here`: staying (0) keeps it
+            options.setdefault(apply_move(self.occupancy, here, m), m)
         scores = {cell: float(belief[self.table.mask(cell)].sum()) for cell in options}
         best = max(scores.values())
         ties = [cell for cell, score in scores.items() if score == best]

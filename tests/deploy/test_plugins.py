@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -40,6 +43,10 @@ class Pendulum:
 
     def telemetry(self):
         return Telemetry(self.name, self.tick)
+
+
+def one_argument(ctx):
+    return Pendulum(ctx, None)
 
 
 def nameless(ctx, rng):
@@ -109,3 +116,43 @@ def test_user_planner_distributed_equals_in_process(user_module, tmp_path):
     assert dist["latency_per_tick"] == local["latency_per_tick"]
     assert dist["restarts"] == 0
     assert np.isfinite(dist["avg_latency"])
+
+
+def test_factory_that_raises_is_one_scenario_error(user_module):
+    sc = load_scenario("paper-ugv", [*SMALL, f'ugv.planner="{user_module}:one_argument"'])
+    with pytest.raises(ScenarioError, match="building ugv-0 failed: TypeError") as info:
+        make_agent(build_team(sc), "ugv-0")
+    assert len(str(info.value).splitlines()) == 1
+
+
+def test_plugin_gets_copies_not_the_worlds_arrays():
+    from deploy.team import _make_plugin
+
+    team = build_team(load_scenario("paper-ugv", [*SMALL, f'ugv.planner="{EXAMPLE}"']))
+    agent = _make_plugin(team, "ugv-0", 0, np.random.default_rng(0))
+    assert agent.occupancy is not team.occupancy and not agent.occupancy.flags.writeable
+    assert agent.table is not team.table and agent.table.masks is not team.table.masks
+
+
+def _cli(cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    script = Path(sys.executable).with_name("vpm")
+    command = [str(script)] if script.exists() else [sys.executable, "-m", "deploy.cli"]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["RERUN_ANALYTICS"] = "0"
+    return subprocess.run(
+        [*command, *args], cwd=cwd, capture_output=True, text=True, timeout=120, env=env
+    )
+
+
+def test_module_in_the_working_directory_is_found_by_the_vpm_command(tmp_path):
+    (tmp_path / "my_planner_here.py").write_text(textwrap.dedent(USER_MODULE))
+    done = _cli(tmp_path, "check", "paper-ugv", "--set", 'ugv.planner="my_planner_here:Pendulum"')
+    assert done.returncode == 0, done.stderr
+    assert str(tmp_path / "my_planner_here.py") in done.stdout
+
+
+def test_distributed_run_with_a_bad_plugin_is_a_scenario_error(tmp_path):
+    done = _cli(tmp_path, "run", "--no-progress", "--out", str(tmp_path / "run"), "--set",
+                'ugv.planner="no_such_planner_module:P"')  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    assert "ugv.planner" in done.stderr and "--listen" not in done.stderr
