@@ -93,6 +93,16 @@ def cell_cost(
 
 
 @njit(cache=True)
+def cell_gain(base, bits, cost, c, prefix, tq, rate, l_max, sat) -> float:
+    """What seeing cell c on the ticks `bits` takes off its cost `cost` = cell_cost(base, c)."""
+    merged = base | bits
+    if merged == base:
+        return 0.0
+    r0 = first_unseen(merged, tq)
+    return cost - prefix[c, r0] - _after_first_sighting(merged, r0, tq, rate, l_max, sat)
+
+
+@njit(cache=True)
 def base_costs(base, prefix, tq, rate, l_max, sat) -> np.ndarray:
     out = np.empty(base.shape[0])
     for c in range(base.shape[0]):
@@ -196,14 +206,7 @@ def path_gain(
     gain = 0.0
     for q in range(n):
         c = touched[q]
-        merged = base[c] | visits[c]
-        if merged != base[c]:
-            r0 = first_unseen(merged, tq)
-            gain += (
-                base_cost[c]
-                - prefix[c, r0]
-                - _after_first_sighting(merged, r0, tq, rate, l_max, sat)
-            )
+        gain += cell_gain(base[c], visits[c], base_cost[c], c, prefix, tq, rate, l_max, sat)
         visits[c] = np.uint64(0)
     return gain
 
@@ -234,8 +237,7 @@ def add_path(
         merged = base[c] | visits[c]
         if merged != base[c]:
             base[c] = merged
-            r0 = first_unseen(merged, tq)
-            base_cost[c] = prefix[c, r0] + _after_first_sighting(merged, r0, tq, rate, l_max, sat)
+            base_cost[c] = cell_cost(merged, c, prefix, tq, rate, l_max, sat)
         visits[c] = np.uint64(0)
 
 

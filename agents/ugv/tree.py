@@ -14,18 +14,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from agents.ugv.objective import _after_first_sighting, first_unseen, run_bits
+from agents.ugv.objective import cell_gain, run_bits
 from world.sight import step_direction
-
-
-@njit(cache=True)
-def _cell_gain(base, bits, cost, prefix, c, tq, rate, l_max, sat):
-    """What seeing cell `c` on the ticks `bits`, with the team's `base`, takes off its cost."""
-    merged = base | bits
-    if merged == base:
-        return 0.0
-    r0 = first_unseen(merged, tq)
-    return cost - prefix[c, r0] - _after_first_sighting(merged, r0, tq, rate, l_max, sat)
 
 
 @njit(cache=True)
@@ -120,12 +110,12 @@ def tree_gains(
                         if bits != 0:
                             seen[c] |= bits
                             for i in range(sims):
-                                g = _cell_gain(
+                                g = cell_gain(
                                     bases[i, c],
                                     seen[c],
                                     costs[i, c],
-                                    prefix,
                                     c,
+                                    prefix,
                                     tq,
                                     rate,
                                     l_max,
@@ -146,8 +136,8 @@ def tree_gains(
                     c = vis_idx[qq]
                     final = seen[c] | run_bits(since[c], tq - 1)
                     for i in range(sims):
-                        g = _cell_gain(
-                            bases[i, c], final, costs[i, c], prefix, c, tq, rate, l_max, sat
+                        g = cell_gain(
+                            bases[i, c], final, costs[i, c], c, prefix, tq, rate, l_max, sat
                         )
                         acc += g - cur[i, c]
                 gains[node] = acc / sims
