@@ -59,6 +59,26 @@ def inprocess_tick_s(sc: Scenario) -> list[float]:
     return out
 
 
+def _start_echoes(args: list[str], names: list[str], ticks: int) -> list[subprocess.Popen]:
+    """One `python -m deploy.bench_transport ARGS NAME TICKS` echo process per name."""
+    return [
+        subprocess.Popen(
+            [sys.executable, "-m", "deploy.bench_transport", *args, name, str(ticks)],
+            start_new_session=True,
+        )
+        for name in names
+    ]
+
+
+def _reap(procs: list[subprocess.Popen]) -> None:
+    """Wait briefly for each echo process to finish its ticks; kill any that does not."""
+    for proc in procs:
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
 def bare_lockstep_tick_s(agents: int = 11, ticks: int = 300) -> list[float]:
     """Lockstep with no world: tiny observations out to `agents` processes, their answers back.
 
@@ -73,22 +93,7 @@ def bare_lockstep_tick_s(agents: int = 11, ticks: int = 300) -> list[float]:
         commands = Receiver(session, keys.all_cmd, Command)
         out = {n: Sender(session, keys.obs(n)) for n in names}
         try:
-            for name in names:
-                procs.append(
-                    subprocess.Popen(
-                        [
-                            sys.executable,
-                            "-m",
-                            "deploy.bench_transport",
-                            "--echo",
-                            endpoint,
-                            run,
-                            name,
-                            str(ticks),
-                        ],  # fmt: skip
-                        start_new_session=True,
-                    )
-                )
+            procs += _start_echoes(["--echo", endpoint, run], names, ticks)
             if presence.wait_for(names, 60):
                 raise RuntimeError("the echo processes did not come up")
             times = []
@@ -105,11 +110,7 @@ def bare_lockstep_tick_s(agents: int = 11, ticks: int = 300) -> list[float]:
                 times.append(time.perf_counter() - t0)
         finally:
             presence.close()
-            for proc in procs:
-                try:
-                    proc.wait(5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+            _reap(procs)
     return times
 
 
@@ -128,14 +129,7 @@ def raw_lockstep_tick_s(agents: int = 11, ticks: int = 300) -> list[float]:
         answers = session.declare_subscriber("bench/raw/cmd/*", zenoh.handlers.FifoChannel(4096))
         pubs = [session.declare_publisher(f"bench/raw/obs/{n}") for n in names]
         try:
-            for name in names:
-                procs.append(
-                    subprocess.Popen(
-                        [sys.executable, "-m", "deploy.bench_transport", "--raw-echo", endpoint,
-                         name, str(ticks)],
-                        start_new_session=True,
-                    )  # fmt: skip
-                )
+            procs += _start_echoes(["--raw-echo", endpoint], names, ticks)
             seen: set[str] = set()
             deadline = time.monotonic() + 60
             while len(seen) < agents:
@@ -155,11 +149,7 @@ def raw_lockstep_tick_s(agents: int = 11, ticks: int = 300) -> list[float]:
                     answers.recv()
                 times.append(time.perf_counter() - t0)
         finally:
-            for proc in procs:
-                try:
-                    proc.wait(5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+            _reap(procs)
     return times
 
 
