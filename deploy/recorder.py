@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agents.uav.lpf import weight_heatmap
 from comms.messages import Telemetry, TickReport
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
@@ -34,9 +35,7 @@ def heatmap_image(
     """RGBA at map resolution of the sums of particle weights per coarse `cell` x `cell` square
     (each of robot r's particles carries W_r); alpha up to 160 at the hottest square, 0 at none."""
     rows, cols = shape
-    coarse = np.zeros((-(-rows // cell), -(-cols // cell)))
-    flat = np.asarray(particles).reshape(-1, 2) // cell
-    np.add.at(coarse, (flat[:, 0], flat[:, 1]), np.repeat(weights, particles.shape[1]))
+    coarse = weight_heatmap(particles, weights, shape, cell)
     top = coarse.max()
     level = coarse / top if top > 0 else coarse
     fine = np.kron(level, np.ones((cell, cell)))[:rows, :cols]

@@ -60,6 +60,15 @@ def heatmap_shape(shape: tuple[int, int], cell: int) -> tuple[int, int]:
     return -(-shape[0] // cell), -(-shape[1] // cell)
 
 
+def weight_heatmap(
+    particles: np.ndarray, weights: np.ndarray, shape: tuple[int, int], cell: int
+) -> np.ndarray:
+    """The heatmap's weight sums alone (no UAV mark), from particles (R, P, 2) and weights (R,)."""
+    out = np.zeros(heatmap_shape(shape, cell))
+    _heatmap_numpy(particles, weights, cell, out)
+    return out
+
+
 # --- numba kernels -----------------------------------------------------------------------------
 
 
