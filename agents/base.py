@@ -33,7 +33,7 @@ class UGVContext:
     occupancy: np.ndarray  # (rows, cols) bool, True = blocked
     table: VisibilityTable  # exact visibility at ugv.vis_range: table.mask((r, c)) -> bool grid
     ugv_starts: np.ndarray  # (N, 2) every UGV's start cell (row, col), this one's included
-    scenario: Any  # the whole deploy.config.Scenario, e.g. scenario.ugv.tq, scenario.latency.rate
+    scenario: Any  # the whole deploy.scenario.config.Scenario, e.g. scenario.ugv.tq, scenario.latency.rate
 
 
 def ugv_name(index: int) -> str:

@@ -1,7 +1,7 @@
 """One agent in its own OS process: the lockstep loop around an already-built Agent.
 
 It waits for its observation, steps the agent, and answers with the command and then telemetry.
-It knows nothing of Zenoh or scenarios: the entry module (deploy/agent_main.py) builds the agent and
+It knows nothing of Zenoh or scenarios: the entry module (deploy/runtime/agent_main.py) builds the agent and
 the link. A fresh process (a restart) takes whatever tick the world is at; afterwards it takes only
 newer ticks, and never one past the end of the run, so a forged far-future observation cannot
 derail it.

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.config import (
+from deploy.scenario.config import (
     Scenario,
     ScenarioError,
     build_map,
@@ -23,7 +23,7 @@ from deploy.config import (
     resolve_path,
     start_positions,
 )
-from deploy.plugins import is_plugin, load_factory
+from deploy.scenario.plugins import is_plugin, load_factory
 from world.maps import MapError
 
 DEFAULT_SCENARIO = "paper-ugv"
@@ -151,7 +151,7 @@ def _render_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _render(args: argparse.Namespace) -> int:
-    from deploy.render import render_scenario  # matplotlib only when drawing
+    from deploy.output.render import render_scenario  # matplotlib only when drawing
 
     print(render_scenario(_load(args), args.out))
     return 0
@@ -192,12 +192,12 @@ def _run(args: argparse.Namespace) -> int:
     )
     progress = not args.no_progress
     if args.inprocess:
-        from deploy.local import run_inprocess
+        from deploy.runtime.local import run_inprocess
 
         print(f"vpm: running {sc.name} (seed {sc.seed}, {sc.ticks} ticks) in-process", flush=True)
         summary = run_inprocess(sc, out, progress=progress)
     else:
-        from deploy.distributed import SupervisorError, default_endpoint, run_distributed
+        from deploy.runtime.distributed import SupervisorError, default_endpoint, run_distributed
 
         endpoint = args.listen or default_endpoint()
         print(
@@ -258,7 +258,7 @@ def _replay(args: argparse.Namespace) -> int:
 
 # --- experiment, train-uav: modules written elsewhere, imported only when asked for ---------------
 
-EXPERIMENTS = {"horizon": "deploy.experiment_horizon", "uav": "deploy.experiment_uav"}
+EXPERIMENTS = {"horizon": "deploy.experiments.horizon", "uav": "deploy.experiments.uav"}
 
 
 def _delegate(module_name: str, prog: str, argv: Sequence[str]) -> int:
@@ -299,7 +299,7 @@ def _train_uav_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _train_uav(args: argparse.Namespace) -> int:
-    return _delegate("deploy.train_uav", "vpm train-uav", args.args)
+    return _delegate("deploy.experiments.train_uav", "vpm train-uav", args.args)
 
 
 # --- bench ----------------------------------------------------------------------------------------
@@ -345,7 +345,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run one subcommand; a bad scenario or map prints one line and returns 2."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["train-uav"]:  # its --help is the module's, not ours
-        return _delegate("deploy.train_uav", "vpm train-uav", argv[1:])
+        return _delegate("deploy.experiments.train_uav", "vpm train-uav", argv[1:])
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # argparse's own usage errors and --help

@@ -8,9 +8,9 @@ import pytest
 from agents.ugv.agent import LatencyBelief, VPMAgent, ugv_params
 from agents.ugv.planner import PlannerMap, PlannerParams, plan_round
 from comms.messages import Beacon, Envelope, Observation
-from deploy.config import load_scenario
-from deploy.local import run_inprocess
-from deploy.team import build_team, latency_params
+from deploy.runtime.local import run_inprocess
+from deploy.scenario.config import load_scenario
+from deploy.scenario.team import build_team, latency_params
 
 
 def small(planner="vpm", obstacles=4, **sets):
@@ -46,7 +46,7 @@ def _spy_beliefs(walker_seed: int) -> list:
     """A VPM UGV held at (1, 1) while its teammate random-walks from (28, 28), out of range."""
     from agents.ugv.simple import RandomWalkUGV
     from comms.messages import Command
-    from deploy.team import make_lockstep
+    from deploy.scenario.team import make_lockstep
 
     sc = small("random", obstacles=0, **{"ugv.count": 2, "ugv.start": "[[1, 1], [28, 28]]"})
     team = build_team(sc)

@@ -99,9 +99,9 @@ def _fake_module(monkeypatch, name: str, seen: dict) -> None:
 @pytest.mark.parametrize(
     ("argv", "module"),
     [
-        (["experiment", "horizon", "--seeds", "4"], "deploy.experiment_horizon"),
-        (["experiment", "uav", "--seeds", "4"], "deploy.experiment_uav"),
-        (["train-uav", "--seeds", "4"], "deploy.train_uav"),
+        (["experiment", "horizon", "--seeds", "4"], "deploy.experiments.horizon"),
+        (["experiment", "uav", "--seeds", "4"], "deploy.experiments.uav"),
+        (["train-uav", "--seeds", "4"], "deploy.experiments.train_uav"),
     ],
 )
 def test_lazy_commands_dispatch(monkeypatch, argv, module):

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.config import (
+from deploy.scenario.config import (
     LatencyConfig,
     MapConfig,
     RadioConfig,

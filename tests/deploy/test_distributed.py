@@ -19,8 +19,8 @@ import pytest
 import zenoh
 
 from comms.messages import BadMessage, Command, Observation, TickReport, decode, encode
-from deploy.config import load_scenario
-from deploy.local import run_inprocess
+from deploy.runtime.local import run_inprocess
+from deploy.scenario.config import load_scenario
 
 QUICK = ['ugv.planner="random"', 'uav.policy="greedy"', "ticks=60"]
 RUN = "vpm/*"  # every run's keys start vpm/<run>/
@@ -383,7 +383,7 @@ def test_busy_endpoint_fails_clearly(tmp_path):
 def test_world_waits_for_everyone_then_gives_up():
     from comms.keys import Keys
     from comms.session import free_port, loopback_endpoint, open_router
-    from deploy.team import build_team, make_lockstep
+    from deploy.scenario.team import build_team, make_lockstep
     from world.server import ServerError, ServerParams, WorldServer
 
     lock = make_lockstep(build_team(load_scenario("paper-ugv", QUICK)))
@@ -397,7 +397,7 @@ def test_world_waits_for_everyone_then_gives_up():
 
 @pytest.mark.timeout(300)
 def test_bench_transport_smoke():
-    from deploy.bench_transport import bench_transport
+    from deploy.bench.transport import bench_transport
 
     figures = bench_transport(overhead_ticks=20, episode_ticks=20)
     assert figures["same_latency"] is True
@@ -416,7 +416,7 @@ def test_bench_transport_smoke():
 def test_agent_that_keeps_crashing_fails_the_run(tmp_path, monkeypatch):
     import shutil
 
-    import deploy.distributed as distributed
+    import deploy.runtime.distributed as distributed
     from agents.uav.policies import DEFAULT_CHECKPOINT
 
     checkpoint = tmp_path / "ppo.pt"
@@ -438,7 +438,7 @@ def test_agent_that_keeps_crashing_fails_the_run(tmp_path, monkeypatch):
 
 @pytest.mark.timeout(60)
 def test_a_run_that_cannot_start_fails_before_spawning(tmp_path):
-    from deploy.distributed import SupervisorError, run_distributed
+    from deploy.runtime.distributed import SupervisorError, run_distributed
 
     sc = load_scenario(
         "paper-ugv", [*QUICK, 'uav.policy="ppo"', f'uav.checkpoint="{tmp_path}/none.pt"']

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from deploy.config import load_scenario
-from deploy.local import run_inprocess
+from deploy.runtime.local import run_inprocess
+from deploy.scenario.config import load_scenario
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from deploy.cli import main
-from deploy.config import ScenarioError, load_scenario
-from deploy.local import run_inprocess
-from deploy.team import build_team, make_agent
+from deploy.runtime.local import run_inprocess
+from deploy.scenario.config import ScenarioError, load_scenario
+from deploy.scenario.team import build_team, make_agent
 
 EXAMPLE = "agents.ugv.examples:GreedyLatencyUGV"
 SMALL = ["map.rows=24", "map.cols=24", "map.obstacles=3", "ugv.count=3", "ticks=40"]
@@ -108,7 +108,7 @@ def test_example_planner_runs_deterministically_and_patrols():
 
 @pytest.mark.timeout(240)
 def test_user_planner_distributed_equals_in_process(user_module, tmp_path):
-    from deploy.distributed import run_distributed
+    from deploy.runtime.distributed import run_distributed
 
     sc = load_scenario("paper-ugv", [*SMALL, f'ugv.planner="{user_module}:Pendulum"'])
     local = run_inprocess(sc, None, progress=False, record=False)
@@ -126,7 +126,7 @@ def test_factory_that_raises_is_one_scenario_error(user_module):
 
 
 def test_plugin_gets_copies_not_the_worlds_arrays():
-    from deploy.team import _make_plugin
+    from deploy.scenario.team import _make_plugin
 
     team = build_team(load_scenario("paper-ugv", [*SMALL, f'ugv.planner="{EXAMPLE}"']))
     agent = _make_plugin(team, "ugv-0", 0, np.random.default_rng(0))

@@ -10,7 +10,7 @@ import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-from deploy.config import SCENARIO_DIR, build_map, load_scenario, start_positions  # noqa: E402
+from deploy.scenario.config import SCENARIO_DIR, build_map, load_scenario, start_positions  # noqa: E402
 
 SCENARIO_FILES = sorted(SCENARIO_DIR.glob("*.toml"))
 SMALL_CELLS = 100 * 100  # render only maps up to this size, to keep the suite quick
@@ -32,7 +32,7 @@ def test_scenario_smoke(path: Path, tmp_path: Path):
     assert not occupancy[ugvs[:, 0], ugvs[:, 1]].any()
     assert (uav is None) == (not sc.uav.enabled)
     if occupancy.size <= SMALL_CELLS:
-        from deploy.render import render_scenario
+        from deploy.output.render import render_scenario
 
         out = render_scenario(sc, tmp_path / f"{sc.name}.png")
         assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -45,7 +45,7 @@ def test_scenario_map_is_reproducible(path: Path):
 
 
 def test_render_state_draws_paths_and_uav(tmp_path: Path):
-    from deploy.render import render_state
+    from deploy.output.render import render_state
 
     occupancy = np.zeros((20, 30), dtype=bool)
     occupancy[5:9, 10:14] = True

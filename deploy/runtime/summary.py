@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from comms.messages import TickReport
-from deploy.config import Scenario, scenario_to_dict
+from deploy.scenario.config import Scenario, scenario_to_dict
 
 
 def make_summary(

@@ -26,10 +26,10 @@ from comms.keys import WORLD, Keys
 from comms.messages import Command, Observation, decode, encode
 from comms.session import open_client, open_router
 from comms.transport import AgentLink, Presence, Receiver, Sender
-from deploy.config import Scenario, load_scenario, with_changes
-from deploy.distributed import default_endpoint, run_distributed
-from deploy.local import run_inprocess
-from deploy.team import build_team, make_agent, make_lockstep
+from deploy.runtime.distributed import default_endpoint, run_distributed
+from deploy.runtime.local import run_inprocess
+from deploy.scenario.config import Scenario, load_scenario, with_changes
+from deploy.scenario.team import build_team, make_agent, make_lockstep
 
 BARE_LOCKSTEP_MS = 1.0  # API-NOTES, measured on this machine
 TARGETS = {"wall_ratio": 1.5, "overhead_ms_11_processes": 2.0, "startup_s": 5.0}
@@ -43,7 +43,7 @@ def _planner_available(sc: Scenario) -> Scenario:
 
 
 def inprocess_tick_s(sc: Scenario) -> list[float]:
-    """Wall time of each tick of the in-process loop (deploy.local's loop, timed, no recording)."""
+    """Wall time of each tick of the in-process loop (deploy.runtime.local's loop, timed, no recording)."""
     team = build_team(sc)
     lock = make_lockstep(team)
     agents = {name: make_agent(team, name) for name in lock.names}
@@ -60,10 +60,10 @@ def inprocess_tick_s(sc: Scenario) -> list[float]:
 
 
 def _start_echoes(args: list[str], names: list[str], ticks: int) -> list[subprocess.Popen]:
-    """One `python -m deploy.bench_transport ARGS NAME TICKS` echo process per name."""
+    """One `python -m deploy.bench.transport ARGS NAME TICKS` echo process per name."""
     return [
         subprocess.Popen(
-            [sys.executable, "-m", "deploy.bench_transport", *args, name, str(ticks)],
+            [sys.executable, "-m", "deploy.bench.transport", *args, name, str(ticks)],
             start_new_session=True,
         )
         for name in names

@@ -14,7 +14,7 @@ import os
 import sys
 from collections.abc import Callable
 
-from deploy.config import PLUGIN_SPEC, Scenario, ScenarioError
+from deploy.scenario.config import PLUGIN_SPEC, Scenario, ScenarioError
 
 
 def is_plugin(planner: str) -> bool:

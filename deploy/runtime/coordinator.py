@@ -1,7 +1,7 @@
 """The coordinator process: records a distributed run into run.rrd and writes summary.json.
 
 It hears every TickReport on the metrics key and every agent's Telemetry on its own key, logs each
-tick through deploy.recorder.Recorder (a report together with the telemetry of the step behind
+tick through deploy.output.recorder.Recorder (a report together with the telemetry of the step behind
 it), shows progress, and when the last tick's report is in (or the world is gone) writes
 summary.json and leaves; its liveliness token going away tells the world the record is complete.
 """
@@ -23,7 +23,8 @@ from comms.keys import COORDINATOR, WORLD, Keys
 from comms.messages import Telemetry, TickReport
 from comms.session import open_client
 from comms.transport import Presence, Receiver
-from deploy.child import (
+from deploy.output.recorder import Recorder
+from deploy.runtime.child import (
     CONNECT_TIMEOUT_MS,
     PROCESSES_FILE,
     add_child_arguments,
@@ -31,9 +32,8 @@ from deploy.child import (
     read_scenario,
     start_child,
 )
-from deploy.config import Scenario, build_map
-from deploy.recorder import Recorder
-from deploy.summary import make_summary, write_summary
+from deploy.runtime.summary import make_summary, write_summary
+from deploy.scenario.config import Scenario, build_map
 
 RECORDER_NICENESS = 10
 BACKLOG = 1 << 20  # messages the coordinator may fall behind by before any is lost
@@ -167,7 +167,7 @@ class Coordinator:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m deploy.coordinator")
+    parser = argparse.ArgumentParser(prog="python -m deploy.runtime.coordinator")
     add_child_arguments(parser)
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--t0", type=float, default=None, help="time.time() the run started")

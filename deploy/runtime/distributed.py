@@ -7,9 +7,9 @@ import time
 from pathlib import Path
 
 from comms.session import endpoint_address, free_port, loopback_endpoint
-from deploy.config import Scenario, ScenarioError, with_changes
-from deploy.local import run_id, run_inprocess
-from deploy.supervisor import Supervisor, SupervisorError, SupervisorParams
+from deploy.runtime.local import run_id, run_inprocess
+from deploy.runtime.supervisor import Supervisor, SupervisorError, SupervisorParams
+from deploy.scenario.config import Scenario, ScenarioError, with_changes
 from world.maps import MapError
 
 __all__ = ["SupervisorError", "default_endpoint", "run_distributed"]

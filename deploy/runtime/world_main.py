@@ -10,15 +10,21 @@ from pathlib import Path
 
 from comms.keys import Keys
 from comms.session import open_router
-from deploy.child import READY_FILE, STATS_FILE, add_child_arguments, read_scenario, start_child
-from deploy.team import build_team, make_lockstep
+from deploy.runtime.child import (
+    READY_FILE,
+    STATS_FILE,
+    add_child_arguments,
+    read_scenario,
+    start_child,
+)
+from deploy.scenario.team import build_team, make_lockstep
 from world.server import ServerError, ServerParams, WorldServer
 
 log = logging.getLogger("vpm.world")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m deploy.world_main")
+    parser = argparse.ArgumentParser(prog="python -m deploy.runtime.world_main")
     add_child_arguments(parser)
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--deadline", type=float, default=10.0)

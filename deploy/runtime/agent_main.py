@@ -11,14 +11,14 @@ from agents.process import run_agent
 from comms.keys import Keys
 from comms.session import open_client
 from comms.transport import AgentLink
-from deploy.child import CONNECT_TIMEOUT_MS, add_child_arguments, read_scenario, start_child
-from deploy.team import build_team, make_agent
+from deploy.runtime.child import CONNECT_TIMEOUT_MS, add_child_arguments, read_scenario, start_child
+from deploy.scenario.team import build_team, make_agent
 
 log = logging.getLogger("vpm.agent")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m deploy.agent_main")
+    parser = argparse.ArgumentParser(prog="python -m deploy.runtime.agent_main")
     add_child_arguments(parser)
     parser.add_argument("--name", required=True, help="the agent, e.g. ugv-0 or uav")
     args = parser.parse_args(argv)

@@ -20,8 +20,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from deploy.config import load_scenario
-from deploy.plugins import is_plugin
+from deploy.scenario.config import load_scenario
+from deploy.scenario.plugins import is_plugin
 
 PLANNERS = ("vpm", "vpm-t", "vpm-o")
 TQS = (10, 15, 20, 25, 30)
@@ -67,7 +67,7 @@ def mean_ci(values: list[float]) -> tuple[float, float]:
 
 
 def _one_run(job: tuple[str, list[str]]) -> float:
-    from deploy.local import run_inprocess
+    from deploy.runtime.local import run_inprocess
 
     scenario, overrides = job
     return run_inprocess(load_scenario(scenario, overrides), None, progress=False)["avg_latency"]

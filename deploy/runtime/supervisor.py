@@ -20,8 +20,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from deploy.child import PROCESSES_FILE, READY_FILE, STATS_FILE, agent_names, write_scenario
-from deploy.config import Scenario, build_map, start_positions
+from deploy.runtime.child import PROCESSES_FILE, READY_FILE, STATS_FILE, agent_names, write_scenario
+from deploy.scenario.config import Scenario, build_map, start_positions
 
 STOP_GRACE_S = 3.0  # SIGTERM, then SIGKILL after this long
 COORDINATOR_FINISH_S = 600.0  # the recorder may lag the ticks; it has every report queued
@@ -143,7 +143,7 @@ class Supervisor:
             world_args += ["--rate", str(p.rate_hz)]
         common = self._common(scenario)
         self.children["world"] = Child(
-            "world", ["deploy.world_main", *common, *world_args], self.logs / "world.log"
+            "world", ["deploy.runtime.world_main", *common, *world_args], self.logs / "world.log"
         )
         coord_args = ["--out", str(self.out), "--t0", repr(t0)]
         if not p.progress:
@@ -151,11 +151,11 @@ class Supervisor:
         # With a progress bar the coordinator writes to this terminal; else to its log.
         coord_log = None if p.progress else self.logs / "coordinator.log"
         self.children["coordinator"] = Child(
-            "coordinator", ["deploy.coordinator", *common, *coord_args], coord_log
+            "coordinator", ["deploy.runtime.coordinator", *common, *coord_args], coord_log
         )
         for name in names:
             self.children[name] = Child(
-                name, ["deploy.agent_main", *common, "--name", name], self.logs / f"{name}.log"
+                name, ["deploy.runtime.agent_main", *common, "--name", name], self.logs / f"{name}.log"
             )
         previous = {s: signal.getsignal(s) for s in (signal.SIGTERM,)}
         in_main = _in_main_thread()

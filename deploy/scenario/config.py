@@ -19,7 +19,7 @@ import numpy as np
 from world.grid import in_bounds
 from world.maps import MapError, load_map, random_free_cells, random_map
 
-SCENARIO_DIR = Path(__file__).with_name("scenarios")
+SCENARIO_DIR = Path(__file__).parent.parent / "scenarios"
 UGV_PLANNERS = ("vpm", "vpm-t", "vpm-o", "random", "stay")
 UAV_POLICIES = ("random", "lawnmower", "greedy", "ppo")
 RADIO_MODELS = ("disk", "los")
@@ -118,7 +118,7 @@ def _one_of(options: Sequence[str]) -> Check:
     return check
 
 
-# A plug-in planner: "package.module:factory" (deploy/plugins.py).
+# A plug-in planner: "package.module:factory" (deploy/scenario/plugins.py).
 PLUGIN_SPEC = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*$")
 
 

@@ -14,8 +14,8 @@ import numpy as np
 
 from agents.base import UAV_NAME, Agent, UGVContext, ugv_index, ugv_name
 from comms.radio import RadioParams
-from deploy.config import Scenario, ScenarioError, build_map, resolve_path, start_positions
-from deploy.plugins import is_plugin, load_factory, source_prefix
+from deploy.scenario.config import Scenario, ScenarioError, build_map, resolve_path, start_positions
+from deploy.scenario.plugins import is_plugin, load_factory, source_prefix
 from world.latency import LatencyParams
 from world.lockstep import Lockstep
 from world.sim import World, WorldParams

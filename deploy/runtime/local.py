@@ -12,10 +12,10 @@ from pathlib import Path
 from tqdm import tqdm
 
 from comms.messages import Command, Observation, decode, encode
-from deploy.config import Scenario
-from deploy.recorder import Recorder
-from deploy.summary import make_summary, write_summary
-from deploy.team import build_team, make_agent, make_lockstep
+from deploy.output.recorder import Recorder
+from deploy.runtime.summary import make_summary, write_summary
+from deploy.scenario.config import Scenario
+from deploy.scenario.team import build_team, make_agent, make_lockstep
 
 
 def run_id(sc: Scenario, mode: str) -> str:

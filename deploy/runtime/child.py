@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from agents.base import UAV_NAME, ugv_name
-from deploy.config import Scenario, scenario_from_dict, scenario_to_dict
+from deploy.scenario.config import Scenario, scenario_from_dict, scenario_to_dict
 
 SCENARIO_FILE = "scenario.json"
 SWITCH_INTERVAL_S = 0.0005
@@ -24,7 +24,7 @@ STATS_FILE = "world.json"  # written by the world server at the end: its timings
 
 
 def agent_names(sc: Scenario) -> list[str]:
-    """The agents of a run, as deploy.team.Team.names has them, without building the team."""
+    """The agents of a run, as deploy.scenario.team.Team.names has them, without building the team."""
     return [ugv_name(i) for i in range(sc.ugv.count)] + ([UAV_NAME] if sc.uav.enabled else [])
 
 

@@ -1,0 +1,1 @@
+"""Experiments that reproduce the paper's figures, and PPO training for the UAV."""
