@@ -7,7 +7,8 @@ import time
 import numpy as np
 
 from agents.uav.lpf import LatencyParticleFilter, LPFConfig
-from agents.uav.policies import Policy, UAVState
+from agents.uav.observation import UAVState
+from agents.uav.policies import Policy
 from comms.messages import Beacon, Command, Detections, Envelope, Observation, Telemetry
 
 

@@ -7,8 +7,8 @@ worlds (the single env is a batch of one), and draw every random number from one
 Observation: two egocentric channels of side E = 2m+1 coarse cells centred on the UAV (decision,
 see docs/uav.md): the L-PF heatmap binned around the UAV, as log1p(sum of W / (P D)), and the
 fraction of each coarse cell that lies on the map (which encodes where the UAV is). Obstacles are
-left out: the UAV flies over them and the particles already respect them. Actions: Discrete(4),
-action `a` is the move `a + 1` (north, south, east, west).
+left out: the UAV flies over them and the particles already respect them (agents.uav.observation
+builds it). Actions: Discrete(4), action `a` is the move `a + 1` (north, south, east, west).
 """
 
 from __future__ import annotations
@@ -21,13 +21,12 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from numba import njit
 
-from agents.uav.lpf import N_MOVES, LPFConfig, _motion, _resample, _update_latency
-from agents.uav.policies import UAVState
+from agents.uav.lpf import N_MOVES, LPFConfig, motion_kernel, resample_kernel, update_latency_kernel
+from agents.uav.observation import N_CHANNELS, UAVState, egocentric_kernel, heat_norm
 from world.grid import DELTAS, free_cells
 from world.maps import random_free_cells, random_map
 
 ENV_ID = "vpm/UAVSearch-v0"
-N_CHANNELS = 2
 
 
 @dataclass(frozen=True)
@@ -115,7 +114,7 @@ def _measure(uav, ugv, particles, free, fov, rows, cols, pick, exits, scatter, d
     _fov_box(uav, fov, rows, cols, box)
     for r in range(ugv.shape[0]):
         detected[r] = box[0] <= ugv[r, 0] < box[1] and box[2] <= ugv[r, 1] < box[3]
-    _resample(particles, detected, ugv, box, pick, exits, free, scatter)
+    resample_kernel(particles, detected, ugv, box, pick, exits, free, scatter)
 
 
 @njit(cache=True)
@@ -148,8 +147,10 @@ def _step_batch(
         m = actions[i] + 1
         uav[i, 0] = min(max(uav[i, 0] + deltas[m, 0] * speed, 0), rows - 1)
         uav[i, 1] = min(max(uav[i, 1] + deltas[m, 1] * speed, 0), cols - 1)
-        _motion(occ[i], ugv[i], ugv_moves[i], deltas)
-        _motion(occ[i], particles[i].reshape(n_points, 2), moves[i].reshape(n_points, -1), deltas)
+        motion_kernel(occ[i], ugv[i], ugv_moves[i], deltas)
+        motion_kernel(
+            occ[i], particles[i].reshape(n_points, 2), moves[i].reshape(n_points, -1), deltas
+        )
         _measure(
             uav[i],
             ugv[i],
@@ -164,59 +165,8 @@ def _step_batch(
             detected[i],
             box,
         )
-        _update_latency(weights[i], detected[i], gain)
+        update_latency_kernel(weights[i], detected[i], gain)
         rewards[i] = -weights[i].sum()
-
-
-@njit(cache=True)
-def _ego_obs(particles, weights, uav, rows, cols, cell, norm, out):
-    """(N, 2, E, E) egocentric observation: log1p(heatmap / norm) and on-map fraction."""
-    side = out.shape[2]
-    c = side // 2
-    half = cell // 2
-    for i in range(out.shape[0]):
-        heat = out[i, 0]
-        heat[:] = 0.0
-        for r in range(particles.shape[1]):
-            w = weights[i, r]
-            for p in range(particles.shape[2]):
-                a = (particles[i, r, p, 0] - uav[i, 0] + half) // cell + c
-                b = (particles[i, r, p, 1] - uav[i, 1] + half) // cell + c
-                heat[a, b] += w
-        for a in range(side):
-            lo = uav[i, 0] + (a - c) * cell - half
-            fr = (min(lo + cell, rows) - max(lo, 0)) / cell
-            for b in range(side):
-                heat[a, b] = np.log1p(heat[a, b] / norm)
-                lo2 = uav[i, 1] + (b - c) * cell - half
-                fc = (min(lo2 + cell, cols) - max(lo2, 0)) / cell
-                out[i, 1, a, b] = max(fr, 0.0) * max(fc, 0.0)
-
-
-def egocentric_observation(
-    particles: np.ndarray,
-    weights: np.ndarray,
-    uav_position,
-    shape: tuple[int, int],
-    config: UAVSearchConfig,
-) -> np.ndarray:
-    """The learner's observation of one L-PF state: (2, E, E) float32 (see the module docstring)."""
-    out = np.zeros((1, N_CHANNELS, config.ego_side(), config.ego_side()), dtype=np.float32)
-    _ego_obs(
-        np.ascontiguousarray(particles, dtype=np.int64)[None],
-        np.ascontiguousarray(weights, dtype=np.float64)[None],
-        np.asarray(uav_position, dtype=np.int64).reshape(1, 2),
-        shape[0],
-        shape[1],
-        config.heatmap_cell,
-        _heat_norm(config),
-        out,
-    )
-    return out[0]
-
-
-def _heat_norm(config: UAVSearchConfig) -> float:
-    return float(config.particles * max(config.weight_gain, 1e-9))
 
 
 # --- batch of worlds ---------------------------------------------------------------------------
@@ -313,14 +263,14 @@ class _Worlds:
 
     def observe(self) -> np.ndarray:
         c = self.config
-        _ego_obs(
+        egocentric_kernel(
             self.particles,
             self.weights,
             self.uav,
             c.rows,
             c.cols,
             c.heatmap_cell,
-            _heat_norm(c),
+            heat_norm(c),
             self.obs,
         )
         return self.obs
@@ -335,7 +285,7 @@ def _spaces(config: UAVSearchConfig) -> tuple[spaces.Box, spaces.Discrete]:
             * config.episode_ticks
             * config.weight_gain
             * config.particles
-            / _heat_norm(config)
+            / heat_norm(config)
         ),
         1.0,
     )

@@ -9,7 +9,8 @@ information), `updateLatency` sets `W_r <- 0` if `r` was seen and `W_r + D` othe
 
 The kernels are small `@njit` functions on arrays; every random number is drawn beforehand from one
 `np.random.Generator`, so the plain numpy reference (`backend="numpy"`) gives identical results and
-serves as the test oracle.
+serves as the test oracle. The numba kernels (`*_kernel`) are public because the UAV env's batched
+step and the policies' heatmap call them too.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ def weight_heatmap(
 
 
 @njit(cache=True)
-def _motion(occupancy, points, moves, deltas):
+def motion_kernel(occupancy, points, moves, deltas):
     """Random-walk each (M, 2) point through its row of (M, S) unit moves; walls stop a move."""
     rows, cols = occupancy.shape
     for i in range(points.shape[0]):
@@ -92,7 +93,7 @@ def _inside(r, c, box):
 
 
 @njit(cache=True)
-def _resample(particles, detected, detections, box, pick, exits, free, scatter):
+def resample_kernel(particles, detected, detections, box, pick, exits, free, scatter):
     """Algorithm 2's resample on (R, P, 2) particles, in place.
 
     A detected UGV's particles collapse onto its detection. An undetected UGV's particle inside the
@@ -139,13 +140,13 @@ def _resample(particles, detected, detections, box, pick, exits, free, scatter):
 
 
 @njit(cache=True)
-def _update_latency(weights, detected, gain):
+def update_latency_kernel(weights, detected, gain):
     for r in range(weights.shape[0]):
         weights[r] = 0.0 if detected[r] else weights[r] + gain
 
 
 @njit(cache=True)
-def _heatmap(particles, weights, cell, out):
+def heatmap_kernel(particles, weights, cell, out):
     """Add each particle's latency weight to its coarse cell of `out` (zeroed first)."""
     out[:] = 0.0
     for r in range(particles.shape[0]):
@@ -210,7 +211,7 @@ def _heatmap_numpy(particles, weights, cell, out):
 
 
 _BACKENDS = {
-    "numba": (_motion, _resample, _update_latency, _heatmap),
+    "numba": (motion_kernel, resample_kernel, update_latency_kernel, heatmap_kernel),
     "numpy": (_motion_numpy, _resample_numpy, _update_latency_numpy, _heatmap_numpy),
 }
 

@@ -6,27 +6,17 @@ the map), to a move in 1..4 (north, south, east, west); none ever sees the true 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
-from agents.uav.lpf import UAV_CELL_VALUE, _heatmap, heatmap_shape
+from agents.uav.lpf import UAV_CELL_VALUE, heatmap_kernel, heatmap_shape
+from agents.uav.observation import UAVState, egocentric_observation
 from world.grid import EAST, NORTH, SOUTH, WEST
 
 POLICIES = ("random", "lawnmower", "greedy", "ppo")
 DEFAULT_CHECKPOINT = Path(__file__).parent / "policies" / "ppo_uav.pt"
-
-
-@dataclass(frozen=True)
-class UAVState:
-    """What the UAV knows at a tick: its cell, its L-PF (particles (R, P, 2), weights (R,)), the map."""
-
-    position: tuple[int, int]
-    particles: np.ndarray
-    weights: np.ndarray
-    occupancy: np.ndarray
 
 
 class Policy(Protocol):
@@ -39,7 +29,7 @@ def heatmap(state: UAVState, cell: int) -> np.ndarray:
     """The L-PF heatmap of a state (Algorithm 2's generateHeatmap, UAV cell at -100)."""
     out = np.zeros(heatmap_shape(state.occupancy.shape, cell))
     particles = np.ascontiguousarray(state.particles, dtype=np.int64)
-    _heatmap(particles, np.ascontiguousarray(state.weights, dtype=np.float64), cell, out)
+    heatmap_kernel(particles, np.ascontiguousarray(state.weights, dtype=np.float64), cell, out)
     out[state.position[0] // cell, state.position[1] // cell] = UAV_CELL_VALUE
     return out
 
@@ -179,8 +169,6 @@ class PPOPolicy:
     def observation(self, state: UAVState) -> np.ndarray:
         """The egocentric observation the actor was trained on, cropped or padded to its size."""
         from dataclasses import replace
-
-        from agents.uav.env import egocentric_observation
 
         rows, cols = state.occupancy.shape
         here = self._configs.get((rows, cols))

@@ -16,7 +16,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.uav.env import N_CHANNELS, UAVSearchConfig, UAVSearchVecEnv, make_config
+from agents.uav.env import UAVSearchConfig, UAVSearchVecEnv, make_config
+from agents.uav.observation import N_CHANNELS
 
 CSV_FIELDS = (
     "update",

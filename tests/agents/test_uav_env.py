@@ -7,13 +7,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from agents.uav.env import (
-    ENV_ID,
-    UAVSearchConfig,
-    UAVSearchEnv,
-    UAVSearchVecEnv,
-    egocentric_observation,
-)
+from agents.uav.env import ENV_ID, UAVSearchConfig, UAVSearchEnv, UAVSearchVecEnv
+from agents.uav.observation import egocentric_observation
 from world.fov import in_fov
 
 SMALL = {"rows": 30, "cols": 30, "obstacles": 3, "fov": 10, "speed": 3, "heatmap_cell": 5}

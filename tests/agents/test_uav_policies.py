@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from agents.uav.env import UAVSearchEnv
+from agents.uav.observation import UAVState
 from agents.uav.policies import (
     DEFAULT_CHECKPOINT,
     GreedyPolicy,
     LawnmowerPolicy,
-    UAVState,
     heatmap,
     make_policy,
 )
