@@ -12,12 +12,20 @@ radio and predicts. Each tick:
 3. at the start of a planning round (every tp ticks): fold in what the last round's simulations
    expected the teammates to have seen, then run Algorithm 1 (agents.ugv.planner) and keep the
    first tp ticks of the best path;
-4. send a beacon; take the next move of the plan.
+4. send a beacon; take one unit step toward the plan's next cell.
+
+The plan is a queue of target cells, not of moves, and the observed position is the truth: each
+step heads for the first target from where the robot is, and a target is consumed only once the
+robot is seen on it after a command aimed at it. So a missed command (the world never got it, or
+the agent missed ticks) is retried instead of shifting the rest of the plan off its cells; a
+robot off course walks a shortest free path back to the target. Without faults this issues
+exactly the moves of the planned path.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -136,7 +144,10 @@ class VPMAgent:
         self.anchor = np.zeros(len(starts), dtype=np.int64)
         self.latency = LatencyBelief(self.pm.n_free, initial_latency, pp.l_max, pp.rate)
         self._expected: np.ndarray | None = None
-        self._plan: list[int] = []
+        # The planned cells still to reach (table rows), and the target the last command aimed
+        # at (-1: none); see the module docstring.
+        self._targets: deque[int] = deque()
+        self._aimed = -1
         self._path = np.zeros(0, dtype=np.int64)
         self._plan_end = (-1, -1)  # (table row, tick): where the current plan ends, and when
         self._last_share: dict[str, int] = {}
@@ -200,10 +211,14 @@ class VPMAgent:
             self.latency.grow()
         vp = self.pm.sight.vis_ptr
         self.latency.observe(self.pm.sight.vis_idx[vp[me] : vp[me + 1]], t)
+        # Only a reached target is consumed: a stay step or a revisit of the current cell is
+        # still the plan's next cell until a command has aimed at it.
+        if self._targets and me == self._aimed == self._targets[0]:
+            self._targets.popleft()
         tp = self.params.planner_params.tp
         if t % tp == 0:
             self._plan_round(me)
-        move = self._plan.pop(0) if self._plan else 0
+        move = self._move_toward_target(me)
         outbox = [Envelope(self.name, t, self._beacon(obs.position, t))]
         for partner in heard:
             if t - self._last_share.get(partner, -tp) >= tp:
@@ -247,9 +262,24 @@ class VPMAgent:
         self._expected = result.expected_latency
         self._path = result.path[: pp.tp]
         self._plan_end = (int(self._path[-1]), self._tick + pp.tp)
-        cells = self.pm.cells(np.concatenate([[me], self._path]))
-        self._plan = _moves(cells)
+        self._targets = deque(int(row) for row in self._path)
+        self._aimed = -1
         self._plan_s = time.perf_counter() - t0
+
+    def _move_toward_target(self, me: int) -> int:
+        """One unit move from table row `me` toward the plan's next cell; 0 without a plan."""
+        if not self._targets:
+            self._aimed = -1
+            return 0
+        self._aimed = self._targets[0]
+        here, goal = self.pm.cells(np.array([me, self._aimed]))
+        step = (int(goal[0] - here[0]), int(goal[1] - here[1]))
+        if step in _MOVE_CODE:  # on it (a stay step) or next to it: the common, on-course case
+            return _MOVE_CODE[step]
+        # Off course (missed commands): walk back along a shortest free path.
+        return _first_step(
+            self.pm.free_index_grid, (int(here[0]), int(here[1])), (int(goal[0]), int(goal[1]))
+        )
 
     def telemetry(self) -> Telemetry:
         particles = self.pm.cells(self.particles.reshape(-1)).reshape(self.n_ugvs, -1, 2)
@@ -264,8 +294,27 @@ class VPMAgent:
         )
 
 
-def _moves(cells: np.ndarray) -> list[int]:
-    """Unit moves between consecutive (row, col) cells."""
-    code = {(int(dr), int(dc)): m for m, (dr, dc) in enumerate(DELTAS)}
-    steps = np.diff(cells, axis=0)
-    return [code[(int(dr), int(dc))] for dr, dc in steps]
+_MOVE_CODE = {(int(dr), int(dc)): m for m, (dr, dc) in enumerate(DELTAS)}
+
+
+def _first_step(grid_index: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> int:
+    """The first unit move of a shortest 4-connected path over free cells (grid_index >= 0)
+    from start to goal, 0 (stay) when there is none or start is goal. Neighbours are tried in
+    DELTAS order, so the choice is deterministic."""
+    if start == goal:
+        return 0
+    rows, cols = grid_index.shape
+    first: dict[tuple[int, int], int] = {start: 0}  # cell -> first move of the path to it
+    queue = deque([start])
+    while queue:
+        cell = queue.popleft()
+        for move in range(1, len(DELTAS)):
+            r, c = cell[0] + int(DELTAS[move, 0]), cell[1] + int(DELTAS[move, 1])
+            nxt = (r, c)
+            if not (0 <= r < rows and 0 <= c < cols) or grid_index[r, c] < 0 or nxt in first:
+                continue
+            first[nxt] = first[cell] or move
+            if nxt == goal:
+                return first[nxt]
+            queue.append(nxt)
+    return 0
