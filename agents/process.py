@@ -1,20 +1,30 @@
 """One agent in its own OS process: the lockstep loop around an already-built Agent.
 
 It waits for its observation, steps the agent, and answers with the command and then telemetry.
-It knows nothing of Zenoh or scenarios: the entry module (deploy/runtime/agent_main.py) builds the agent and
-the link. A fresh process (a restart) takes whatever tick the world is at; afterwards it takes only
-newer ticks, and never one past the end of the run, so a forged far-future observation cannot
-derail it.
+It knows nothing of Zenoh or scenarios: the entry module (deploy/runtime/agent_main.py) builds the
+agent and the link. A fresh process (a restart) takes whatever tick the world is at; afterwards it
+takes only newer ticks, and never one past the end of the run, so a forged far-future observation
+cannot derail it.
+
+The run is over when the world sends the observation of tick `ticks` (one past the last), or when
+the world, gone after the agent's last tick, stays gone. A world that vanishes mid-run is waited
+for: across machines that is what a network partition looks like, and the agent rejoins, keeping
+its beliefs, when the link heals.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from typing import Protocol
 
 from agents.base import Agent
 from comms.messages import Command, Observation, Telemetry
+
+log = logging.getLogger(__name__)
+
+WORLD_LOST = 3  # exit code: the world went away mid-run and did not come back
 
 
 class Link(Protocol):
@@ -47,18 +57,22 @@ def run_agent(
     ticks: int,
     poll_s: float = 0.2,
     world_timeout_s: float = 60.0,
+    rejoin_timeout_s: float = 300.0,
 ) -> int:
-    """Step `agent` on every observation until the world is gone, then return 0.
+    """Step `agent` on every observation until the run is over, then return 0.
 
-    Returns 1 if the world never showed up within `world_timeout_s`. A world that goes away early
-    is the world's failure, reported by whoever watches it, not this agent's.
+    Returns 1 if the world never showed up within `world_timeout_s`, and WORLD_LOST if it went
+    away before the run's last tick and stayed away for `rejoin_timeout_s`.
     """
     last = -1
     started = time.monotonic()
+    gone_since: float | None = None
     while True:
         batch = link.observations(poll_s)
         good = []
         for obs in batch:
+            if obs.agent == agent.name and obs.tick == ticks:
+                return 0  # the world's word that the run is over
             if usable(obs, agent.name, last, ticks):
                 good.append(obs)
             else:
@@ -73,7 +87,24 @@ def run_agent(
             link.send_telemetry(telemetry)
             last = obs.tick
             continue
+        now = time.monotonic()
         if link.world_gone():
-            return 0
-        if not link.world_seen() and time.monotonic() - started > world_timeout_s:
+            if last >= ticks - 1:
+                return 0
+            if gone_since is None:
+                gone_since = now
+                log.warning(
+                    "the world is gone after tick %d of %d: waiting up to %g s for it",
+                    last,
+                    ticks,
+                    rejoin_timeout_s,
+                )
+            elif now - gone_since > rejoin_timeout_s:
+                log.error("the world did not come back within %g s", rejoin_timeout_s)
+                return WORLD_LOST
+            continue
+        if gone_since is not None:
+            log.info("the world is back (%.1f s away)", now - gone_since)
+            gone_since = None
+        if not link.world_seen() and now - started > world_timeout_s:
             return 1

@@ -21,6 +21,10 @@ def _chunk(text: str, what: str) -> str:
     return text
 
 
+# A host knows only the world's endpoint, not the run id: it asks every run behind it.
+ANY_RUN_SPEC = f"{PREFIX}/*/spec"
+
+
 @dataclass(frozen=True)
 class Keys:
     """The key layout of run `run` (DESIGN section 2)."""
@@ -49,6 +53,11 @@ class Keys:
     def alive(self, name: str) -> str:
         """Liveliness token of a process of the run (an agent, the world or the coordinator)."""
         return f"{self.root}/alive/{_chunk(name, 'process')}"
+
+    @property
+    def spec(self) -> str:
+        """World -> hosts (a queryable): the run's RunSpec, scenario and files."""
+        return f"{self.root}/spec"
 
     @property
     def metrics(self) -> str:

@@ -137,6 +137,31 @@ class Telemetry:
     rejected_bad: int = 0  # payloads this agent's process dropped as bad, since it started
 
 
+# --- World -> hosts (what a host needs to run its agents) ---------------------------------------
+
+
+@dataclass(frozen=True)
+class RunFile:
+    """A file a scenario names (its map, the UAV's checkpoint), shipped by value."""
+
+    key: str  # the scenario key that names it: "map.file" or "uav.checkpoint"
+    name: str  # its file name, without folders
+    sha256: str  # hex digest of `data`
+    data: bytes
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything a host needs to build its agents exactly as the world built the run: the run id,
+    the validated scenario (as JSON text, parsed again by the host's own strict schema), the files
+    it names, and one digest over all of it, so a host can tell a whole spec from a damaged one."""
+
+    run: str
+    scenario_json: str
+    files: tuple[RunFile, ...]
+    digest: str
+
+
 # --- Codec ---------------------------------------------------------------------------------------
 
 _KINDS: dict[str, type] = {
@@ -150,6 +175,8 @@ _KINDS: dict[str, type] = {
         Command,
         TickReport,
         Telemetry,
+        RunFile,
+        RunSpec,
     )
 }
 
@@ -443,6 +470,50 @@ def _telemetry(r: dict) -> Telemetry:
     )
 
 
+_MAX_TEXT = 1 << 20  # a scenario as JSON is a few KB
+_MAX_FILE = 1 << 26  # a map or a policy checkpoint
+
+
+def _text(v: Any, what: str, max_len: int = _MAX_TEXT) -> str:
+    if not isinstance(v, str) or len(v) > max_len:
+        raise BadMessage(f"{what}: expected a string of at most {max_len} characters")
+    return v
+
+
+def _hex_digest(v: Any, what: str) -> str:
+    v = _text(v, what, 64)
+    if len(v) != 64 or any(ch not in "0123456789abcdef" for ch in v):
+        raise BadMessage(f"{what}: expected a sha256 hex digest")
+    return v
+
+
+def _run_file(r: dict) -> RunFile:
+    data = r.get("data")
+    if not isinstance(data, bytes) or len(data) > _MAX_FILE:
+        raise BadMessage(f"RunFile.data: expected at most {_MAX_FILE} bytes")
+    name = _text(r.get("name"), "RunFile.name", 255)
+    if not name or "/" in name or name in (".", ".."):
+        raise BadMessage(f"RunFile.name: expected a plain file name, got {name!r:.40}")
+    return RunFile(
+        _text(r.get("key"), "RunFile.key", 64), name, _hex_digest(r.get("sha256"), "sha256"), data
+    )
+
+
+def _run_spec(r: dict) -> RunSpec:
+    files = []
+    for item in _list(r.get("files", []), "RunSpec.files", 16):
+        f = _build(item)
+        if not isinstance(f, RunFile):
+            raise BadMessage("RunSpec.files: expected files")
+        files.append(f)
+    return RunSpec(
+        _str(r.get("run"), "RunSpec.run"),
+        _text(r.get("scenario_json"), "RunSpec.scenario_json"),
+        tuple(files),
+        _hex_digest(r.get("digest"), "RunSpec.digest"),
+    )
+
+
 _VALIDATORS = {
     Beacon: _beacon,
     LatencyShare: _latency_share,
@@ -452,6 +523,8 @@ _VALIDATORS = {
     Command: _command,
     TickReport: _tick_report,
     Telemetry: _telemetry,
+    RunFile: _run_file,
+    RunSpec: _run_spec,
 }
 
 

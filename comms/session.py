@@ -1,9 +1,16 @@
 """Zenoh sessions built from explicit arguments: mode, endpoints, no multicast scouting, loopback default.
 
-Every process of a distributed run opens its one session here. The world server is the router and
-listens on the run's endpoint; the coordinator, the agents and any outside observer are clients
-that connect to it. Nothing is left to Zenoh's defaults that could reach beyond what was asked:
-multicast and gossip scouting are off, and a session listens only where told.
+Every process of a distributed run opens its one session here. The world server is the run's
+router and listens on the run's endpoint. Each other host runs one router of its own (the host
+supervisor's session), which listens on its loopback for that host's agents and connects to the
+world's router; the coordinator, the agents and any outside observer are clients. Nothing is left to
+Zenoh's defaults that could reach beyond what was asked: multicast and gossip scouting are off, and a
+session listens only where told.
+
+Links between routers (the ones that cross a network) use an explicit lease: a router that hears
+nothing from its peer for LEASE_MS declares the link dead, and with it that peer's liveliness
+tokens, so the world stops waiting for a cut-off host's agents after about that long. A host router
+keeps trying to reach the world for as long as it runs, so a healed link rejoins by itself.
 """
 
 from __future__ import annotations
@@ -17,6 +24,13 @@ import zenoh
 MODES = ("peer", "client", "router")
 LOOPBACK = "127.0.0.1"
 DEFAULT_PORT = 7447  # Zenoh's usual port; runs pick a free one unless told
+# Zenoh's default lease is 10 s: a partition would hold the world's clock that long. 3 s with 4
+# keep-alives per lease (one every 750 ms) notices a dead link in about 3 s, yet a process whose
+# threads are starved by a busy 2-core machine for a second does not lose its link.
+LEASE_MS = 3000
+KEEP_ALIVE = 4
+# How often a router retries a lost link: quickly at first, then at most once a second.
+RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 def loopback_endpoint(port: int) -> str:
@@ -45,7 +59,9 @@ def make_config(
     connect: Sequence[str] = (),
     connect_timeout_ms: int = 10_000,
 ) -> zenoh.Config:
-    """A zenoh.Config that does exactly what the arguments say, and no scouting."""
+    """A zenoh.Config that does exactly what the arguments say, and no scouting.
+
+    `connect_timeout_ms` -1 means keep trying for ever (a host router waiting for its world)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     for endpoint in (*listen, *connect):
@@ -59,7 +75,10 @@ def make_config(
     if connect:  # keep trying, briskly, for a while: the router may be starting beside us
         conf.insert_json5("connect/timeout_ms", json.dumps(connect_timeout_ms))
         retry = {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 2}
-        conf.insert_json5("connect/retry", json.dumps(retry))
+        conf.insert_json5("connect/retry", json.dumps(RETRY if mode == "router" else retry))
+    if mode == "router":
+        conf.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
+        conf.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVE))
     return conf
 
 
@@ -76,6 +95,12 @@ def open_session(
 def open_router(endpoint: str = f"tcp/{LOOPBACK}:{DEFAULT_PORT}") -> zenoh.Session:
     """The run's hub: a router listening on `endpoint` (the world server's session)."""
     return open_session("router", listen=[endpoint])
+
+
+def open_host_router(listen: str, world: str) -> zenoh.Session:
+    """A host's router: listens on `listen` (its loopback) for the host's agents, and connects to
+    the world's router at `world`, retrying for as long as it lives."""
+    return open_session("router", listen=[listen], connect=[world], connect_timeout_ms=-1)
 
 
 def open_client(

@@ -11,14 +11,15 @@ from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
 from collections.abc import Iterable
 from typing import Any
 
 import zenoh
 
-from comms.keys import WORLD, Keys
-from comms.messages import DEFAULT_MAX_BYTES, BadMessage, Observation, decode, encode
+from comms.keys import ANY_RUN_SPEC, WORLD, Keys
+from comms.messages import DEFAULT_MAX_BYTES, BadMessage, Observation, RunSpec, decode, encode
 
 log = logging.getLogger(__name__)
 
@@ -264,3 +265,80 @@ class AgentLink:
         self._obs_in.close()
         self._cmd_out.close()
         self._telemetry_out.close()
+
+
+SPEC_MAX_BYTES = 1 << 27  # a RunSpec carries a map and perhaps a policy checkpoint
+
+
+class SpecServer:
+    """The world's answer to hosts asking what to run: a queryable on the run's spec key.
+
+    Queries wait in a Zenoh FIFO and a thread of ours answers them with the spec encoded once, so no
+    work runs inside a Zenoh callback. A host that joins late, or again after a crash, asks again.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, spec: RunSpec) -> None:
+        self.key = keys.spec
+        self.served = 0
+        self._payload = encode(spec)
+        self._queryable = session.declare_queryable(self.key, zenoh.handlers.FifoChannel(64))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="spec-server", daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            query = self._queryable.try_recv()
+            if query is None:
+                time.sleep(0.02)
+                continue
+            try:
+                query.reply(self.key, self._payload)
+                self.served += 1
+            except zenoh.ZError as e:  # the asker went away: nothing to do
+                log.info("could not answer a spec query: %s", e)
+            finally:
+                query.drop()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self._queryable.undeclare()
+
+
+class SpecError(RuntimeError):
+    """No usable run spec could be had from the endpoint."""
+
+
+def fetch_spec(session: zenoh.Session, timeout: float, ask_every: float = 1.0) -> RunSpec:
+    """Ask every run behind this session's router for its RunSpec, until one answers.
+
+    Raises SpecError if none answered within `timeout` seconds, if several runs answered (the
+    endpoint is ambiguous), or if the answer is not a valid spec whose key names its run."""
+    deadline = time.monotonic() + timeout
+    bad = ""
+    while True:
+        left = deadline - time.monotonic()
+        replies = session.get(ANY_RUN_SPEC, timeout=max(0.1, min(ask_every, left)))
+        found: dict[str, RunSpec] = {}
+        for reply in replies:
+            sample = reply.ok
+            if sample is None:
+                continue
+            key = str(sample.key_expr)
+            try:
+                spec = decode(sample.payload.to_bytes(), RunSpec, SPEC_MAX_BYTES)
+            except BadMessage as e:
+                bad = f"a bad spec on {key}: {e}"
+                continue
+            if Keys(spec.run).spec != key:
+                bad = f"the spec on {key} names run {spec.run!r}"
+                continue
+            found[spec.run] = spec
+        if len(found) > 1:
+            raise SpecError(f"several runs answered: {', '.join(sorted(found))}")
+        if found:
+            return next(iter(found.values()))
+        if time.monotonic() >= deadline:
+            raise SpecError(f"no run answered within {timeout:g} s" + (f" ({bad})" if bad else ""))
+        time.sleep(min(0.2, max(0.0, deadline - time.monotonic())))

@@ -180,16 +180,25 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _run(args: argparse.Namespace) -> int:
+def _run_scenario(args: argparse.Namespace) -> Scenario:
+    """The scenario with --set, --ticks and --seed applied."""
     overrides = list(args.set)
     if args.ticks is not None:
         overrides.append(f"ticks={args.ticks}")
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
-    sc = load_scenario(args.scenario, overrides)
-    out = (
-        Path(args.out) if args.out else Path("runs") / f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    )
+    return load_scenario(args.scenario, overrides)
+
+
+def _out_dir(args: argparse.Namespace, sc: Scenario) -> Path:
+    if args.out:
+        return Path(args.out)
+    return Path("runs") / f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def _run(args: argparse.Namespace) -> int:
+    sc = _run_scenario(args)
+    out = _out_dir(args, sc)
     progress = not args.no_progress
     if args.inprocess:
         from deploy.runtime.local import run_inprocess
@@ -197,7 +206,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"vpm: running {sc.name} (seed {sc.seed}, {sc.ticks} ticks) in-process", flush=True)
         summary = run_inprocess(sc, out, progress=progress)
     else:
-        from deploy.runtime.distributed import SupervisorError, default_endpoint, run_distributed
+        from deploy.runtime.distributed import default_endpoint
 
         endpoint = args.listen or default_endpoint()
         print(
@@ -205,25 +214,158 @@ def _run(args: argparse.Namespace) -> int:
             f"world server listening on {endpoint}",
             flush=True,
         )
-        try:
-            summary = run_distributed(
-                sc, out, endpoint, args.rate, progress=progress, deadline_s=args.deadline
-            )
-        except (ScenarioError, MapError):
-            raise  # one line and exit code 2, from main()
-        except ValueError as e:
-            print(f"vpm: error: --listen: {e}", file=sys.stderr)
-            return 2
-        except SupervisorError as e:
-            print(f"vpm: error: {e}", file=sys.stderr)
-            return 1
-        except KeyboardInterrupt:
-            print("vpm: interrupted; every process was stopped", file=sys.stderr)
-            return 130
+        summary, code = _distributed(sc, out, endpoint, args, progress, local_agents=None)
+        if summary is None:
+            return code
+    _report(summary, out)
+    return 0
+
+
+def _distributed(sc, out, endpoint, args, progress, local_agents, start_timeout_s=180.0):
+    """run_distributed with the CLI's error handling: (summary, 0), or (None, exit code)."""
+    from deploy.runtime.distributed import SupervisorError, run_distributed
+
+    try:
+        summary = run_distributed(
+            sc,
+            out,
+            endpoint,
+            args.rate,
+            progress=progress,
+            deadline_s=args.deadline,
+            local_agents=local_agents,
+            start_timeout_s=start_timeout_s,
+        )
+    except (ScenarioError, MapError):
+        raise  # one line and exit code 2, from main()
+    except ValueError as e:
+        print(f"vpm: error: --listen: {e}", file=sys.stderr)
+        return None, 2
+    except SupervisorError as e:
+        print(f"vpm: error: {e}", file=sys.stderr)
+        return None, 1
+    except KeyboardInterrupt:
+        print("vpm: interrupted; every process was stopped", file=sys.stderr)
+        return None, 130
+    return summary, 0
+
+
+def _report(summary: dict, out: Path) -> None:
     print(
         f"vpm: average latency {summary['avg_latency']:.4f} over {summary['ticks']} ticks "
         f"in {summary['wall_s']:.1f} s; wrote {out / 'run.rrd'} and {out / 'summary.json'}"
     )
+
+
+# --- world, host: one run across machines ----------------------------------------------------------
+
+
+def _world_arguments(parser: argparse.ArgumentParser) -> None:
+    add_scenario_arguments(parser, optional=True)
+    parser.add_argument(
+        "--listen",
+        required=True,
+        metavar="ENDPOINT",
+        help="where the world's router listens, e.g. tcp/192.168.1.10:7447 (hosts connect here)",
+    )
+    parser.add_argument("--out", metavar="DIR", help="output folder (default runs/SCENARIO-TIME)")
+    parser.add_argument("--ticks", type=int, metavar="N", help="override the scenario's ticks")
+    parser.add_argument("--seed", type=int, metavar="S", help="override the scenario's seed")
+    parser.add_argument(
+        "--agents",
+        default="",
+        metavar="NAMES",
+        help="agents to run on this machine too (comma-separated, or 'all'; default none)",
+    )
+    parser.add_argument("--rate", type=float, metavar="HZ", help="at most HZ ticks a second")
+    parser.add_argument(
+        "--deadline", type=float, default=10.0, metavar="S", help="seconds to wait for a command"
+    )
+    parser.add_argument(
+        "--start-timeout",
+        type=float,
+        default=600.0,
+        metavar="S",
+        help="seconds to wait for every agent to join (default 600)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _world(args: argparse.Namespace) -> int:
+    from deploy.runtime.child import agent_names
+    from deploy.runtime.host import HostError, choose_agents, parse_agents
+
+    sc = _run_scenario(args)
+    out = _out_dir(args, sc)
+    try:
+        wanted = parse_agents(args.agents) if args.agents else []
+        local = choose_agents(wanted, agent_names(sc))
+    except HostError as e:
+        print(f"vpm: error: {e}", file=sys.stderr)
+        return 2
+    print(
+        f"vpm: world of {sc.name} (seed {sc.seed}, {sc.ticks} ticks) listening on {args.listen}"
+        + (f"; running {', '.join(local)} here" if local else ""),
+        flush=True,
+    )
+    summary, code = _distributed(
+        sc, out, args.listen, args, not args.no_progress, local, args.start_timeout
+    )
+    if summary is None:
+        return code
+    _report(summary, out)
+    return 0
+
+
+def _host_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--connect",
+        required=True,
+        metavar="ENDPOINT",
+        help="the world's endpoint (vpm world --listen)",
+    )
+    parser.add_argument(
+        "--agents",
+        required=True,
+        metavar="NAMES",
+        help="the agents to run on this machine: comma-separated (ugv-0,ugv-3) or 'all'",
+    )
+    parser.add_argument(
+        "--out", metavar="DIR", help="this host's folder (default runs/RUN-host-TIME)"
+    )
+    parser.add_argument(
+        "--wait",
+        type=float,
+        default=600.0,
+        metavar="S",
+        help="seconds to wait for the world to answer (default 600)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="quieter start-up")
+
+
+def _host(args: argparse.Namespace) -> int:
+    from deploy.runtime.host import HostError, HostParams, SupervisorError, parse_agents, run_host
+
+    try:
+        record = run_host(
+            args.connect,
+            parse_agents(args.agents),
+            Path(args.out) if args.out else None,
+            HostParams(wait_s=args.wait, progress=not args.no_progress),
+        )
+    except ValueError as e:
+        print(f"vpm: error: --connect: {e}", file=sys.stderr)
+        return 2
+    except HostError as e:
+        print(f"vpm: error: {e}", file=sys.stderr)
+        return 2 if str(e).startswith("--agents") else 1
+    except SupervisorError as e:
+        print(f"vpm: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("vpm: interrupted; every process of this host was stopped", file=sys.stderr)
+        return 130
+    print(f"vpm: host done: {', '.join(record['agents'])} ran to the end of run {record['run']}")
     return 0
 
 
@@ -318,6 +460,8 @@ def _bench(args: argparse.Namespace) -> int:
 
 COMMANDS: tuple[Command, ...] = (
     Command("run", "run a scenario, distributed (default) or in-process", _run_arguments, _run),
+    Command("world", "serve a run's world for agents on other hosts", _world_arguments, _world),
+    Command("host", "run some of a run's agents on this machine", _host_arguments, _host),
     Command(
         "check", "validate a scenario, build its map and describe it", _check_arguments, _check
     ),

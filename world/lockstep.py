@@ -51,6 +51,7 @@ class Lockstep:
         self.oracle_positions = oracle_positions  # VPM-T: UGVs are told every true position
         self.stats = RadioStats()
         self.deadline_misses = 0
+        self.misses = {m.name: 0 for m in self.members}  # deadline misses per agent
         self.rejected = 0
         self._inboxes: dict[str, tuple[Envelope, ...]] = {m.name: () for m in self.members}
 
@@ -83,6 +84,7 @@ class Lockstep:
         """The command if it is valid for this member and tick, else None (and counted)."""
         if cmd is None:
             self.deadline_misses += 1
+            self.misses[member.name] += 1
             return None
         limit = 1 if member.aerial else self.world.params.ugv_speed
         if cmd.agent != member.name or cmd.tick != self.tick or len(cmd.moves) > limit:

@@ -5,7 +5,8 @@ all are in or the deadline passes (a missing one means "stay" and is counted by 
 advances the Lockstep, and publishes the TickReport on the metrics key. Liveliness tokens say who
 is up: an agent that goes down is not waited for, and one that comes up mid-tick (a restart) is sent
 the current tick's observation at once and rejoins there. The run starts only once the coordinator
-and every agent are up, and ends only when the coordinator, having recorded every report, is gone.
+and every agent are up, and ends only when the coordinator, having recorded every report, is gone. At the end every live
+agent is sent the observation of the tick past the last, which tells it the run is over.
 """
 
 from __future__ import annotations
@@ -82,9 +83,17 @@ class WorldServer:
             self.stats.tick_s.append(time.perf_counter() - started)
             if period:
                 time.sleep(max(0.0, started + period - time.perf_counter()))
+        self._announce_end()
         if self.presence.wait_gone(COORDINATOR, self.params.end_timeout_s):
             log.warning("the coordinator did not finish within %g s", self.params.end_timeout_s)
         return self.stats
+
+    def _announce_end(self) -> None:
+        """Tell every live agent the run is over: the observation of the tick past the last."""
+        self.presence.poll()
+        for name in self._names:
+            if name in self.presence.alive:
+                self._publish(name)
 
     def _publish(self, name: str) -> None:
         self._obs_out[name].send(self.lock.observation(name))

@@ -1,9 +1,14 @@
-"""The distributed run: every agent, the world server and the coordinator in their own processes,
-talking over Zenoh on one endpoint (loopback unless told otherwise)."""
+"""The distributed run on the world host: the world server, the coordinator and the agents placed
+here, each in its own process, talking over Zenoh on one endpoint (loopback unless told otherwise).
+
+`vpm run` places every agent here; `vpm world` places those named with --agents here, and waits for
+the rest to join from other hosts (deploy/runtime/host.py).
+"""
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from comms.session import endpoint_address, free_port, loopback_endpoint
@@ -45,17 +50,27 @@ def run_distributed(
     progress: bool = True,
     deadline_s: float = 10.0,
     max_restarts: int = 3,
+    local_agents: Sequence[str] | None = None,
+    start_timeout_s: float = 180.0,
 ) -> dict:
     """Run `sc` as one process per agent plus world server and coordinator; returns the summary.
 
     `listen` is the world server's endpoint (default: loopback, a free port); `rate` caps ticks a
-    second. Writes DIR/run.rrd, DIR/summary.json, DIR/processes.json and DIR/logs/. Raises
-    SupervisorError when the run cannot be carried out.
+    second; `local_agents` are the agents to run here (default all; the others must join from
+    hosts within `start_timeout_s`). Writes DIR/run.rrd, DIR/summary.json, DIR/processes.json and
+    DIR/logs/. Raises SupervisorError when the run cannot be carried out.
     """
     endpoint = listen or default_endpoint()
     endpoint_address(endpoint)  # a clear ValueError before anything starts
-    warm_kernels(sc, progress)
     params = SupervisorParams(
-        deadline_s=deadline_s, rate_hz=rate, max_restarts=max_restarts, progress=progress
+        deadline_s=deadline_s,
+        rate_hz=rate,
+        max_restarts=max_restarts,
+        progress=progress,
+        start_timeout_s=start_timeout_s,
     )
-    return Supervisor(sc, Path(out_dir), endpoint, run_id(sc, "distributed"), params).run()
+    supervisor = Supervisor(
+        sc, Path(out_dir), endpoint, run_id(sc, "distributed"), params, local_agents
+    )
+    warm_kernels(sc, progress)
+    return supervisor.run()

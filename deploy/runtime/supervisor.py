@@ -1,4 +1,7 @@
-"""The supervisor: one OS process for the world server, one for the coordinator, one per agent.
+"""The supervisors: one OS process for the world server, one for the coordinator, one per agent.
+
+The world host's supervisor runs the world server, the coordinator and the agents placed there
+(`vpm run` places them all there); an agent host's supervisor runs only its agents.
 
 Children are started with `python -m ...` (never forked with a Zenoh session open), each in its own
 process group so that a terminal's Ctrl-C reaches only the supervisor, which then stops them all.
@@ -17,9 +20,11 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agents.process import WORLD_LOST
 from deploy.runtime.child import PROCESSES_FILE, READY_FILE, STATS_FILE, agent_names, write_scenario
 from deploy.scenario.config import Scenario, build_map, start_positions
 
@@ -65,21 +70,15 @@ def _failed(child: Child, what: str) -> SupervisorError:
     return SupervisorError(f"{text} (log: {path})")
 
 
-class Supervisor:
-    def __init__(self, sc: Scenario, out_dir: Path, endpoint: str, run_id: str,
-                 params: SupervisorParams = SupervisorParams()) -> None:  # fmt: skip
-        self.sc = sc
+class ProcessGroup:
+    """Child processes started with `python -m`, each in its own process group, restarted with a
+    growing backoff when an agent among them crashes; DIR/processes.json lists who runs now."""
+
+    def __init__(self, out_dir: Path, params: SupervisorParams) -> None:
         self.out = Path(out_dir)
-        self.endpoint = endpoint
-        self.run_id = run_id
         self.params = params
         self.children: dict[str, Child] = {}
         self.logs = self.out / "logs"
-
-    # --- processes ---------------------------------------------------------------------------
-
-    def _common(self, scenario: Path) -> list[str]:
-        return ["--scenario", str(scenario), "--endpoint", self.endpoint, "--run", self.run_id]
 
     def _spawn(self, child: Child) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0")
@@ -124,18 +123,81 @@ class Supervisor:
                 _signal_group(proc, signal.SIGKILL)
                 proc.wait()
 
-    # --- the run -----------------------------------------------------------------------------
+    def _agent_child(self, common: list[str], name: str) -> Child:
+        return Child(
+            name, ["deploy.runtime.agent_main", *common, "--name", name], self.logs / f"{name}.log"
+        )
+
+    def _supervised(self, body) -> None:
+        """Run `body()` with SIGTERM turned into KeyboardInterrupt; always stop every child."""
+        previous = {s: signal.getsignal(s) for s in (signal.SIGTERM,)}
+        in_main = _in_main_thread()
+        if in_main:
+            signal.signal(signal.SIGTERM, _interrupt)
+        try:
+            body()
+        finally:
+            self._stop_all()
+            if in_main:
+                for s, handler in previous.items():
+                    signal.signal(s, handler)
+
+    def _tend(self, child: Child) -> None:
+        """Restart a crashed agent after its backoff; fail the run after max_restarts restarts."""
+        now = time.monotonic()
+        if child.restart_at is not None:
+            if now >= child.restart_at:
+                child.restart_at = None
+                child.restarts += 1
+                say(f"restarting {child.name} ({child.restarts}/{self.params.max_restarts})")
+                self._spawn(child)
+            return
+        rc = child.proc.poll()
+        if rc is None or rc == 0:
+            return
+        if rc == WORLD_LOST:  # a restart would only wait again
+            raise _failed(child, f"{child.name} lost the world before the run ended")
+        child.exits.append(rc)
+        if child.restarts >= self.params.max_restarts:  # a run without it would mean nothing
+            raise _failed(child, f"{child.name} kept failing ({child.restarts} restarts)")
+        child.restart_at = now + self.params.backoff_s * 2**child.restarts
+        say(f"{child.name} exited with code {rc} (log: {child.log_path})")
+
+    def _prepare_out(self, stale: tuple[str, ...]) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.logs.mkdir(exist_ok=True)
+        for name in stale:
+            (self.out / name).unlink(missing_ok=True)
+
+
+class Supervisor(ProcessGroup):
+    """The world host's supervisor (`vpm world`, and `vpm run`, which is the same with every
+    agent local): the world server, the coordinator, and the agents placed on this host."""
+
+    def __init__(self, sc: Scenario, out_dir: Path, endpoint: str, run_id: str,
+                 params: SupervisorParams = SupervisorParams(),
+                 local_agents: Sequence[str] | None = None) -> None:  # fmt: skip
+        super().__init__(out_dir, params)
+        self.sc = sc
+        self.endpoint = endpoint
+        self.run_id = run_id
+        names = agent_names(sc)
+        self.local_agents = list(names if local_agents is None else local_agents)
+        unknown = sorted(set(self.local_agents) - set(names))
+        if unknown:
+            raise SupervisorError(
+                f"no agent {', '.join(unknown)} in scenario {sc.name} (it has {', '.join(names)})"
+            )
+
+    def _common(self, scenario: Path) -> list[str]:
+        return ["--scenario", str(scenario), "--endpoint", self.endpoint, "--run", self.run_id]
 
     def run(self) -> dict:
         """Carry out the run; returns summary.json's content. Raises SupervisorError."""
         t0 = time.time()
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.logs.mkdir(exist_ok=True)
-        for stale in (READY_FILE, STATS_FILE, "summary.json"):
-            (self.out / stale).unlink(missing_ok=True)
+        self._prepare_out((READY_FILE, STATS_FILE, "summary.json"))
         scenario = write_scenario(self.sc, self.out)
         start_positions(self.sc, build_map(self.sc))  # a bad map or start fails here, at once
-        names = agent_names(self.sc)
         p = self.params
         world_args = ["--out", str(self.out), "--deadline", str(p.deadline_s)]
         world_args += ["--start-timeout", str(p.start_timeout_s)]
@@ -153,22 +215,9 @@ class Supervisor:
         self.children["coordinator"] = Child(
             "coordinator", ["deploy.runtime.coordinator", *common, *coord_args], coord_log
         )
-        for name in names:
-            self.children[name] = Child(
-                name, ["deploy.runtime.agent_main", *common, "--name", name], self.logs / f"{name}.log"
-            )
-        previous = {s: signal.getsignal(s) for s in (signal.SIGTERM,)}
-        in_main = _in_main_thread()
-        if in_main:
-            signal.signal(signal.SIGTERM, _interrupt)
-        try:
-            self._start()
-            self._watch()
-        finally:
-            self._stop_all()
-            if in_main:
-                for s, handler in previous.items():
-                    signal.signal(s, handler)
+        for name in self.local_agents:
+            self.children[name] = self._agent_child(common, name)
+        self._supervised(lambda: (self._start(), self._watch()))
         return self._finish(t0)
 
     def _start(self) -> None:
@@ -187,6 +236,13 @@ class Supervisor:
                     f"(log: {world.log_path})"
                 )
             time.sleep(0.02)
+        remote = [n for n in agent_names(self.sc) if n not in self.local_agents]
+        if remote:
+            say(
+                f"world of run {self.run_id} listens on {self.endpoint}; waiting for "
+                f"{', '.join(remote)} to join (on each machine: vpm host --connect "
+                f"{self.endpoint} --agents NAMES|all)"
+            )
 
     def _watch(self) -> None:
         world, coord = self.children["world"], self.children["coordinator"]
@@ -199,9 +255,8 @@ class Supervisor:
             rc = coord.proc.poll()
             if rc is not None and rc != 0:
                 raise _failed(coord, "the coordinator failed")
-            for child in self.children.values():
-                if child.name not in ("world", "coordinator"):
-                    self._tend(child)
+            for name in self.local_agents:
+                self._tend(self.children[name])
             time.sleep(0.05)
         try:
             coord.proc.wait(COORDINATOR_FINISH_S)
@@ -216,25 +271,6 @@ class Supervisor:
             if child.proc.poll() is None:
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     child.proc.wait(max(0.0, deadline - time.monotonic()))
-
-    def _tend(self, child: Child) -> None:
-        """Restart a crashed agent after its backoff; fail the run after max_restarts restarts."""
-        now = time.monotonic()
-        if child.restart_at is not None:
-            if now >= child.restart_at:
-                child.restart_at = None
-                child.restarts += 1
-                _say(f"restarting {child.name} ({child.restarts}/{self.params.max_restarts})")
-                self._spawn(child)
-            return
-        rc = child.proc.poll()
-        if rc is None or rc == 0:
-            return
-        child.exits.append(rc)
-        if child.restarts >= self.params.max_restarts:  # a run without it would mean nothing
-            raise _failed(child, f"{child.name} kept failing ({child.restarts} restarts)")
-        child.restart_at = now + self.params.backoff_s * 2**child.restarts
-        _say(f"{child.name} exited with code {rc} (log: {child.log_path})")
 
     def _finish(self, t0: float) -> dict:
         path = self.out / "summary.json"
@@ -253,11 +289,60 @@ class Supervisor:
             summary["startup_s"] = round(world["first_tick_at"] - t0, 3)
             summary["rejoined"] = world["rejoined"]
             summary["late_commands"] = world["late"]
+            summary["deadline_misses_by_agent"] = world["misses"]
         except (OSError, ValueError, KeyError):
             pass
         summary["wall_s"] = round(time.time() - t0, 3)
         path.write_text(json.dumps(summary, indent=2) + "\n")
         return summary
+
+
+class HostSupervisor(ProcessGroup):
+    """An agent host's supervisor (`vpm host`): the agents placed on this machine, as clients of
+    the host's own router at `endpoint`. Done when every agent has finished the run."""
+
+    def __init__(self, sc: Scenario, out_dir: Path, endpoint: str, run_id: str,
+                 agents: Sequence[str], params: SupervisorParams = SupervisorParams()) -> None:  # fmt: skip
+        super().__init__(out_dir, params)
+        self.sc = sc
+        self.endpoint = endpoint
+        self.run_id = run_id
+        self.agents = list(agents)
+
+    def run(self) -> dict:
+        """Run the agents until each has seen the run end; returns what host.json records."""
+        t0 = time.time()
+        self._prepare_out(("host.json",))
+        scenario = write_scenario(self.sc, self.out)
+        common = ["--scenario", str(scenario), "--endpoint", self.endpoint, "--run", self.run_id]
+        for name in self.agents:
+            self.children[name] = self._agent_child(common, name)
+        self._supervised(self._watch)
+        record = {
+            "run": self.run_id,
+            "agents": self.agents,
+            "processes": [{"name": "host", "pid": os.getpid()}]
+            + [{"name": c.name, "pid": c.proc.pid} for c in self.children.values()],
+            "restarts": sum(c.restarts for c in self.children.values()),
+            "restarts_by_agent": {
+                c.name: c.restarts for c in self.children.values() if c.restarts
+            },
+            "wall_s": round(time.time() - t0, 3),
+        }
+        (self.out / "host.json").write_text(json.dumps(record, indent=2) + "\n")
+        return record
+
+    def _watch(self) -> None:
+        for child in self.children.values():
+            self._spawn(child)
+        while True:
+            for child in self.children.values():
+                self._tend(child)
+            if all(
+                c.proc.poll() == 0 and c.restart_at is None for c in self.children.values()
+            ):
+                return
+            time.sleep(0.05)
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
@@ -273,5 +358,5 @@ def _in_main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 
-def _say(text: str) -> None:
+def say(text: str) -> None:
     print(f"vpm: {text}", file=sys.stderr, flush=True)

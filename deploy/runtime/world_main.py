@@ -1,4 +1,5 @@
-"""Entry of the world server process: build the Lockstep from the scenario and serve the run."""
+"""Entry of the world server process: build the Lockstep from the scenario and serve the run, and
+answer every host that asks what to run (the scenario and its files, deploy/runtime/spec.py)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from pathlib import Path
 
 from comms.keys import Keys
 from comms.session import open_router
+from comms.transport import SpecServer
 from deploy.runtime.child import (
     READY_FILE,
     STATS_FILE,
@@ -17,6 +19,7 @@ from deploy.runtime.child import (
     read_scenario,
     start_child,
 )
+from deploy.runtime.spec import build_spec
 from deploy.scenario.team import build_team, make_lockstep
 from world.server import ServerError, ServerParams, WorldServer
 
@@ -40,10 +43,13 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # zenoh raises ZError for a busy or bad endpoint
         log.error("cannot listen on %s: %s", args.endpoint, e)
         return 1
+    keys = Keys(args.run)
+    spec = build_spec(sc, args.run)
     with session:
-        server = WorldServer(lock, session, Keys(args.run), params)
+        specs = SpecServer(session, keys, spec)
+        server = WorldServer(lock, session, keys, params)
         (args.out / READY_FILE).write_text(args.endpoint + "\n")
-        log.info("up: listening on %s", args.endpoint)
+        log.info("up: listening on %s; run spec %s", args.endpoint, spec.digest)
         try:
             stats = server.run(sc.ticks)
         except ServerError as e:
@@ -51,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         finally:
             server.close()
+            specs.close()
     (args.out / STATS_FILE).write_text(
         json.dumps(
             {
@@ -60,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
                 "late": stats.late,
                 "rejected": stats.rejected,
                 "rejoined": stats.rejoined,
+                "misses": lock.misses,
             }
         )
         + "\n"

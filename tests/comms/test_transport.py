@@ -155,7 +155,7 @@ def test_agent_loop_over_a_real_link(pair):
         key, cmd = cmd_in.recv(5)
         assert key == KEYS.cmd("ugv-0") and cmd.tick == t and cmd.moves == (3,)
         assert tel_in.recv(5)[1].tick == t
-    world.close()  # the world going away ends the loop
+    world.close()  # the world going away after the last tick ends the loop
     thread.join(10)
     assert result == {"rc": 0} and agent.ticks == list(range(ticks))
     assert link.rejected == 3

@@ -1,0 +1,103 @@
+"""`vpm host`: run some of a run's agents on this machine, given only the world's endpoint.
+
+The host process opens this machine's one Zenoh router: it listens on loopback for the host's agent
+processes and connects to the world's router (retrying for as long as it lives, so a partitioned
+host rejoins by itself). Through it the host asks the world for the run's spec (scenario and files,
+checked against their digests), writes it to its run folder, and supervises its agents there,
+restarting a crashed one with backoff. It exits 0 once every agent has seen the run end.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from comms.session import endpoint_address, free_port, loopback_endpoint, open_host_router
+from comms.transport import SpecError, fetch_spec
+from deploy.runtime.child import agent_names
+from deploy.runtime.distributed import warm_kernels
+from deploy.runtime.spec import SpecMismatch, install_spec
+from deploy.runtime.supervisor import HostSupervisor, SupervisorError, SupervisorParams, say
+
+
+class HostError(RuntimeError):
+    """The host cannot take part: no world answered, the spec was bad, or unknown agents."""
+
+
+@dataclass(frozen=True)
+class HostParams:
+    wait_s: float = 600.0  # how long to wait for a world to answer at the endpoint
+    max_restarts: int = 3  # per agent
+    progress: bool = True
+
+
+def parse_agents(text: str) -> list[str] | None:
+    """ "all" -> None (every agent of the run), else the comma-separated names, in order."""
+    if text.strip() == "all":
+        return None
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise HostError("--agents: expected agent names (e.g. ugv-0,ugv-1) or 'all'")
+    return names
+
+
+def choose_agents(wanted: Sequence[str] | None, known: Sequence[str]) -> list[str]:
+    if wanted is None:
+        return list(known)
+    unknown = [n for n in wanted if n not in known]
+    if unknown:
+        raise HostError(
+            f"--agents: the run has no {', '.join(unknown)} (it has {', '.join(known)})"
+        )
+    return list(dict.fromkeys(wanted))
+
+
+def run_host(
+    connect: str,
+    agents: Sequence[str] | None,
+    out_dir: Path | None = None,
+    params: HostParams = HostParams(),
+    listen: str | None = None,
+) -> dict:
+    """Join the run behind `connect` with `agents` (None: all); returns what host.json records.
+
+    Raises HostError or SupervisorError (the message says why), ValueError for a bad endpoint."""
+    endpoint_address(connect)
+    listen = listen or loopback_endpoint(free_port())
+    say(f"host: connecting to the world at {connect}")
+    with open_host_router(listen, connect) as session:
+        try:
+            spec = fetch_spec(session, params.wait_s)
+        except SpecError as e:
+            raise HostError(f"{connect}: {e}") from None
+        out = (
+            Path(out_dir)
+            if out_dir
+            else Path("runs") / f"{spec.run}-host-{time.strftime('%H%M%S')}"
+        )
+        try:
+            sc = install_spec(spec, out)
+        except SpecMismatch as e:
+            raise HostError(f"{connect}: the run spec is damaged: {e}") from None
+        names = choose_agents(agents, agent_names(sc))
+        say(
+            f"host: joined run {spec.run} ({sc.name}, seed {sc.seed}, {sc.ticks} ticks; spec "
+            f"{spec.digest[:12]}); running {', '.join(names)}; logs in {out / 'logs'}"
+        )
+        warm_kernels(sc, params.progress)
+        supervisor = HostSupervisor(
+            sc,
+            out,
+            listen,
+            spec.run,
+            names,
+            SupervisorParams(max_restarts=params.max_restarts, progress=params.progress),
+        )
+        record = supervisor.run()
+    say(f"host: the run is over ({record['restarts']} restarts)")
+    return record
+
+
+__all__ = ["HostError", "HostParams", "SupervisorError", "parse_agents", "run_host"]
