@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import inspect
-import shutil
 import subprocess
 import sys
 import time
@@ -369,6 +368,111 @@ def _host(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- emulate: many hosts on this machine ----------------------------------------------------------
+
+
+def _emulate_arguments(parser: argparse.ArgumentParser) -> None:
+    add_scenario_arguments(parser, optional=True)
+    parser.add_argument("--hosts", type=int, metavar="N", help="emulated hosts h0..h{N-1}")
+    parser.add_argument("--out", metavar="DIR", help="output folder (default runs/SCENARIO-TIME)")
+    parser.add_argument("--ticks", type=int, metavar="N", help="override the scenario's ticks")
+    parser.add_argument("--seed", type=int, metavar="S", help="override the scenario's seed")
+    parser.add_argument("--rate", type=float, metavar="HZ", help="at most HZ ticks a second")
+    parser.add_argument(
+        "--deadline", type=float, default=10.0, metavar="S", help="seconds to wait for a command"
+    )
+    parser.add_argument(
+        "--placement", metavar="FILE", help='TOML: host = ["agent", ...] (default round-robin)'
+    )
+    parser.add_argument(
+        "--partition",
+        action="append",
+        default=[],
+        metavar="HOST:FROM:TICKS",
+        help="cut HOST off the network at tick FROM for TICKS ticks; repeatable",
+    )
+    parser.add_argument(
+        "--kill-host",
+        action="append",
+        default=[],
+        metavar="HOST:AT:RESTART_AFTER",
+        help="SIGKILL every process of HOST at tick AT, start vpm host again RESTART_AFTER "
+        "ticks later; repeatable",
+    )
+    parser.add_argument("--delay", metavar="MS", help=argparse.SUPPRESS)
+    parser.add_argument("--loss", metavar="P", help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--cleanup", action="store_true", help="remove what a killed emulation left, and exit"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    from deploy.runtime import emulate as em
+    from deploy.runtime.child import agent_names
+    from deploy.runtime.faults import FaultError, parse_kill, parse_partition
+    from deploy.runtime.netns import NetnsError, check_support, cleanup_leftovers
+
+    def fail(text: str, code: int = 2) -> int:
+        print(f"vpm: error: {text}", file=sys.stderr)
+        return code
+
+    if args.cleanup:
+        try:
+            check_support()
+        except NetnsError as e:
+            return fail(str(e))
+        removed = cleanup_leftovers()
+        print(
+            f"vpm: removed {len(removed)} leftovers"
+            + (f": {', '.join(removed)}" if removed else "")
+        )
+        return 0
+    if args.delay is not None or args.loss is not None:
+        return fail(
+            "--delay/--loss: this kernel has no sch_netem, so links cannot be shaped; loss "
+            "between robots is the radio's job (radio.loss)"
+        )
+    if args.hosts is None or args.hosts < 1:
+        return fail("--hosts: expected the number of emulated hosts, at least 1")
+    overrides = list(args.set)
+    if args.ticks is not None:
+        overrides.append(f"ticks={args.ticks}")
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+    sc = load_scenario(args.scenario, overrides)
+    hosts = em.host_names(args.hosts)
+    try:
+        faults = tuple(parse_partition(p) for p in args.partition)
+        faults += tuple(parse_kill(k) for k in args.kill_host)
+        placement = None
+        if args.placement:
+            placement = em.read_placement(Path(args.placement), agent_names(sc), hosts)
+        params = em.EmulateParams(
+            args.hosts, faults, placement, args.rate, args.deadline, not args.no_progress
+        )
+        out = _out_dir(args, sc)
+        print(
+            f"vpm: emulating {sc.name} (seed {sc.seed}, {sc.ticks} ticks) on {args.hosts} hosts",
+            flush=True,
+        )
+        summary = em.emulate(sc, args.scenario, overrides, out, params)
+    except (NetnsError, FaultError, em.PlacementError) as e:
+        return fail(str(e))
+    except em.EmulationError as e:
+        return fail(str(e), 1)
+    except KeyboardInterrupt:
+        print("vpm: interrupted; every namespace, link and process was removed", file=sys.stderr)
+        return 130
+    _report(summary, out)
+    for host in summary["hosts"]:
+        print(
+            f"vpm:   {host['name']} {host['address']:<12} sent {host['bytes_sent']:>10} B  "
+            f"received {host['bytes_received']:>10} B  {', '.join(host['processes'])}"
+        )
+    return 0
+
+
 # --- replay ---------------------------------------------------------------------------------------
 
 
@@ -377,13 +481,9 @@ def _replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--web", action="store_true", help="open the viewer in a browser")
 
 
-def rerun_binary() -> str | None:
-    """The `rerun` viewer that came with the rerun-sdk package (next to this Python), or on PATH."""
-    beside = Path(sys.executable).with_name("rerun")
-    return str(beside) if beside.is_file() else shutil.which("rerun")
-
-
 def _replay(args: argparse.Namespace) -> int:
+    from deploy.output.net import rerun_binary
+
     path = Path(args.recording)
     if not path.is_file():
         print(f"vpm: error: {path}: no such recording", file=sys.stderr)
@@ -462,6 +562,7 @@ COMMANDS: tuple[Command, ...] = (
     Command("run", "run a scenario, distributed (default) or in-process", _run_arguments, _run),
     Command("world", "serve a run's world for agents on other hosts", _world_arguments, _world),
     Command("host", "run some of a run's agents on this machine", _host_arguments, _host),
+    Command("emulate", "run across emulated hosts, with faults", _emulate_arguments, _emulate),
     Command(
         "check", "validate a scenario, build its map and describe it", _check_arguments, _check
     ),

@@ -75,7 +75,7 @@ def test_replay_opens_the_viewer(tmp_path, monkeypatch):
     rrd = tmp_path / "run.rrd"
     rrd.write_bytes(b"x")
     calls = []
-    monkeypatch.setattr(cli, "rerun_binary", lambda: "/bin/rerun-viewer")
+    monkeypatch.setattr("deploy.output.net.rerun_binary", lambda: "/bin/rerun-viewer")
     monkeypatch.setattr(cli.subprocess, "call", lambda cmd: calls.append(cmd) or 0)
     assert main(["replay", str(rrd)]) == 0
     assert main(["replay", str(rrd), "--web"]) == 0
@@ -86,7 +86,9 @@ def test_replay_opens_the_viewer(tmp_path, monkeypatch):
 
 
 def test_rerun_binary_is_found():
-    assert cli.rerun_binary() is not None
+    from deploy.output.net import rerun_binary
+
+    assert rerun_binary() is not None
 
 
 def _fake_module(monkeypatch, name: str, seen: dict) -> None:

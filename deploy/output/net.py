@@ -1,0 +1,78 @@
+"""Per-host network traffic of an emulated run, recorded beside the run's own recording.
+
+The coordinator records the run from inside the world's host and cannot see other hosts'
+interfaces, so the emulator writes the bytes each host sent and received per tick to a second
+`.rrd` with the run's recording id, and merges it into `run.rrd` when the run is over (Rerun opens
+files with one recording id as one recording, and `rerun rrd merge` joins them).
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import rerun as rr
+
+
+def rerun_binary() -> str | None:
+    """The `rerun` viewer that came with the rerun-sdk package (next to this Python), or on PATH."""
+    beside = Path(sys.executable).with_name("rerun")
+    return str(beside) if beside.is_file() else shutil.which("rerun")
+
+
+class NetRecording:
+    """`metrics/net/<host>/bytes_sent` and `.../bytes_received`: bytes in each tick."""
+
+    def __init__(self, path: str | Path, run_id: str, hosts: list[str]) -> None:
+        self.path = Path(path)
+        self.rec = rr.RecordingStream("vpm", recording_id=run_id)
+        self.rec.save(str(self.path))
+        self._last: dict[str, tuple[int, int]] = {}
+        for host in hosts:
+            for what in ("bytes_sent", "bytes_received"):
+                self.rec.log(
+                    f"metrics/net/{host}/{what}",
+                    rr.SeriesLines(names=f"{host} {what.replace('_', ' ')} per tick (bytes)"),
+                    static=True,
+                )
+
+    def log(self, tick: int, host: str, sent: int, received: int) -> None:
+        """Log the counters' growth since the host's last sample (totals as read now)."""
+        last_sent, last_received = self._last.get(host, (sent, received))
+        self._last[host] = (sent, received)
+        self.rec.set_time("tick", sequence=tick)
+        self.rec.log(f"metrics/net/{host}/bytes_sent", rr.Scalars(max(0, sent - last_sent)))
+        self.rec.log(
+            f"metrics/net/{host}/bytes_received", rr.Scalars(max(0, received - last_received))
+        )
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+def merge_into(run_rrd: Path, extra: Path, timeout_s: float = 120.0) -> str | None:
+    """Merge `extra` into `run_rrd` in place; returns None, or why it could not (both files are
+    then left as they were)."""
+    viewer = rerun_binary()
+    if viewer is None:
+        return "the rerun binary is not installed"
+    merged = run_rrd.with_name(run_rrd.stem + ".merged.rrd")
+    try:
+        done = subprocess.run(
+            [viewer, "rrd", "merge", "-o", str(merged), str(run_rrd), str(extra)],
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+        )
+    except (OSError, subprocess.TimeoutExpired) as e:
+        merged.unlink(missing_ok=True)
+        return f"rerun rrd merge failed: {e}"
+    if done.returncode != 0:
+        merged.unlink(missing_ok=True)
+        return f"rerun rrd merge failed: {done.stderr.strip()[-300:]}"
+    merged.replace(run_rrd)
+    extra.unlink()
+    return None

@@ -1,0 +1,199 @@
+"""End to end across emulated hosts: `vpm emulate`, and `vpm world` + `vpm host` typed by hand,
+in real network namespaces (root only), compared with the in-process run tick for tick."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from deploy.runtime import netns
+from deploy.runtime.local import run_inprocess
+from deploy.scenario.config import load_scenario
+
+try:
+    netns.check_support()
+    SUPPORT = ""
+except netns.NetnsError as e:
+    SUPPORT = str(e)
+
+pytestmark = pytest.mark.skipif(bool(SUPPORT), reason=SUPPORT or "netns works")
+
+
+def _env() -> dict:
+    return {**os.environ, "RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
+
+
+def _vpm() -> list[str]:
+    return [sys.executable, "-m", "deploy.cli"]
+
+
+def _state() -> tuple[list[str], list[str]]:
+    return sorted(netns.leftovers()), sorted(
+        subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split("\n")
+    )
+
+
+@pytest.fixture(autouse=True)
+def leaves_nothing():
+    """Every test leaves the namespaces and links as it found them, and no emulation process."""
+    before = _state()
+    yield
+    leftover = netns.leftovers()
+    if leftover:  # clean up for the next test, then fail this one
+        netns.cleanup_leftovers()
+    assert not leftover, f"left behind: {leftover}"
+    assert _state() == before
+
+
+def _inprocess(ticks: int, *sets: str) -> list[float]:
+    sc = load_scenario("paper-ugv", [f"ticks={ticks}", *sets])
+    return run_inprocess(sc, None, progress=False, record=False)["latency_per_tick"]
+
+
+def _emulate(tmp_path: Path, *args: str, timeout: float = 240) -> dict:
+    out = tmp_path / "emu"
+    cmd = [*_vpm(), "emulate", "paper-ugv", "--out", str(out), "--no-progress", *args]
+    done = subprocess.run(
+        cmd, env=_env(), capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL
+    )
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return json.loads((out / "summary.json").read_text())
+
+
+def _agents_of(summary: dict, host: str) -> list[str]:
+    entry = next(h for h in summary["hosts"] if h["name"] == host)
+    return [p for p in entry["processes"] if p.startswith(("ugv-", "uav"))]
+
+
+@pytest.mark.timeout(300)
+def test_emulated_hosts_equal_inprocess(tmp_path):
+    summary = _emulate(tmp_path, "--hosts", "4", "--ticks", "150")
+    assert summary["latency_per_tick"] == _inprocess(150)
+    assert summary["mode"] == "emulated" and summary["faults"] == []
+    hosts = {h["name"]: h for h in summary["hosts"]}
+    assert list(hosts) == ["h0", "h1", "h2", "h3"]
+    assert hosts["h0"]["processes"][:2] == ["world", "coordinator"]
+    placed = sorted(a for h in hosts for a in _agents_of(summary, h))
+    assert placed == sorted(["ugv-0", "ugv-1", "ugv-2", "ugv-3", "ugv-4", "uav"])
+    for name in ("h1", "h2", "h3"):
+        assert hosts[name]["bytes_received"] > 0 and hosts[name]["bytes_sent"] > 0
+        assert hosts[name]["exit_code"] == 0
+        assert hosts[name]["address"].startswith("10.213.0.")
+    assert summary["deadline_misses"] == 0
+    rrd = tmp_path / "emu" / "run.rrd"
+    rerun = Path(sys.executable).with_name("rerun")
+    assert subprocess.run([str(rerun), "rrd", "verify", str(rrd)], timeout=120).returncode == 0
+    stats = subprocess.run(
+        [str(rerun), "rrd", "stats", str(rrd)], capture_output=True, text=True, timeout=120
+    )
+    assert "metrics/net/h1/bytes_received" in stats.stdout + stats.stderr
+
+
+@pytest.mark.timeout(300)
+def test_partition_misses_only_that_hosts_agents_and_they_rejoin(tmp_path):
+    summary = _emulate(
+        tmp_path, "--hosts", "3", "--ticks", "160", "--rate", "25", "--partition", "h2:40:30"
+    )
+    assert summary["ticks"] == 160 and summary["complete"]
+    cut = _agents_of(summary, "h2")
+    misses = summary["deadline_misses_by_agent"]
+    assert all(misses[a] > 0 for a in cut), misses
+    assert all(n == 0 for a, n in misses.items() if a not in cut), misses
+    assert summary["deadline_misses"] == sum(misses.values())
+    (fault,) = summary["faults"]
+    assert fault["kind"] == "partition" and fault["host"] == "h2"
+    assert fault["tick"] >= 40 and fault["ticks"] >= 30
+    # They came back without a restart, keeping their beliefs.
+    h2 = next(h for h in summary["hosts"] if h["name"] == "h2")
+    assert h2["restarts"] == 0 and h2["exit_code"] == 0
+    rejoined = {a for a, t in summary["rejoined"] if t >= fault["tick"]}
+    assert set(cut) <= rejoined
+    assert summary["restarts"] == 0
+
+
+@pytest.mark.timeout(300)
+def test_killed_host_comes_back_and_the_run_completes(tmp_path):
+    summary = _emulate(
+        tmp_path, "--hosts", "3", "--ticks", "300", "--rate", "20", "--kill-host", "h1:30:20"
+    )
+    assert summary["ticks"] == 300 and summary["complete"]
+    (fault,) = summary["faults"]
+    assert fault["kind"] == "kill-host" and fault["host"] == "h1" and fault["ticks"] >= 20
+    back = {a for a, t in summary["rejoined"] if t >= fault["tick"] + fault["ticks"]}
+    assert set(_agents_of(summary, "h1")) <= back
+    h1 = next(h for h in summary["hosts"] if h["name"] == "h1")
+    assert h1["exit_code"] == 0
+
+
+OBSERVER = textwrap.dedent(
+    """
+    import json, sys, time, zenoh
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/timeout_ms", "60000")  # the world may not listen yet
+    seen = set()
+    wanted = int(sys.argv[3])
+    with zenoh.open(conf) as s:
+        sub = s.declare_subscriber("vpm/**", lambda sample: seen.add(str(sample.key_expr)))
+        deadline = time.monotonic() + float(sys.argv[2])
+        while time.monotonic() < deadline:
+            if len([k for k in set(seen) if "/obs/" in k or "/cmd/" in k]) >= wanted:
+                break
+            time.sleep(0.1)
+        sub.undeclare()
+    print(json.dumps(sorted(seen)), flush=True)
+    """
+)
+
+
+@pytest.mark.timeout(300)
+def test_commands_typed_by_hand_on_two_hosts_and_an_outside_observer(tmp_path):
+    """`vpm world` on h0 and `vpm host` on h1, as a person would type them on two machines, give
+    the in-process result; a plain Zenoh client on a third host sees the run's traffic."""
+    with netns.EmulatedNetwork(3) as net:
+        endpoint = f"tcp/{net.host('h0').address}:7447"
+        observer = net.popen(
+            "h2",
+            [sys.executable, "-c", OBSERVER, endpoint, "120", "12"],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=_env(),
+        )
+        world = net.popen(
+            "h0",
+            [*_vpm(), "world", "paper-ugv", "--listen", endpoint, "--ticks", "60"]
+            + ["--out", str(tmp_path / "w"), "--no-progress"],
+            env=_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        host = net.popen(
+            "h1",
+            [*_vpm(), "host", "--connect", endpoint, "--agents", "all"]
+            + ["--out", str(tmp_path / "h"), "--no-progress"],
+            env=_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        world_out, _ = world.communicate(timeout=200)
+        host_out, _ = host.communicate(timeout=60)
+        seen_out, _ = observer.communicate(timeout=60)
+    assert world.returncode == 0, world_out[-3000:]
+    assert host.returncode == 0, host_out[-3000:]
+    summary = json.loads((tmp_path / "w" / "summary.json").read_text())
+    assert summary["latency_per_tick"] == _inprocess(60)
+    assert json.loads((tmp_path / "h" / "host.json").read_text())["restarts"] == 0
+    seen = json.loads(seen_out.strip().splitlines()[-1])
+    run = f"vpm/paper-ugv-s{summary['seed']}-distributed"
+    for agent in ("ugv-0", "ugv-1", "ugv-2", "ugv-3", "ugv-4", "uav"):
+        assert f"{run}/obs/{agent}" in seen and f"{run}/cmd/{agent}" in seen
