@@ -232,10 +232,11 @@ def test_outside_client_sees_one_obs_and_cmd_key_per_agent(launch):
             seen_ticks.add((agent, obs.tick))
         elif kind == "cmd":
             assert decode(payload, Command).agent == agent
-    # The client joins as the run starts: it may miss the first ticks, never later ones.
+    # The client joins as the run starts: it may miss the first ticks, never later ones. The
+    # observation of tick 90, one past the last, is the world's word that the run is over.
     for agent in agents:
         ticks = sorted(t for a, t in seen_ticks if a == agent)
-        assert ticks == list(range(ticks[0], 90)) and ticks[0] < 60
+        assert ticks == list(range(ticks[0], 91)) and ticks[0] < 60
 
 
 @pytest.mark.timeout(240)
@@ -423,13 +424,14 @@ def test_agent_that_keeps_crashing_fails_the_run(tmp_path, monkeypatch):
     shutil.copy(DEFAULT_CHECKPOINT, checkpoint)
     warm = distributed.warm_kernels
 
-    def warm_then_lose_checkpoint(*args, **kwargs):
-        # The UAV process finds no checkpoint, however often it is restarted.
+    def warm_then_spoil_checkpoint(*args, **kwargs):
+        # The UAV process cannot load its checkpoint, however often it is restarted (the world
+        # only ships the file's bytes to hosts, so it starts).
         took = warm(*args, **kwargs)
-        checkpoint.unlink()
+        checkpoint.write_bytes(b"not a checkpoint")
         return took
 
-    monkeypatch.setattr(distributed, "warm_kernels", warm_then_lose_checkpoint)
+    monkeypatch.setattr(distributed, "warm_kernels", warm_then_spoil_checkpoint)
     sc = load_scenario("paper-ugv", [*QUICK, 'uav.policy="ppo"', f'uav.checkpoint="{checkpoint}"'])
     with pytest.raises(distributed.SupervisorError, match="uav kept failing"):
         distributed.run_distributed(sc, tmp_path / "run", progress=False, max_restarts=1)

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -197,3 +199,60 @@ def test_commands_typed_by_hand_on_two_hosts_and_an_outside_observer(tmp_path):
     run = f"vpm/paper-ugv-s{summary['seed']}-distributed"
     for agent in ("ugv-0", "ugv-1", "ugv-2", "ugv-3", "ugv-4", "uav"):
         assert f"{run}/obs/{agent}" in seen and f"{run}/cmd/{agent}" in seen
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_mid_run_removes_every_namespace_and_process(tmp_path, sig):
+    before = set(netns.live_tags())
+    proc = subprocess.Popen(
+        [*_vpm(), "emulate", "paper-ugv", "--hosts", "3", "--ticks", "2000", "--rate", "20"]
+        + ["--out", str(tmp_path / "emu"), "--no-progress"],
+        env=_env(),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 90
+        while not (tmp_path / "emu" / "hosts" / "h2.log").is_file():  # hosts are starting
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.2)
+        time.sleep(2)
+        mine = set(netns.live_tags()) - before
+        assert mine, "the emulator's network should exist now"
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, out[-2000:]
+    assert "every namespace, link and process was removed" in out
+    assert not (set(netns.live_tags()) & mine)
+
+
+@pytest.mark.timeout(60)
+def test_bad_emulations_fail_with_one_line(tmp_path):
+    cases = {
+        ("--hosts", "3", "--kill-host", "h0:5:5"): "h0 runs the world",
+        ("--hosts", "3", "--partition", "h7:5:5"): "no host 'h7'",
+        ("--hosts", "3", "--partition", "h1:5"): "--partition 'h1:5': expected HOST:FROM:TICKS",
+        ("--hosts", "0"): "--hosts",
+        ("--hosts", "2", "--delay", "20"): "no sch_netem",
+        ("--hosts", "2", "--placement", str(tmp_path / "none.toml")): "cannot read the placement",
+    }
+    for args, message in cases.items():
+        done = subprocess.run(
+            [*_vpm(), "emulate", "paper-ugv", "--out", str(tmp_path / "x"), *args],
+            env=_env(),
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert done.returncode == 2, (args, done.stderr)
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0], (args, done.stderr)
+    assert not (tmp_path / "x").exists()
