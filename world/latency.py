@@ -1,4 +1,4 @@
-"""Latency dynamics (DESIGN section 1) and the average-latency objective.
+"""Latency dynamics (docs/design.md, Latency) and the average-latency objective.
 
 A latency map is a float64 array shaped like the map, blocked cells at 0. Each tick every free
 cell grows by `rate` up to `l_max`, then every cell visible from some UGV is set to 0.

@@ -1,8 +1,9 @@
 """Exact occluded, range-limited visibility on the grid, and the per-map table everything hot uses.
 
-Definition (DESIGN section 1): free cell c is visible from free cell o when the distance between the
-cell centres is at most the radius and the closed segment joining the centres touches no closed
-blocked square; cell (r, c) is the square [c, c+1] x [r, r+1]. Touching a corner blocks.
+Definition (docs/design.md, Visibility): free cell c is visible from free cell o when the
+distance between the cell centres is at most the radius and the closed segment joining the centres
+touches no closed blocked square; cell (r, c) is the square [c, c+1] x [r, r+1]. Touching a corner
+blocks.
 
 Geometry is translation invariant, so for each offset d in the range disk we compute once, with
 integer arithmetic, the cells S(d) the segment from a cell centre to the centre of the cell at offset
@@ -188,7 +189,8 @@ def _check_origin(occ: np.ndarray, origin) -> tuple[int, int]:
 
 
 def visible_mask(occupancy: np.ndarray, origin: tuple[int, int], radius: float) -> np.ndarray:
-    """Cells visible from free cell `origin` within `radius` (DESIGN section 1), same shape as the map."""
+    """Cells visible from free cell `origin` within `radius` (docs/design.md, Visibility), same
+    shape as the map."""
     occ = _check_grid(occupancy)
     r0, c0 = _check_origin(occ, origin)
     offsets, ptr, cells = _rays(float(radius))

@@ -5,8 +5,9 @@
 - the per-tick overhead of lockstep over Zenoh with 11 agent processes (10 UGVs that stay, and the
   UAV): the distributed run's median tick minus the in-process median tick of the same scenario,
   beside two bare locksteps measured in the same run: this project's transport and agent loop
-  with tiny messages and no world, and plain Zenoh with 16-byte payloads (API-NOTES: one
-  publisher and 11 processes, ~1.0 ms a tick);
+  with tiny messages and no world, and plain Zenoh with 16-byte payloads (one publisher and 11
+  processes: ~1.0 ms median a tick when first measured on the 2-core development machine; see
+  docs/distributed.md, Costs);
 - the start-up time: from the supervisor starting to tick 0's observations going out.
 """
 
@@ -31,7 +32,7 @@ from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import Scenario, load_scenario, with_changes
 from deploy.scenario.team import build_team, make_agent, make_lockstep
 
-BARE_LOCKSTEP_MS = 1.0  # API-NOTES, measured on this machine
+BARE_LOCKSTEP_MS = 1.0  # plain-Zenoh bare lockstep, first measured on the 2-core dev machine
 TARGETS = {"wall_ratio": 1.5, "overhead_ms_11_processes": 2.0, "startup_s": 5.0}
 
 
@@ -116,8 +117,9 @@ def bare_lockstep_tick_s(agents: int = 11, ticks: int = 300) -> list[float]:
 
 def raw_lockstep_tick_s(agents: int = 11, ticks: int = 300) -> list[float]:
     """The same lockstep in plain Zenoh: 16-byte payloads echoed by `agents` processes, no codec,
-    no agent loop, no telemetry. What the transport itself costs on this machine now (API-NOTES'
-    ~1.0 ms figure); the gap to `bare_lockstep_tick_s` is this project's per-message Python."""
+    no agent loop, no telemetry. What the transport itself costs on this machine now (first
+    measured at ~1.0 ms, BARE_LOCKSTEP_MS); the gap to `bare_lockstep_tick_s` is this project's
+    per-message Python."""
     import zenoh
 
     endpoint, names = default_endpoint(), [f"raw-{i}" for i in range(agents)]

@@ -25,7 +25,7 @@ from deploy.scenario.plugins import is_plugin
 
 PLANNERS = ("vpm", "vpm-t", "vpm-o")
 TQS = (10, 15, 20, 25, 30)
-# DESIGN section 5: the paper's Fig. 6, read off the published plot.
+# The paper's Fig. 6, read off the published plot (shown beside ours in docs/results.md).
 PAPER = {
     "vpm": {10: 0.640, 15: 0.635, 20: 0.634, 25: 0.628, 30: 0.615},
     "vpm-t": {10: 0.618, 15: 0.612, 20: 0.604, 25: 0.605, 30: 0.600},

@@ -1,5 +1,6 @@
-"""Records a run into a Rerun `.rrd` (DESIGN section 4). The only module besides the coordinator
-that imports rerun; it takes reports and telemetry and logs them, nothing more."""
+"""Records a run into a Rerun `.rrd` (layout: docs/design.md, Recording layout). With
+deploy/output/net.py the only module that imports rerun (the coordinator and the in-process runner
+use it through this one); it takes reports and telemetry and logs them, nothing more."""
 
 from __future__ import annotations
 
@@ -280,7 +281,7 @@ class Recorder:
                 self._log_heatmap(t.particles, t.weights)
 
     def _log_heatmap(self, particles: np.ndarray, weights: np.ndarray) -> None:
-        """The UAV's heatmap (DESIGN section 1: per coarse cell, the latency weights of the
+        """The UAV's heatmap (docs/design.md, L-PF: per coarse cell, the latency weights of the
         particles in it), drawn over the map as translucent orange, brighter where hotter."""
         heat = heatmap_image(particles, weights, self.heatmap_cell, self.occupancy.shape)
         if self._changed("uav/heatmap", heat):

@@ -1,4 +1,4 @@
-"""summary.json: the one file that says what a run did (DESIGN section 3)."""
+"""summary.json: the one file that says what a run did (fields: docs/design.md, Run summary)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The in-process runner: summary.json as DESIGN section 3 says, and a valid Rerun recording."""
+"""The in-process runner: summary.json as docs/design.md (Run summary) says, and a valid Rerun
+recording."""
 
 from __future__ import annotations
 

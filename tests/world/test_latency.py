@@ -1,4 +1,5 @@
-"""Latency invariants (DESIGN section 1) and the compiled tick against the numpy statement."""
+"""Latency invariants (docs/design.md, Latency) and the compiled tick against the numpy
+statement."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Visibility agrees cell for cell with DESIGN section 1: hand-worked cases and properties."""
+"""Visibility agrees cell for cell with docs/design.md, Visibility: hand-worked cases and
+properties."""
 
 from __future__ import annotations
 
