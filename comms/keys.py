@@ -27,7 +27,7 @@ ANY_RUN_SPEC = f"{PREFIX}/*/spec"
 
 @dataclass(frozen=True)
 class Keys:
-    """The key layout of run `run` (DESIGN section 2)."""
+    """The key layout of run `run` (docs/design.md, Keys)."""
 
     run: str
 

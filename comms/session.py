@@ -15,11 +15,15 @@ keeps trying to reach the world for as long as it runs, so a healed link rejoins
 
 from __future__ import annotations
 
+import ipaddress
 import json
+import os
 import socket
 from collections.abc import Sequence
 
 import zenoh
+
+from comms.secure import Credentials, tls_config, tls_endpoint
 
 MODES = ("peer", "client", "router")
 LOOPBACK = "127.0.0.1"
@@ -45,12 +49,23 @@ def free_port(host: str = LOOPBACK) -> int:
 
 
 def endpoint_address(endpoint: str) -> tuple[str, int]:
-    """("127.0.0.1", 7447) from "tcp/127.0.0.1:7447"; ValueError for anything but tcp/HOST:PORT."""
+    """("127.0.0.1", 7447) from "tcp/127.0.0.1:7447" (or tls/); ValueError for anything else."""
     proto, sep, rest = endpoint.partition("/")
     host, colon, port = rest.rpartition(":")
-    if proto != "tcp" or not sep or not colon or not host or not port.isdigit():
+    if proto not in ("tcp", "tls") or not sep or not colon or not host or not port.isdigit():
         raise ValueError(f"expected an endpoint like tcp/127.0.0.1:7447, got {endpoint!r}")
     return host.strip("[]"), int(port)
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether an endpoint listens (or connects) only on this machine's loopback."""
+    host, _ = endpoint_address(endpoint)
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve anywhere
+        return False
 
 
 def make_config(
@@ -58,14 +73,21 @@ def make_config(
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
     connect_timeout_ms: int = 10_000,
+    secure: Credentials | None = None,
+    acl: dict | None = None,
 ) -> zenoh.Config:
     """A zenoh.Config that does exactly what the arguments say, and no scouting.
 
-    `connect_timeout_ms` -1 means keep trying for ever (a host router waiting for its world)."""
+    `connect_timeout_ms` -1 means keep trying for ever (a host router waiting for its world).
+    With `secure`, every endpoint is tls/ with mutual authentication by those credentials; `acl`
+    is a router's access_control section (comms.secure.access_control)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     for endpoint in (*listen, *connect):
         endpoint_address(endpoint)
+    if secure is not None:
+        listen = [tls_endpoint(e) for e in listen]
+        connect = [tls_endpoint(e) for e in connect]
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
@@ -79,6 +101,10 @@ def make_config(
     if mode == "router":
         conf.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
         conf.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVE))
+    if secure is not None:
+        conf.insert_json5("transport/link/tls", json.dumps(tls_config(secure)))
+    if acl is not None:
+        conf.insert_json5("access_control", json.dumps(acl))
     return conf
 
 
@@ -87,24 +113,43 @@ def open_session(
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
     connect_timeout_ms: int = 10_000,
+    secure: Credentials | None = None,
+    acl: dict | None = None,
 ) -> zenoh.Session:
-    """Open a session; the caller closes it (use `with`)."""
-    return zenoh.open(make_config(mode, listen, connect, connect_timeout_ms))
+    """Open a session; the caller closes it (use `with`).
+
+    With RUST_LOG set, Zenoh's own log goes to stderr (e.g. RUST_LOG=zenoh::net::routing::
+    interceptor::access_control=trace shows every access-control decision, denials included)."""
+    if os.environ.get("RUST_LOG"):
+        zenoh.try_init_log_from_env()
+    return zenoh.open(make_config(mode, listen, connect, connect_timeout_ms, secure, acl))
 
 
-def open_router(endpoint: str = f"tcp/{LOOPBACK}:{DEFAULT_PORT}") -> zenoh.Session:
+def open_router(
+    endpoint: str = f"tcp/{LOOPBACK}:{DEFAULT_PORT}",
+    secure: Credentials | None = None,
+    acl: dict | None = None,
+) -> zenoh.Session:
     """The run's hub: a router listening on `endpoint` (the world server's session)."""
-    return open_session("router", listen=[endpoint])
+    return open_session("router", listen=[endpoint], secure=secure, acl=acl)
 
 
-def open_host_router(listen: str, world: str) -> zenoh.Session:
+def open_host_router(
+    listen: str, world: str, secure: Credentials | None = None, acl: dict | None = None
+) -> zenoh.Session:
     """A host's router: listens on `listen` (its loopback) for the host's agents, and connects to
     the world's router at `world`, retrying for as long as it lives."""
-    return open_session("router", listen=[listen], connect=[world], connect_timeout_ms=-1)
+    return open_session(
+        "router", listen=[listen], connect=[world], connect_timeout_ms=-1, secure=secure, acl=acl
+    )
 
 
 def open_client(
-    endpoint: str = f"tcp/{LOOPBACK}:{DEFAULT_PORT}", connect_timeout_ms: int = 10_000
+    endpoint: str = f"tcp/{LOOPBACK}:{DEFAULT_PORT}",
+    connect_timeout_ms: int = 10_000,
+    secure: Credentials | None = None,
 ) -> zenoh.Session:
     """A client of the run's hub at `endpoint`."""
-    return open_session("client", connect=[endpoint], connect_timeout_ms=connect_timeout_ms)
+    return open_session(
+        "client", connect=[endpoint], connect_timeout_ms=connect_timeout_ms, secure=secure
+    )

@@ -177,6 +177,7 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
         "--deadline", type=float, default=10.0, metavar="S", help="seconds to wait for a command"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_secure_arguments(parser)
 
 
 def _run_scenario(args: argparse.Namespace) -> Scenario:
@@ -208,6 +209,10 @@ def _run(args: argparse.Namespace) -> int:
         from deploy.runtime.distributed import default_endpoint
 
         endpoint = args.listen or default_endpoint()
+        refused = _exposure(endpoint, args)
+        if refused:
+            print(f"vpm: error: {refused}", file=sys.stderr)
+            return 2
         print(
             f"vpm: running {sc.name} (seed {sc.seed}, {sc.ticks} ticks) distributed; "
             f"world server listening on {endpoint}",
@@ -222,6 +227,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def _distributed(sc, out, endpoint, args, progress, local_agents, start_timeout_s=180.0):
     """run_distributed with the CLI's error handling: (summary, 0), or (None, exit code)."""
+    from deploy.runtime.certs import CertError
     from deploy.runtime.distributed import SupervisorError, run_distributed
 
     try:
@@ -234,9 +240,13 @@ def _distributed(sc, out, endpoint, args, progress, local_agents, start_timeout_
             deadline_s=args.deadline,
             local_agents=local_agents,
             start_timeout_s=start_timeout_s,
+            secure=args.secure,
         )
     except (ScenarioError, MapError):
         raise  # one line and exit code 2, from main()
+    except CertError as e:
+        print(f"vpm: error: --secure: {e}", file=sys.stderr)
+        return None, 2
     except ValueError as e:
         print(f"vpm: error: --listen: {e}", file=sys.stderr)
         return None, 2
@@ -254,6 +264,40 @@ def _report(summary: dict, out: Path) -> None:
         f"vpm: average latency {summary['avg_latency']:.4f} over {summary['ticks']} ticks "
         f"in {summary['wall_s']:.1f} s; wrote {out / 'run.rrd'} and {out / 'summary.json'}"
     )
+
+
+def add_secure_arguments(parser: argparse.ArgumentParser, listens: bool = True) -> None:
+    parser.add_argument(
+        "--secure",
+        type=Path,
+        metavar="DIR",
+        help="mutual TLS and access control on every link, with the certificates in DIR "
+        "(vpm certs DIR)",
+    )
+    if listens:
+        parser.add_argument(
+            "--insecure",
+            action="store_true",
+            help="listen beyond loopback without --secure anyway (anyone who can reach the "
+            "endpoint can then read the run and command its robots)",
+        )
+
+
+def _exposure(endpoint: str, args: argparse.Namespace) -> str | None:
+    """Why this listen endpoint is refused, or None."""
+    from comms.session import endpoint_address, is_loopback
+
+    try:
+        endpoint_address(endpoint)
+    except ValueError as e:
+        return f"--listen: {e}"
+    if args.secure is None and not args.insecure and not is_loopback(endpoint):
+        return (
+            f"--listen {endpoint}: beyond loopback without --secure, anyone who can reach it "
+            "could read the run and command its robots; add --secure DIR (vpm certs DIR), or "
+            "--insecure on a network you trust"
+        )
+    return None
 
 
 # --- world, host: one run across machines ----------------------------------------------------------
@@ -288,6 +332,7 @@ def _world_arguments(parser: argparse.ArgumentParser) -> None:
         help="seconds to wait for every agent to join (default 600)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_secure_arguments(parser)
 
 
 def _world(args: argparse.Namespace) -> int:
@@ -301,6 +346,10 @@ def _world(args: argparse.Namespace) -> int:
         local = choose_agents(wanted, agent_names(sc))
     except HostError as e:
         print(f"vpm: error: {e}", file=sys.stderr)
+        return 2
+    refused = _exposure(args.listen, args)
+    if refused:
+        print(f"vpm: error: {refused}", file=sys.stderr)
         return 2
     print(
         f"vpm: world of {sc.name} (seed {sc.seed}, {sc.ticks} ticks) listening on {args.listen}"
@@ -340,9 +389,14 @@ def _host_arguments(parser: argparse.ArgumentParser) -> None:
         help="seconds to wait for the world to answer (default 600)",
     )
     parser.add_argument("--no-progress", action="store_true", help="quieter start-up")
+    add_secure_arguments(parser, listens=False)
+    parser.add_argument(
+        "--name", metavar="NAME", help="this host router's certificate name (with --secure)"
+    )
 
 
 def _host(args: argparse.Namespace) -> int:
+    from deploy.runtime.certs import CertError
     from deploy.runtime.host import HostError, HostParams, SupervisorError, parse_agents, run_host
 
     try:
@@ -350,14 +404,22 @@ def _host(args: argparse.Namespace) -> int:
             args.connect,
             parse_agents(args.agents),
             Path(args.out) if args.out else None,
-            HostParams(wait_s=args.wait, progress=not args.no_progress),
+            HostParams(
+                wait_s=args.wait,
+                progress=not args.no_progress,
+                secure=args.secure,
+                name=args.name,
+            ),
         )
+    except CertError as e:
+        print(f"vpm: error: --secure: {e}", file=sys.stderr)
+        return 2
     except ValueError as e:
         print(f"vpm: error: --connect: {e}", file=sys.stderr)
         return 2
     except HostError as e:
         print(f"vpm: error: {e}", file=sys.stderr)
-        return 2 if str(e).startswith("--agents") else 1
+        return 2 if str(e).startswith(("--agents", "--name")) else 1
     except SupervisorError as e:
         print(f"vpm: error: {e}", file=sys.stderr)
         return 1
@@ -365,6 +427,49 @@ def _host(args: argparse.Namespace) -> int:
         print("vpm: interrupted; every process of this host was stopped", file=sys.stderr)
         return 130
     print(f"vpm: host done: {', '.join(record['agents'])} ran to the end of run {record['run']}")
+    return 0
+
+
+# --- certs: a secure run's credentials ------------------------------------------------------------
+
+
+def _certs_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("directory", metavar="DIR", help="where to write them (must not exist)")
+    parser.add_argument(
+        "scenario",
+        nargs="?",
+        default=DEFAULT_SCENARIO,
+        metavar="SCENARIO",
+        help="whose agents get certificates (default paper-ugv)",
+    )
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument(
+        "--hosts", type=int, default=4, metavar="N", help="host routers h1..hN (default 4)"
+    )
+    parser.add_argument(
+        "--names", default="", metavar="A,B", help="more process names to certify (observers)"
+    )
+    parser.add_argument("--days", type=int, default=365, metavar="D", help="validity (365)")
+
+
+def _certs(args: argparse.Namespace) -> int:
+    from deploy.runtime.certs import CertError, default_names, make_certs
+    from deploy.runtime.child import agent_names
+
+    sc = _load(args)
+    names = default_names(agent_names(sc), args.hosts)
+    extra = [n.strip() for n in args.names.split(",") if n.strip()]
+    names["readers"] += [n for n in extra if n not in names["readers"]]
+    try:
+        made = make_certs(Path(args.directory), names, args.days)
+    except CertError as e:
+        print(f"vpm: error: {e}", file=sys.stderr)
+        return 2
+    print(
+        f"vpm: wrote a run CA and {len(made)} certificates to {args.directory} "
+        f"({', '.join(made)}); keys are mode 0600. Give each machine ca.pem, names.json and the "
+        "key and certificate of each process it runs."
+    )
     return 0
 
 
@@ -404,6 +509,7 @@ def _emulate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--cleanup", action="store_true", help="remove what a killed emulation left, and exit"
     )
+    add_secure_arguments(parser, listens=False)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -449,7 +555,13 @@ def _emulate(args: argparse.Namespace) -> int:
         if args.placement:
             placement = em.read_placement(Path(args.placement), agent_names(sc), hosts)
         params = em.EmulateParams(
-            args.hosts, faults, placement, args.rate, args.deadline, not args.no_progress
+            args.hosts,
+            faults,
+            placement,
+            args.rate,
+            args.deadline,
+            not args.no_progress,
+            args.secure,
         )
         out = _out_dir(args, sc)
         print(
@@ -563,6 +675,7 @@ COMMANDS: tuple[Command, ...] = (
     Command("world", "serve a run's world for agents on other hosts", _world_arguments, _world),
     Command("host", "run some of a run's agents on this machine", _host_arguments, _host),
     Command("emulate", "run across emulated hosts, with faults", _emulate_arguments, _emulate),
+    Command("certs", "make a secure run's CA and certificates", _certs_arguments, _certs),
     Command(
         "check", "validate a scenario, build its map and describe it", _check_arguments, _check
     ),

@@ -79,8 +79,8 @@ def _path_figures(size: str, figures: tuple[float, float]) -> dict:
 
 def bench_planner(reference: bool = True) -> dict:
     from agents.ugv.planner import plan_round
-    from deploy.config import load_scenario, with_changes
-    from deploy.local import run_inprocess
+    from deploy.runtime.local import run_inprocess
+    from deploy.scenario.config import load_scenario, with_changes
 
     pm, params, belief, rng = _paper_planner(50, 10, 5, 5)
     l0 = rng.random(pm.n_free)

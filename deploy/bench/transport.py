@@ -27,6 +27,8 @@ from comms.keys import WORLD, Keys
 from comms.messages import Command, Observation, decode, encode
 from comms.session import open_client, open_router
 from comms.transport import AgentLink, Presence, Receiver, Sender
+from deploy.runtime.certs import default_names, make_certs
+from deploy.runtime.child import agent_names
 from deploy.runtime.distributed import default_endpoint, run_distributed
 from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import Scenario, load_scenario, with_changes
@@ -210,7 +212,13 @@ def bench_transport(
         raw_tick = statistics.median(raw_lockstep_tick_s(11, overhead_ticks))
         run_distributed(many, tmp / "many", progress=False)
         many_ticks = _world_ticks(tmp / "many")
+        # The same with mutual TLS and access control on every link.
+        certs = tmp / "certs"
+        make_certs(certs, default_names(agent_names(many), 0))
+        run_distributed(many, tmp / "secure", progress=False, secure=certs)
+        secure_ticks = _world_ticks(tmp / "secure")
     dist_tick = statistics.median(many_ticks)
+    secure_tick = statistics.median(secure_ticks)
     figures = {
         "benchmark": "transport",
         "scenario": f"{sc.name}: {sc.ticks} ticks, {sc.ugv.count} UGVs ({sc.ugv.planner})"
@@ -228,6 +236,8 @@ def bench_transport(
         "distributed_tick_ms": round(1e3 * dist_tick, 3),
         "distributed_tick_p90_ms": round(1e3 * statistics.quantiles(many_ticks, n=10)[-1], 3),
         "overhead_ms_11_processes": round(1e3 * (dist_tick - local_tick), 3),
+        "secure_tick_ms": round(1e3 * secure_tick, 3),
+        "secure_extra_ms": round(1e3 * (secure_tick - dist_tick), 3),
         "bare_lockstep_ms": round(1e3 * bare_tick, 3),
         "raw_zenoh_lockstep_ms": round(1e3 * raw_tick, 3),
         "bare_lockstep_ms_api_notes": BARE_LOCKSTEP_MS,

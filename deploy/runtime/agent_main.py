@@ -11,7 +11,13 @@ from agents.process import run_agent
 from comms.keys import Keys
 from comms.session import open_client
 from comms.transport import AgentLink
-from deploy.runtime.child import CONNECT_TIMEOUT_MS, add_child_arguments, read_scenario, start_child
+from deploy.runtime.child import (
+    CONNECT_TIMEOUT_MS,
+    add_child_arguments,
+    credentials,
+    read_scenario,
+    start_child,
+)
 from deploy.scenario.team import build_team, make_agent
 
 log = logging.getLogger("vpm.agent")
@@ -25,7 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     start_child(args.name)
     sc = read_scenario(args.scenario)
     agent = make_agent(build_team(sc), args.name)
-    with open_client(args.endpoint, CONNECT_TIMEOUT_MS) as session:
+    secure = credentials(args, args.name)
+    with open_client(args.endpoint, CONNECT_TIMEOUT_MS, secure) as session:
         link = AgentLink(session, Keys(args.run), args.name)
         log.info("up: %s on %s", args.name, args.endpoint)
         try:

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from agents.base import UAV_NAME, ugv_name
+from comms.secure import Credentials
 from deploy.scenario.config import Scenario, scenario_from_dict, scenario_to_dict
 
 SCENARIO_FILE = "scenario.json"
@@ -46,6 +47,12 @@ def add_child_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", required=True, help="scenario.json written by the supervisor")
     parser.add_argument("--endpoint", required=True, help="the world server's endpoint")
     parser.add_argument("--run", required=True, help="run id (the key prefix)")
+    parser.add_argument("--secure", type=Path, help="the run's certificates (vpm certs)")
+
+
+def credentials(args: argparse.Namespace, name: str) -> Credentials | None:
+    """This process's credentials when the run is secure, else None."""
+    return Credentials(args.secure, name) if args.secure else None
 
 
 def _terminate(signum: int, frame: object) -> None:

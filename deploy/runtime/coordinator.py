@@ -15,6 +15,7 @@ import logging
 import os
 import sys
 import time
+from array import array
 from pathlib import Path
 
 from tqdm import tqdm
@@ -29,6 +30,7 @@ from deploy.runtime.child import (
     PROCESSES_FILE,
     add_child_arguments,
     agent_names,
+    credentials,
     read_scenario,
     start_child,
 )
@@ -36,7 +38,15 @@ from deploy.runtime.summary import make_summary, write_summary
 from deploy.scenario.config import Scenario, build_map
 
 RECORDER_NICENESS = 10
-BACKLOG = 1 << 20  # messages the coordinator may fall behind by before any is lost
+# How far the recorder may fall behind the world, in reports: at most PENDING decoded here, and
+# QUEUED more waiting in Zenoh's queue. When the queue is full Zenoh's thread waits for a free
+# slot, and through the run's reliable, blocking publishers the world waits too: a recorder
+# slower than the ticks paces the run instead of holding an ever longer backlog (at 4 ms a tick
+# of recording, a random-planner run used to gain about 100 MB a minute). 2048 reports is about
+# 8 s of recording, and a few MB.
+PENDING = 1024
+QUEUED = 1024
+TELEMETRY_BACKLOG = 1 << 16  # telemetry is taken as it comes, so its queue never fills
 TELEMETRY_WAIT_S = 0.2  # how long a report waits for the telemetry of its step
 log = logging.getLogger("vpm.coordinator")
 
@@ -52,6 +62,10 @@ def read_processes(out_dir: Path) -> tuple[list[dict], int]:
 
 
 class Coordinator:
+    """Records each report as soon as it may and then drops it: what the summary needs is kept
+    as it goes (the latency of each tick, 8 bytes a tick, and the latest report's counters), so
+    the coordinator's memory does not grow with the length of the run."""
+
     def __init__(self, sc: Scenario, session, keys: Keys, out_dir: Path, run_id: str) -> None:
         occupancy = build_map(sc)  # the recorder needs the map only, not the visibility table
         self.sc = sc
@@ -64,15 +78,19 @@ class Coordinator:
             occupancy,
             self.names,
         )
-        self.reports: dict[int, TickReport] = {}
+        self.pending: dict[int, TickReport] = {}  # taken, not yet recorded: ticks past `logged`
+        self.per_tick = array("d")  # avg_latency of each recorded tick, in tick order
+        self.received = 0  # reports taken: each tick of 1..T at most once
+        self.last: TickReport | None = None  # the report of the highest tick taken
+        self.lost = 0  # ticks given up on (never came while later ones did)
         self.telemetry: dict[int, dict[str, Telemetry]] = {}
         self.agent_rejected: dict[str, int] = {}
         self.ignored = 0  # well-formed reports or telemetry that cannot belong to this run
-        self.logged = 0  # the last tick handed to the recorder
+        self.logged = 0  # the last tick handed to the recorder (or given up on)
         self._waiting_since: float | None = None
-        self._metrics = Receiver(session, keys.metrics, TickReport, maxsize=BACKLOG, polled=True)
+        self._metrics = Receiver(session, keys.metrics, TickReport, maxsize=QUEUED, polled=True)
         self._telemetry = Receiver(
-            session, keys.all_telemetry, Telemetry, maxsize=BACKLOG, polled=True
+            session, keys.all_telemetry, Telemetry, maxsize=TELEMETRY_BACKLOG, polled=True
         )
         self.presence = Presence(session, keys, COORDINATOR)
 
@@ -80,14 +98,27 @@ class Coordinator:
     def rejected(self) -> int:
         return self._metrics.rejected + self._telemetry.rejected
 
-    def _take(self, timeout: float) -> None:
-        got = self._metrics.recv(timeout)
-        items = ([got] if got else []) + self._metrics.drain()
-        for key, report in items:
-            if not 1 <= report.tick <= self.sc.ticks or report.tick in self.reports:
+    def _seen(self, tick: int) -> bool:
+        """Whether a report for `tick` was taken already. Every tick up to `logged` was (or was
+        given up on), and the rest are pending: no record of all past ticks is needed."""
+        return tick <= self.logged or tick in self.pending
+
+    def _take(self, timeout: float) -> int:
+        """Take reports while there is room for them, and all telemetry; returns reports taken."""
+        taken = 0
+        while len(self.pending) < PENDING:
+            got = self._metrics.recv(timeout if not taken else 0)
+            if got is None:
+                break
+            key, report = got
+            if not 1 <= report.tick <= self.sc.ticks or self._seen(report.tick):
                 self._metrics.reject(key, f"report for tick {report.tick}")
-            else:
-                self.reports[report.tick] = report
+                continue
+            self.pending[report.tick] = report
+            self.received += 1
+            taken += 1
+            if self.last is None or report.tick > self.last.tick:
+                self.last = report
         for key, tel in self._telemetry.drain():
             name = key.rsplit("/", 1)[-1]
             if tel.agent != name or name not in self.names or not 0 <= tel.tick < self.sc.ticks:
@@ -96,19 +127,39 @@ class Coordinator:
             self.agent_rejected[name] = max(self.agent_rejected.get(name, 0), tel.rejected_bad)
             if tel.tick >= self.logged:  # else it came after its tick was recorded
                 self.telemetry.setdefault(tel.tick, {})[name] = tel
+        return taken
+
+    def _skip_gap(self) -> None:
+        """Give up on the ticks before the earliest pending one. Reports come in order on one
+        reliable publisher, so a tick missing while PENDING later ones wait is not coming (and
+        waiting for it would stop taking reports, and with them the world, for good)."""
+        first = min(self.pending)
+        self.lost += first - self.logged - 1
+        log.error("no report for ticks %d..%d: recording without them", self.logged + 1, first - 1)
+        for tick in [t for t in self.telemetry if t < first - 1]:
+            del self.telemetry[tick]
+        self.logged = first - 1
 
     def _flush(self, final: bool = False) -> int:
         """Record every report whose telemetry is in (or waited long enough); returns how many."""
         done = 0
-        while (tick := self.logged + 1) in self.reports:
+        while self.pending:
+            tick = self.logged + 1
+            if tick not in self.pending:
+                if not (final or len(self.pending) >= PENDING):
+                    break
+                self._skip_gap()
+                continue
             step = self.telemetry.get(tick - 1, {})
-            ready = final or len(step) == len(self.names) or tick + 1 in self.reports
+            ready = final or len(step) == len(self.names) or tick + 1 in self.pending
             if not ready:
                 now = time.monotonic()
                 self._waiting_since = self._waiting_since or now
                 if now - self._waiting_since < TELEMETRY_WAIT_S:
                     break
-            self.recorder.log_tick(self.reports[tick], [step[n] for n in self.names if n in step])
+            report = self.pending.pop(tick)
+            self.recorder.log_tick(report, [step[n] for n in self.names if n in step])
+            self.per_tick.append(report.avg_latency)
             self.telemetry.pop(tick - 1, None)
             self.logged = tick
             self._waiting_since = None
@@ -126,17 +177,13 @@ class Coordinator:
             if WORLD not in self.presence.seen and time.monotonic() - started > start_timeout_s:
                 break
         # Behind (recording is the slowest part): whatever is still queued was sent before the
-        # world left, so take it all.
-        count = -1
-        while len(self.reports) < self.sc.ticks and count != len(self.reports):
-            count = len(self.reports)
-            self._take(0.5)
+        # world left, so take it all, recording as it comes.
+        while self.received < self.sc.ticks and self._take(0.5):
+            bar.update(self._flush())
         bar.update(self._flush(final=True))
 
     def summary(self, wall_s: float, endpoint: str) -> dict:
-        ticks = sorted(self.reports)
-        per_tick = [self.reports[t].avg_latency for t in ticks]
-        last = self.reports[ticks[-1]] if ticks else None
+        last = self.last
         world_bad = last.rejected_bad if last is not None else 0
         agents_bad = sum(self.agent_rejected.values())
         if last is not None:
@@ -146,13 +193,14 @@ class Coordinator:
         return make_summary(
             self.sc,
             "distributed",
-            per_tick,
+            self.per_tick,
             last,
             wall_s,
             processes=processes,
             restarts=restarts,
             listen=endpoint,
-            complete=ticks == list(range(1, self.sc.ticks + 1)),
+            # Each tick of 1..T is taken at most once, so T of them are every one of them.
+            complete=self.received == self.sc.ticks,
             rejected_bad_by={
                 "world": world_bad,
                 "coordinator": self.rejected,
@@ -179,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     os.nice(RECORDER_NICENESS)
     t0 = args.t0 or time.time()
     sc = read_scenario(args.scenario)
-    with open_client(args.endpoint, CONNECT_TIMEOUT_MS) as session:
+    secure = credentials(args, COORDINATOR)
+    with open_client(args.endpoint, CONNECT_TIMEOUT_MS, secure) as session:
         coord = Coordinator(sc, session, Keys(args.run), args.out, args.run)
         log.info("up: recording to %s", args.out / "run.rrd")
         bar = tqdm(

@@ -11,7 +11,10 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from comms.keys import COORDINATOR, WORLD
 from comms.session import endpoint_address, free_port, loopback_endpoint
+from deploy.runtime.certs import check_team
+from deploy.runtime.child import agent_names
 from deploy.runtime.local import run_id, run_inprocess
 from deploy.runtime.supervisor import Supervisor, SupervisorError, SupervisorParams
 from deploy.scenario.config import Scenario, ScenarioError, with_changes
@@ -52,22 +55,29 @@ def run_distributed(
     max_restarts: int = 3,
     local_agents: Sequence[str] | None = None,
     start_timeout_s: float = 180.0,
+    secure: Path | None = None,
 ) -> dict:
     """Run `sc` as one process per agent plus world server and coordinator; returns the summary.
 
     `listen` is the world server's endpoint (default: loopback, a free port); `rate` caps ticks a
     second; `local_agents` are the agents to run here (default all; the others must join from
-    hosts within `start_timeout_s`). Writes DIR/run.rrd, DIR/summary.json, DIR/processes.json and
-    DIR/logs/. Raises SupervisorError when the run cannot be carried out.
+    hosts within `start_timeout_s`); `secure` is the run's certificates folder (mutual TLS and
+    access control on every link). Writes DIR/run.rrd, DIR/summary.json, DIR/processes.json and
+    DIR/logs/. Raises SupervisorError when the run cannot be carried out, CertError (before
+    anything starts) for credentials that cannot work.
     """
     endpoint = listen or default_endpoint()
     endpoint_address(endpoint)  # a clear ValueError before anything starts
+    if secure is not None:
+        names = [WORLD, COORDINATOR, *(agent_names(sc) if local_agents is None else local_agents)]
+        check_team(secure, names, agent_names(sc))
     params = SupervisorParams(
         deadline_s=deadline_s,
         rate_hz=rate,
         max_restarts=max_restarts,
         progress=progress,
         start_timeout_s=start_timeout_s,
+        secure=secure,
     )
     supervisor = Supervisor(
         sc, Path(out_dir), endpoint, run_id(sc, "distributed"), params, local_agents

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from deploy.output.net import NetRecording, merge_into
+from deploy.runtime.certs import default_names, make_certs
 from deploy.runtime.child import agent_names
 from deploy.runtime.faults import Fault, FaultRunner, Operations, check_faults
 from deploy.runtime.local import run_id
@@ -54,6 +55,7 @@ class EmulateParams:
     rate_hz: float | None = None
     deadline_s: float = 10.0
     progress: bool = True
+    secure: Path | None = None  # certificates; made for this run's names if DIR does not exist
 
 
 def host_names(n: int) -> list[str]:
@@ -135,6 +137,9 @@ class Emulation:
         if params.rate_hz:
             world += ["--rate", str(params.rate_hz)]
         world += ["--deadline", str(params.deadline_s)]
+        # The world listens on an emulated host's address: private to this machine, but not
+        # loopback, so say so, or secure it.
+        world += ["--secure", str(params.secure)] if params.secure else ["--insecure"]
         if not params.progress:
             world.append("--no-progress")
         self.world_argv = world
@@ -144,6 +149,8 @@ class Emulation:
                 argv = [*_vpm(), "host", "--connect", self.endpoint]
                 argv += ["--agents", ",".join(self.placement[name])]
                 argv += ["--out", str(self.out / "hosts" / name), "--no-progress"]
+                if params.secure:
+                    argv += ["--secure", str(params.secure), "--name", name]
                 self.hosts[name] = _Host(
                     name, self.placement[name], argv, self.out / "hosts" / f"{name}.log"
                 )
@@ -179,6 +186,8 @@ class Emulation:
     def _start_watcher(self) -> None:
         argv = [sys.executable, "-m", "deploy.runtime.watch", "--endpoint", self.endpoint]
         argv += ["--run", self.run_id, "--ticks", str(self.sc.ticks)]
+        if self.params.secure:
+            argv += ["--secure", str(self.params.secure)]
         self.watcher = self.net.popen(
             WORLD_HOST,
             argv,
@@ -323,6 +332,9 @@ def emulate(sc: Scenario, scenario_arg: str, overrides: Sequence[str], out: Path
     emulate), PlacementError, FaultError or EmulationError."""
     check_support()
     check_faults(params.faults, host_names(params.hosts), WORLD_HOST, sc.ticks)
+    if params.secure is not None and not Path(params.secure).exists():
+        made = make_certs(params.secure, default_names(agent_names(sc), params.hosts - 1))
+        say(f"emulate: made {len(made)} certificates in {params.secure}")
     stale = leftovers()
     if stale:
         say(

@@ -1,10 +1,11 @@
 """`vpm host`: run some of a run's agents on this machine, given only the world's endpoint.
 
-The host process opens this machine's one Zenoh router: it listens on loopback for the host's agent
-processes and connects to the world's router (retrying for as long as it lives, so a partitioned
-host rejoins by itself). Through it the host asks the world for the run's spec (scenario and files,
-checked against their digests), writes it to its run folder, and supervises its agents there,
-restarting a crashed one with backoff. It exits 0 once every agent has seen the run end.
+The host first asks the world for the run's spec (scenario and files, checked against their
+digests) and writes it to its run folder. Then it opens this machine's one Zenoh router: it listens
+on loopback for the host's agent processes and connects to the world's router (retrying for as long
+as it lives, so a partitioned host rejoins by itself); under --secure its access-control list is
+built from the spec's agents, which is why the spec comes first. It supervises its agents there,
+restarting a crashed one with backoff, and exits 0 once every agent has seen the run end.
 """
 
 from __future__ import annotations
@@ -14,8 +15,18 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from comms.session import endpoint_address, free_port, loopback_endpoint, open_host_router
+import zenoh
+
+from comms.secure import Credentials, access_control
+from comms.session import (
+    endpoint_address,
+    free_port,
+    loopback_endpoint,
+    open_client,
+    open_host_router,
+)
 from comms.transport import SpecError, fetch_spec
+from deploy.runtime.certs import check_credentials, check_team
 from deploy.runtime.child import agent_names
 from deploy.runtime.distributed import warm_kernels
 from deploy.runtime.spec import SpecMismatch, install_spec
@@ -31,6 +42,8 @@ class HostParams:
     wait_s: float = 600.0  # how long to wait for a world to answer at the endpoint
     max_restarts: int = 3  # per agent
     progress: bool = True
+    secure: Path | None = None  # the run's certificates (vpm certs)
+    name: str | None = None  # this host router's certificate name, under --secure
 
 
 def parse_agents(text: str) -> list[str] | None:
@@ -66,38 +79,53 @@ def run_host(
     Raises HostError or SupervisorError (the message says why), ValueError for a bad endpoint."""
     endpoint_address(connect)
     listen = listen or loopback_endpoint(free_port())
+    secure = None
+    if params.secure is not None:
+        if not params.name:
+            raise HostError("--name: a secure host needs its certificate's name (e.g. h1)")
+        secure = Credentials(params.secure, params.name)
+        check_credentials(secure)
     say(f"host: connecting to the world at {connect}")
-    with open_host_router(listen, connect) as session:
-        try:
-            spec = fetch_spec(session, params.wait_s)
-        except SpecError as e:
-            raise HostError(f"{connect}: {e}") from None
-        out = (
-            Path(out_dir)
-            if out_dir
-            else Path("runs") / f"{spec.run}-host-{time.strftime('%H%M%S')}"
-        )
-        try:
-            sc = install_spec(spec, out)
-        except SpecMismatch as e:
-            raise HostError(f"{connect}: the run spec is damaged: {e}") from None
-        names = choose_agents(agents, agent_names(sc))
-        say(
-            f"host: joined run {spec.run} ({sc.name}, seed {sc.seed}, {sc.ticks} ticks; spec "
-            f"{spec.digest[:12]}); running {', '.join(names)}; logs in {out / 'logs'}"
-        )
-        warm_kernels(sc, params.progress)
+    spec = _fetch(connect, params.wait_s, secure)
+    out = Path(out_dir) if out_dir else Path("runs") / f"{spec.run}-host-{time.strftime('%H%M%S')}"
+    try:
+        sc = install_spec(spec, out)
+    except SpecMismatch as e:
+        raise HostError(f"{connect}: the run spec is damaged: {e}") from None
+    names = choose_agents(agents, agent_names(sc))
+    if secure is not None:
+        check_team(params.secure, names, agent_names(sc))
+    say(
+        f"host: joined run {spec.run} ({sc.name}, seed {sc.seed}, {sc.ticks} ticks; spec "
+        f"{spec.digest[:12]}); running {', '.join(names)}; logs in {out / 'logs'}"
+    )
+    warm_kernels(sc, params.progress)
+    acl = access_control(agent_names(sc), world_peer=True) if secure else None
+    with open_host_router(listen, connect, secure, acl):
         supervisor = HostSupervisor(
             sc,
             out,
             listen,
             spec.run,
             names,
-            SupervisorParams(max_restarts=params.max_restarts, progress=params.progress),
+            SupervisorParams(
+                max_restarts=params.max_restarts, progress=params.progress, secure=params.secure
+            ),
         )
         record = supervisor.run()
     say(f"host: the run is over ({record['restarts']} restarts)")
     return record
+
+
+def _fetch(connect: str, wait_s: float, secure: Credentials | None):
+    """The run's spec, asked of the world's router directly."""
+    try:
+        with open_client(connect, int(wait_s * 1000), secure) as session:
+            return fetch_spec(session, wait_s)
+    except SpecError as e:
+        raise HostError(f"{connect}: {e}") from None
+    except zenoh.ZError as e:
+        raise HostError(f"{connect}: cannot reach the world within {wait_s:g} s ({e})") from None
 
 
 __all__ = ["HostError", "HostParams", "SupervisorError", "parse_agents", "run_host"]

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agents.process import WORLD_LOST
+from comms.secure import tls_endpoint
 from deploy.runtime.child import PROCESSES_FILE, READY_FILE, STATS_FILE, agent_names, write_scenario
 from deploy.scenario.config import Scenario, build_map, start_positions
 
@@ -44,6 +45,7 @@ class SupervisorParams:
     backoff_s: float = 0.5  # doubled at each restart of the same agent
     start_timeout_s: float = 180.0
     progress: bool = True
+    secure: Path | None = None  # the run's certificates: every session uses mutual TLS
 
 
 @dataclass
@@ -123,6 +125,13 @@ class ProcessGroup:
                 _signal_group(proc, signal.SIGKILL)
                 proc.wait()
 
+    def _common(self, scenario: Path, endpoint: str, run_id: str) -> list[str]:
+        """The arguments every child of this supervisor takes (deploy.runtime.child)."""
+        common = ["--scenario", str(scenario), "--endpoint", endpoint, "--run", run_id]
+        if self.params.secure is not None:
+            common += ["--secure", str(self.params.secure)]
+        return common
+
     def _agent_child(self, common: list[str], name: str) -> Child:
         return Child(
             name, ["deploy.runtime.agent_main", *common, "--name", name], self.logs / f"{name}.log"
@@ -189,9 +198,6 @@ class Supervisor(ProcessGroup):
                 f"no agent {', '.join(unknown)} in scenario {sc.name} (it has {', '.join(names)})"
             )
 
-    def _common(self, scenario: Path) -> list[str]:
-        return ["--scenario", str(scenario), "--endpoint", self.endpoint, "--run", self.run_id]
-
     def run(self) -> dict:
         """Carry out the run; returns summary.json's content. Raises SupervisorError."""
         t0 = time.time()
@@ -203,7 +209,7 @@ class Supervisor(ProcessGroup):
         world_args += ["--start-timeout", str(p.start_timeout_s)]
         if p.rate_hz:
             world_args += ["--rate", str(p.rate_hz)]
-        common = self._common(scenario)
+        common = self._common(scenario, self.endpoint, self.run_id)
         self.children["world"] = Child(
             "world", ["deploy.runtime.world_main", *common, *world_args], self.logs / "world.log"
         )
@@ -238,10 +244,13 @@ class Supervisor(ProcessGroup):
             time.sleep(0.02)
         remote = [n for n in agent_names(self.sc) if n not in self.local_agents]
         if remote:
+            secure = self.params.secure
+            shown = tls_endpoint(self.endpoint) if secure else self.endpoint
+            how = f" --secure {secure} --name HOST" if secure else ""
             say(
-                f"world of run {self.run_id} listens on {self.endpoint}; waiting for "
+                f"world of run {self.run_id} listens on {shown}; waiting for "
                 f"{', '.join(remote)} to join (on each machine: vpm host --connect "
-                f"{self.endpoint} --agents NAMES|all)"
+                f"{self.endpoint} --agents NAMES|all{how})"
             )
 
     def _watch(self) -> None:
@@ -314,7 +323,7 @@ class HostSupervisor(ProcessGroup):
         t0 = time.time()
         self._prepare_out(("host.json",))
         scenario = write_scenario(self.sc, self.out)
-        common = ["--scenario", str(scenario), "--endpoint", self.endpoint, "--run", self.run_id]
+        common = self._common(scenario, self.endpoint, self.run_id)
         for name in self.agents:
             self.children[name] = self._agent_child(common, name)
         self._supervised(self._watch)
@@ -324,9 +333,7 @@ class HostSupervisor(ProcessGroup):
             "processes": [{"name": "host", "pid": os.getpid()}]
             + [{"name": c.name, "pid": c.proc.pid} for c in self.children.values()],
             "restarts": sum(c.restarts for c in self.children.values()),
-            "restarts_by_agent": {
-                c.name: c.restarts for c in self.children.values() if c.restarts
-            },
+            "restarts_by_agent": {c.name: c.restarts for c in self.children.values() if c.restarts},
             "wall_s": round(time.time() - t0, 3),
         }
         (self.out / "host.json").write_text(json.dumps(record, indent=2) + "\n")
@@ -338,9 +345,7 @@ class HostSupervisor(ProcessGroup):
         while True:
             for child in self.children.values():
                 self._tend(child)
-            if all(
-                c.proc.poll() == 0 and c.restart_at is None for c in self.children.values()
-            ):
+            if all(c.proc.poll() == 0 and c.restart_at is None for c in self.children.values()):
                 return
             time.sleep(0.05)
 

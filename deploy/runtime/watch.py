@@ -11,17 +11,19 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+from pathlib import Path
 
 from comms.keys import Keys
 from comms.messages import TickReport
+from comms.secure import OBSERVER, Credentials
 from comms.session import open_client
 from comms.transport import Receiver
 
 READY = "ready"
 
 
-def watch(endpoint: str, run: str, ticks: int) -> int:
-    with open_client(endpoint, connect_timeout_ms=60_000) as session:
+def watch(endpoint: str, run: str, ticks: int, secure: Credentials | None = None) -> int:
+    with open_client(endpoint, connect_timeout_ms=60_000, secure=secure) as session:
         reports = Receiver(session, Keys(run).metrics, TickReport)
         print(READY, flush=True)
         try:
@@ -41,10 +43,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--endpoint", required=True)
     parser.add_argument("--run", required=True)
     parser.add_argument("--ticks", required=True, type=int)
+    parser.add_argument("--secure", type=Path, help="the run's certificates: watch as `observer`")
     args = parser.parse_args(argv)
+    secure = Credentials(args.secure, OBSERVER) if args.secure else None
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     try:
-        return watch(args.endpoint, args.run, args.ticks)
+        return watch(args.endpoint, args.run, args.ticks, secure)
     except BrokenPipeError:  # the emulator is gone
         return 0
 

@@ -9,13 +9,16 @@ import logging
 import sys
 from pathlib import Path
 
-from comms.keys import Keys
+from comms.keys import WORLD, Keys
+from comms.secure import access_control
 from comms.session import open_router
 from comms.transport import SpecServer
+from deploy.runtime.certs import read_names
 from deploy.runtime.child import (
     READY_FILE,
     STATS_FILE,
     add_child_arguments,
+    credentials,
     read_scenario,
     start_child,
 )
@@ -37,9 +40,13 @@ def main(argv: list[str] | None = None) -> int:
     start_child("world")
     sc = read_scenario(args.scenario)
     lock = make_lockstep(build_team(sc))
+    secure = credentials(args, WORLD)
+    acl = None
+    if secure is not None:  # every agent of the run, and the host routers vpm certs named
+        acl = access_control(lock.names, read_names(args.secure)["hosts"])
     params = ServerParams(args.deadline, args.start_timeout, rate_hz=args.rate)
     try:
-        session = open_router(args.endpoint)
+        session = open_router(args.endpoint, secure, acl)
     except Exception as e:  # zenoh raises ZError for a busy or bad endpoint
         log.error("cannot listen on %s: %s", args.endpoint, e)
         return 1

@@ -171,7 +171,7 @@ def test_commands_typed_by_hand_on_two_hosts_and_an_outside_observer(tmp_path):
         )
         world = net.popen(
             "h0",
-            [*_vpm(), "world", "paper-ugv", "--listen", endpoint, "--ticks", "60"]
+            [*_vpm(), "world", "paper-ugv", "--listen", endpoint, "--ticks", "60", "--insecure"]
             + ["--out", str(tmp_path / "w"), "--no-progress"],
             env=_env(),
             stdout=subprocess.PIPE,
@@ -256,3 +256,13 @@ def test_bad_emulations_fail_with_one_line(tmp_path):
         lines = done.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0], (args, done.stderr)
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.timeout(300)
+def test_secure_emulation_equals_inprocess(tmp_path):
+    certs = tmp_path / "certs"  # made by the emulator, for this run's names
+    summary = _emulate(tmp_path, "--hosts", "3", "--ticks", "60", "--secure", str(certs))
+    assert summary["latency_per_tick"] == _inprocess(60)
+    assert (certs / "h2.pem").is_file() and (certs / "uav.key").is_file()
+    world = next(h for h in summary["hosts"] if h["name"] == "h0")
+    assert "--secure" in world["command"] and "--insecure" not in world["command"]
