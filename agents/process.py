@@ -6,6 +6,10 @@ agent and the link. A fresh process (a restart) takes whatever tick the world is
 takes only newer ticks, and never one past the end of the run, so a forged far-future observation
 cannot derail it.
 
+With a checkpoint store, the agent's state and its command are saved after every step and before
+the command is sent; a process restarted from them resumes at the step it last took, and answers
+the world asking again for that tick with the same command: it never steps twice.
+
 The run is over when the world sends the observation of tick `ticks` (one past the last), or when
 the world, gone after the agent's last tick, stays gone. A world that vanishes mid-run is waited
 for: across machines that is what a network partition looks like, and the agent rejoins, keeping
@@ -25,6 +29,12 @@ from comms.messages import Command, Observation, Telemetry
 log = logging.getLogger(__name__)
 
 WORLD_LOST = 3  # exit code: the world went away mid-run and did not come back
+
+
+class Store(Protocol):
+    """Where the agent's state goes after each step (deploy.runtime.checkpoint.CheckpointStore)."""
+
+    def save(self, agent: Agent, tick: int, command: Command) -> None: ...
 
 
 class Link(Protocol):
@@ -58,23 +68,29 @@ def run_agent(
     poll_s: float = 0.2,
     world_timeout_s: float = 60.0,
     rejoin_timeout_s: float = 300.0,
+    store: Store | None = None,
+    resume: tuple[int, Command] | None = None,
 ) -> int:
     """Step `agent` on every observation until the run is over, then return 0.
 
-    Returns 1 if the world never showed up within `world_timeout_s`, and WORLD_LOST if it went
-    away before the run's last tick and stayed away for `rejoin_timeout_s`.
+    `resume` is (tick, command) of the step a restored agent last took. Returns 1 if the world
+    never showed up within `world_timeout_s`, and WORLD_LOST if it went away before the run's last
+    tick and stayed away for `rejoin_timeout_s`.
     """
-    last = -1
+    last, answered = resume if resume is not None else (-1, None)
     started = time.monotonic()
     gone_since: float | None = None
     while True:
         batch = link.observations(poll_s)
         good = []
+        again = False
         for obs in batch:
             if obs.agent == agent.name and obs.tick == ticks:
                 return 0  # the world's word that the run is over
             if usable(obs, agent.name, last, ticks):
                 good.append(obs)
+            elif obs.agent == agent.name and obs.tick == last and answered is not None:
+                again = True  # the world did not get our answer (a restart, a partition)
             else:
                 link.ignore(f"observation for {obs.agent} at tick {obs.tick} (last {last})")
         if good:
@@ -82,10 +98,15 @@ def run_agent(
             obs = good.pop()  # behind after a slow step: act on the newest
             for stale in good:
                 link.ignore(f"superseded observation for tick {stale.tick}")
-            link.send_command(agent.step(obs))
+            answered = agent.step(obs)
+            last = obs.tick
+            if store is not None:
+                store.save(agent, last, answered)  # before it is sent: exactly once
+            again = True
+        if again:
+            link.send_command(answered)
             telemetry = dataclasses.replace(agent.telemetry(), rejected_bad=link.rejected)
             link.send_telemetry(telemetry)
-            last = obs.tick
             continue
         now = time.monotonic()
         if link.world_gone():

@@ -160,6 +160,8 @@ class RunSpec:
     scenario_json: str
     files: tuple[RunFile, ...]
     digest: str
+    # This start of the run (not part of the digest): agents' checkpoints belong to one instance.
+    instance: str = ""
 
 
 # --- Codec ---------------------------------------------------------------------------------------
@@ -511,6 +513,7 @@ def _run_spec(r: dict) -> RunSpec:
         _text(r.get("scenario_json"), "RunSpec.scenario_json"),
         tuple(files),
         _hex_digest(r.get("digest"), "RunSpec.digest"),
+        _text(r.get("instance", ""), "RunSpec.instance", 64),
     )
 
 

@@ -178,6 +178,7 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_secure_arguments(parser)
+    add_fault_argument(parser)
 
 
 def _run_scenario(args: argparse.Namespace) -> Scenario:
@@ -241,6 +242,7 @@ def _distributed(sc, out, endpoint, args, progress, local_agents, start_timeout_
             local_agents=local_agents,
             start_timeout_s=start_timeout_s,
             secure=args.secure,
+            on_fault=args.on_fault,
         )
     except (ScenarioError, MapError):
         raise  # one line and exit code 2, from main()
@@ -263,6 +265,17 @@ def _report(summary: dict, out: Path) -> None:
     print(
         f"vpm: average latency {summary['avg_latency']:.4f} over {summary['ticks']} ticks "
         f"in {summary['wall_s']:.1f} s; wrote {out / 'run.rrd'} and {out / 'summary.json'}"
+    )
+
+
+def add_fault_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--on-fault",
+        choices=("wait", "skip"),
+        default="wait",
+        help="when a process is absent (crashed, restarting, cut off): 'wait' pauses the "
+        "simulated clock until it is back, so the result is unchanged (default); 'skip' counts "
+        "its command as missed and its robot stays",
     )
 
 
@@ -333,6 +346,7 @@ def _world_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_secure_arguments(parser)
+    add_fault_argument(parser)
 
 
 def _world(args: argparse.Namespace) -> int:
@@ -510,6 +524,7 @@ def _emulate_arguments(parser: argparse.ArgumentParser) -> None:
         "--cleanup", action="store_true", help="remove what a killed emulation left, and exit"
     )
     add_secure_arguments(parser, listens=False)
+    add_fault_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -562,6 +577,7 @@ def _emulate(args: argparse.Namespace) -> int:
             args.deadline,
             not args.no_progress,
             args.secure,
+            args.on_fault,
         )
         out = _out_dir(args, sc)
         print(

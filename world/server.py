@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,6 +24,12 @@ from comms.transport import Presence, Receiver, Sender
 from world.lockstep import Lockstep
 
 log = logging.getLogger(__name__)
+
+# Per-tick wall times kept in full for the first TICK_S_KEPT ticks only (world.json's `tick_s`:
+# `vpm bench transport` takes medians over runs of a few hundred ticks), then as running totals
+# and the last TICK_S_LAST: a list of every tick would grow 32 bytes a tick, a GB over a week.
+TICK_S_KEPT = 10_000
+TICK_S_LAST = 1_000
 
 
 class ServerError(RuntimeError):
@@ -35,16 +42,33 @@ class ServerParams:
     start_timeout_s: float = 180.0  # how long to wait for everyone to come up
     end_timeout_s: float = 60.0  # how long to wait for the coordinator to finish recording
     rate_hz: float | None = None  # at most this many ticks a second (None: as fast as they come)
+    on_fault: str = "wait"  # "wait": the clock pauses for an absent agent; "skip": it stays
+    fault_timeout_s: float = 120.0  # how long "wait" waits for an absent agent, per tick
 
 
 @dataclass
 class ServerStats:
     ready_at: float = 0.0  # time.time() when everyone was up
     first_tick_at: float = 0.0  # time.time() when tick 0's observations went out
-    tick_s: list[float] = field(default_factory=list)  # wall time of each tick, publish to report
+    # Wall time of a tick, publish to report: of each of the first TICK_S_KEPT ticks in tick_s,
+    # of every tick in the totals, of the last TICK_S_LAST in tick_s_last (see add_tick).
+    tick_s: list[float] = field(default_factory=list)
+    ticks: int = 0
+    tick_total_s: float = 0.0
+    tick_max_s: float = 0.0
+    tick_s_last: deque[float] = field(default_factory=lambda: deque(maxlen=TICK_S_LAST))
     late: int = 0  # commands for a past tick (their agent missed its deadline)
     rejected: int = 0  # bad payloads and commands for a future tick, a duplicate or no agent
     rejoined: list[tuple[str, int]] = field(default_factory=list)  # (agent, tick) of each rejoin
+
+    def add_tick(self, seconds: float) -> None:
+        """Count one tick's wall time, in memory that does not grow with the run."""
+        if self.ticks < TICK_S_KEPT:
+            self.tick_s.append(seconds)
+        self.ticks += 1
+        self.tick_total_s += seconds
+        self.tick_max_s = max(self.tick_max_s, seconds)
+        self.tick_s_last.append(seconds)
 
 
 class WorldServer:
@@ -80,7 +104,7 @@ class WorldServer:
             self._metrics_out.send(
                 dataclasses.replace(report, rejected_bad=report.rejected_bad + self.stats.rejected)
             )
-            self.stats.tick_s.append(time.perf_counter() - started)
+            self.stats.add_tick(time.perf_counter() - started)
             if period:
                 time.sleep(max(0.0, started + period - time.perf_counter()))
         self._announce_end()
@@ -105,28 +129,46 @@ class WorldServer:
         return changes
 
     def _collect(self) -> dict[str, Command]:
-        """This tick's commands: publish every live agent's observation, then gather answers."""
+        """This tick's commands: publish every live agent's observation, then gather answers.
+
+        Under the `skip` fault policy an agent that is down is not waited for: its command is a
+        miss. Under `wait` (the default) the simulated clock pauses for it: the world waits for
+        it to come back (a restart, a healed partition), sends it this tick's observation again,
+        and takes its answer, for up to `fault_timeout_s` before counting a miss."""
         tick = self.lock.tick
         self._changes(tick)
-        waiting = {n for n in self._names if n in self.presence.alive}
+        wait = self.params.on_fault == "wait"
+        now = time.monotonic()
+        # Each agent still owed an answer, and until when it may take to give it.
+        due: dict[str, float] = {}
         for name in self._names:
-            if name in waiting:
+            if name in self.presence.alive:
                 self._publish(name)
+                due[name] = now + self.params.deadline_s
+            elif wait:
+                due[name] = now + self.params.fault_timeout_s
         commands: dict[str, Command] = {}
-        deadline = time.monotonic() + self.params.deadline_s
-        while waiting:
+        while due:
+            now = time.monotonic()
             for name, up in self._changes(tick):
                 if name in commands:
                     continue
-                if up and name not in waiting:  # a restarted agent: it rejoins at this tick
+                if up and (wait or name not in due):  # back: it answers this tick
                     self._publish(name)
-                    waiting.add(name)
-                elif not up:
-                    waiting.discard(name)
-            left = deadline - time.monotonic()
-            if left <= 0:
+                    due[name] = now + self.params.deadline_s
+                elif not up and name in due:
+                    if wait:
+                        due[name] = now + self.params.fault_timeout_s
+                        log.warning("%s is gone at tick %d: waiting for it", name, tick)
+                    else:
+                        del due[name]
+            for name in [n for n, at in due.items() if at <= now]:
+                del due[name]
+                if wait:
+                    log.warning("no command from %s for tick %d: it stays", name, tick)
+            if not due:
                 break
-            got = self._commands_in.recv(min(left, 0.05))
+            got = self._commands_in.recv(min(max(0.0, min(due.values()) - now), 0.05))
             if got is None:
                 continue
             key, cmd = got
@@ -137,7 +179,7 @@ class WorldServer:
                 self._commands_in.reject(key, f"command for tick {cmd.tick} at tick {tick}")
             else:
                 commands[name] = cmd
-                waiting.discard(name)
+                due.pop(name, None)
         return commands
 
     def close(self) -> None:

@@ -118,6 +118,9 @@ class LatencyBelief:
 
 
 class VPMAgent:
+    # Read-only map knowledge a fresh build holds too: not copied into checkpoints.
+    checkpoint_static = ("pm",)
+
     def __init__(
         self,
         name: str,

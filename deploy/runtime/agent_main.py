@@ -6,11 +6,13 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from pathlib import Path
 
 from agents.process import run_agent
 from comms.keys import Keys
 from comms.session import open_client
 from comms.transport import AgentLink
+from deploy.runtime.checkpoint import CheckpointStore
 from deploy.runtime.child import (
     CONNECT_TIMEOUT_MS,
     add_child_arguments,
@@ -27,16 +29,26 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m deploy.runtime.agent_main")
     add_child_arguments(parser)
     parser.add_argument("--name", required=True, help="the agent, e.g. ugv-0 or uav")
+    parser.add_argument("--checkpoints", type=Path, help="save and resume the agent's state here")
     args = parser.parse_args(argv)
     start_child(args.name)
     sc = read_scenario(args.scenario)
-    agent = make_agent(build_team(sc), args.name)
+    team = build_team(sc)
+    agent = make_agent(team, args.name)
+    store, resume = None, None
+    if args.checkpoints is not None:
+        shared = (team.table, team.occupancy, team.ugv_starts, *team.shared.values())
+        store = CheckpointStore(args.checkpoints, args.name, args.instance, shared)
+        restored = store.load(agent)
+        if restored is not None:
+            agent, resume = restored.agent, (restored.tick, restored.command)
+            log.info("resumed %s from its checkpoint of tick %d", args.name, restored.tick)
     secure = credentials(args, args.name)
     with open_client(args.endpoint, CONNECT_TIMEOUT_MS, secure) as session:
         link = AgentLink(session, Keys(args.run), args.name)
         log.info("up: %s on %s", args.name, args.endpoint)
         try:
-            return run_agent(agent, link, sc.ticks)
+            return run_agent(agent, link, sc.ticks, store=store, resume=resume)
         finally:
             link.close()
 

@@ -48,6 +48,7 @@ def add_child_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--endpoint", required=True, help="the world server's endpoint")
     parser.add_argument("--run", required=True, help="run id (the key prefix)")
     parser.add_argument("--secure", type=Path, help="the run's certificates (vpm certs)")
+    parser.add_argument("--instance", default="", help="this run's instance id (checkpoints)")
 
 
 def credentials(args: argparse.Namespace, name: str) -> Credentials | None:

@@ -56,13 +56,14 @@ def run_distributed(
     local_agents: Sequence[str] | None = None,
     start_timeout_s: float = 180.0,
     secure: Path | None = None,
+    on_fault: str = "wait",
 ) -> dict:
     """Run `sc` as one process per agent plus world server and coordinator; returns the summary.
 
     `listen` is the world server's endpoint (default: loopback, a free port); `rate` caps ticks a
     second; `local_agents` are the agents to run here (default all; the others must join from
     hosts within `start_timeout_s`); `secure` is the run's certificates folder (mutual TLS and
-    access control on every link). Writes DIR/run.rrd, DIR/summary.json, DIR/processes.json and
+    access control on every link); `on_fault` is the world's fault policy. Writes DIR/run.rrd, DIR/summary.json, DIR/processes.json and
     DIR/logs/. Raises SupervisorError when the run cannot be carried out, CertError (before
     anything starts) for credentials that cannot work.
     """
@@ -78,6 +79,7 @@ def run_distributed(
         progress=progress,
         start_timeout_s=start_timeout_s,
         secure=secure,
+        on_fault=on_fault,
     )
     supervisor = Supervisor(
         sc, Path(out_dir), endpoint, run_id(sc, "distributed"), params, local_agents

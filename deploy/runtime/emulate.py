@@ -36,6 +36,9 @@ from deploy.scenario.config import Scenario
 WORLD_HOST = "h0"
 WORLD_PORT = 7447
 HOST_EXIT_S = 60.0  # how long hosts may take to notice the end of the run and exit
+# Under --on-fault wait the world's clock stops while a host is cut off or down, so a fault's end,
+# counted in ticks, would never come: once the clock has stood still this long, it comes now.
+STALL_S = 2.0
 WATCH_READY_S = 120.0
 
 
@@ -56,6 +59,7 @@ class EmulateParams:
     deadline_s: float = 10.0
     progress: bool = True
     secure: Path | None = None  # certificates; made for this run's names if DIR does not exist
+    on_fault: str = "wait"  # the world's policy; under "wait" a fault's end comes on a stall
 
 
 def host_names(n: int) -> list[str]:
@@ -136,7 +140,7 @@ class Emulation:
             world += ["--agents", ",".join(self.placement[WORLD_HOST])]
         if params.rate_hz:
             world += ["--rate", str(params.rate_hz)]
-        world += ["--deadline", str(params.deadline_s)]
+        world += ["--deadline", str(params.deadline_s), "--on-fault", params.on_fault]
         # The world listens on an emulated host's address: private to this machine, but not
         # loopback, so say so, or secure it.
         world += ["--secure", str(params.secure)] if params.secure else ["--insecure"]
@@ -247,16 +251,24 @@ class Emulation:
 
     def _follow(self, recording: NetRecording) -> None:
         """Until the world exits: take each tick it reports, record traffic, carry out faults."""
+        moved = time.monotonic()
         while True:
             try:
                 tick = self.ticks_seen.get(timeout=0.05)
             except queue.Empty:
                 tick = None
             if tick is not None:
-                self.last_tick = tick
+                self.last_tick, moved = tick, time.monotonic()
                 for h in self.net.hosts:
                     recording.log(tick, h.name, *self.net.counters(h.name))
                 self.faults.on_tick(tick)
+            elif (
+                self.params.on_fault == "wait"
+                and self.faults.ends_pending()
+                and time.monotonic() - moved > STALL_S
+            ):
+                self.faults.end_next(self.last_tick)  # the clock waits for this fault to end
+                moved = time.monotonic()
             rc = self.world.poll()
             if rc is not None and self.ticks_seen.empty():
                 self.faults.finish(self.last_tick)

@@ -143,6 +143,20 @@ class FaultRunner:
             record = self._open.pop(f)
             record["ticks"] = tick - record["tick"]
 
+    def ends_pending(self) -> bool:
+        """Whether a fault in force waits for its end (a heal or a restart)."""
+        return any(a.what in ("heal", "restart") and a.fault in self._open for a in self.pending)
+
+    def end_next(self, tick: int) -> None:
+        """End the next fault in force now, at `tick`: the world's clock is waiting for it."""
+        for action in self.pending:
+            if action.what in ("heal", "restart") and action.fault in self._open:
+                record = self._open[action.fault]
+                self.pending.remove(action)
+                self._carry_out(action, tick)
+                record["ended_by"] = "the world's clock waiting for it"
+                return
+
     def finish(self, tick: int) -> None:
         """The run is over: undo what is still in force (heal links, restart nothing), and note
         faults whose end the run did not reach."""

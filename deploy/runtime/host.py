@@ -111,6 +111,7 @@ def run_host(
             SupervisorParams(
                 max_restarts=params.max_restarts, progress=params.progress, secure=params.secure
             ),
+            spec.instance,
         )
         record = supervisor.run()
     say(f"host: the run is over ({record['restarts']} restarts)")

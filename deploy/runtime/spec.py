@@ -44,7 +44,7 @@ def spec_digest(scenario_json: str, files: tuple[RunFile, ...]) -> str:
     return h.hexdigest()
 
 
-def build_spec(sc: Scenario, run: str) -> RunSpec:
+def build_spec(sc: Scenario, run: str, instance: str = "") -> RunSpec:
     """The spec of run `run` of scenario `sc` (raises MapError/OSError for a file it cannot read)."""
     files = []
     if sc.map.file is not None:
@@ -58,7 +58,7 @@ def build_spec(sc: Scenario, run: str) -> RunSpec:
         files.append(RunFile("uav.checkpoint", path.name, _sha256(data), data))
     text = json.dumps(scenario_to_dict(sc), sort_keys=True)
     files = tuple(files)
-    return RunSpec(run, text, files, spec_digest(text, files))
+    return RunSpec(run, text, files, spec_digest(text, files), instance)
 
 
 def check_spec(spec: RunSpec) -> None:

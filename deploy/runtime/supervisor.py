@@ -15,17 +15,20 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
+import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from agents.process import WORLD_LOST
 from comms.secure import tls_endpoint
+from deploy.runtime.checkpoint import CHECKPOINTS_DIR
 from deploy.runtime.child import PROCESSES_FILE, READY_FILE, STATS_FILE, agent_names, write_scenario
 from deploy.scenario.config import Scenario, build_map, start_positions
 
@@ -46,6 +49,7 @@ class SupervisorParams:
     start_timeout_s: float = 180.0
     progress: bool = True
     secure: Path | None = None  # the run's certificates: every session uses mutual TLS
+    on_fault: str = "wait"  # the world's fault policy: "wait" (pause the clock) or "skip"
 
 
 @dataclass
@@ -81,6 +85,7 @@ class ProcessGroup:
         self.params = params
         self.children: dict[str, Child] = {}
         self.logs = self.out / "logs"
+        self.instance = ""  # this start of the run; agents' checkpoints carry it
 
     def _spawn(self, child: Child) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0")
@@ -128,14 +133,15 @@ class ProcessGroup:
     def _common(self, scenario: Path, endpoint: str, run_id: str) -> list[str]:
         """The arguments every child of this supervisor takes (deploy.runtime.child)."""
         common = ["--scenario", str(scenario), "--endpoint", endpoint, "--run", run_id]
+        common += ["--instance", self.instance]
         if self.params.secure is not None:
             common += ["--secure", str(self.params.secure)]
         return common
 
     def _agent_child(self, common: list[str], name: str) -> Child:
-        return Child(
-            name, ["deploy.runtime.agent_main", *common, "--name", name], self.logs / f"{name}.log"
-        )
+        argv = ["deploy.runtime.agent_main", *common, "--name", name]
+        argv += ["--checkpoints", str(self.out / CHECKPOINTS_DIR)]
+        return Child(name, argv, self.logs / f"{name}.log")
 
     def _supervised(self, body) -> None:
         """Run `body()` with SIGTERM turned into KeyboardInterrupt; always stop every child."""
@@ -202,11 +208,13 @@ class Supervisor(ProcessGroup):
         """Carry out the run; returns summary.json's content. Raises SupervisorError."""
         t0 = time.time()
         self._prepare_out((READY_FILE, STATS_FILE, "summary.json"))
+        self.instance = uuid.uuid4().hex
+        shutil.rmtree(self.out / CHECKPOINTS_DIR, ignore_errors=True)  # a fresh run
         scenario = write_scenario(self.sc, self.out)
         start_positions(self.sc, build_map(self.sc))  # a bad map or start fails here, at once
         p = self.params
         world_args = ["--out", str(self.out), "--deadline", str(p.deadline_s)]
-        world_args += ["--start-timeout", str(p.start_timeout_s)]
+        world_args += ["--start-timeout", str(p.start_timeout_s), "--on-fault", p.on_fault]
         if p.rate_hz:
             world_args += ["--rate", str(p.rate_hz)]
         common = self._common(scenario, self.endpoint, self.run_id)
@@ -311,12 +319,14 @@ class HostSupervisor(ProcessGroup):
     the host's own router at `endpoint`. Done when every agent has finished the run."""
 
     def __init__(self, sc: Scenario, out_dir: Path, endpoint: str, run_id: str,
-                 agents: Sequence[str], params: SupervisorParams = SupervisorParams()) -> None:  # fmt: skip
+                 agents: Sequence[str], params: SupervisorParams = SupervisorParams(),
+                 instance: str = "") -> None:  # fmt: skip
         super().__init__(out_dir, params)
         self.sc = sc
         self.endpoint = endpoint
         self.run_id = run_id
         self.agents = list(agents)
+        self.instance = instance  # the world's: a restarted host resumes its agents' checkpoints
 
     def run(self) -> dict:
         """Run the agents until each has seen the run end; returns what host.json records."""

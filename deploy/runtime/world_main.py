@@ -36,6 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--deadline", type=float, default=10.0)
     parser.add_argument("--start-timeout", type=float, default=60.0)
     parser.add_argument("--rate", type=float, default=None)
+    parser.add_argument("--on-fault", choices=("wait", "skip"), default="wait")
     args = parser.parse_args(argv)
     start_child("world")
     sc = read_scenario(args.scenario)
@@ -44,14 +45,16 @@ def main(argv: list[str] | None = None) -> int:
     acl = None
     if secure is not None:  # every agent of the run, and the host routers vpm certs named
         acl = access_control(lock.names, read_names(args.secure)["hosts"])
-    params = ServerParams(args.deadline, args.start_timeout, rate_hz=args.rate)
+    params = ServerParams(
+        args.deadline, args.start_timeout, rate_hz=args.rate, on_fault=args.on_fault
+    )
     try:
         session = open_router(args.endpoint, secure, acl)
     except Exception as e:  # zenoh raises ZError for a busy or bad endpoint
         log.error("cannot listen on %s: %s", args.endpoint, e)
         return 1
     keys = Keys(args.run)
-    spec = build_spec(sc, args.run)
+    spec = build_spec(sc, args.run, args.instance)
     with session:
         specs = SpecServer(session, keys, spec)
         server = WorldServer(lock, session, keys, params)

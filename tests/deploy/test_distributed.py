@@ -258,8 +258,8 @@ def test_ugvs_out_of_range_never_hear_each_other(launch):
 
 
 @pytest.mark.timeout(240)
-def test_killed_agent_is_restarted_and_rejoins(launch):
-    proc, out, endpoint = launch(*_sets(*QUICK, "ticks=150"), "--rate", "25")
+def test_killed_agent_is_restarted_and_rejoins_under_skip(launch):
+    proc, out, endpoint = launch(*_sets(*QUICK, "ticks=150"), "--rate", "25", "--on-fault", "skip")
     with _connect(endpoint, out) as session:
         tap = Tap(session, "vpm/*/metrics")
         tap.wait_tick(20)
@@ -272,8 +272,42 @@ def test_killed_agent_is_restarted_and_rejoins(launch):
     assert summary["restarts"] == 1 and summary["restarts_by_agent"] == {"ugv-1": 1}
     assert summary["complete"] and summary["ticks"] == 150
     assert [name for name, _ in summary["rejoined"]] == ["ugv-1"]
-    assert 0 < summary["deadline_misses"] < 150
+    assert 0 < summary["deadline_misses"] < 150  # the clock went on without it
+    assert summary["deadline_misses_by_agent"]["ugv-1"] == summary["deadline_misses"]
     assert "restarting ugv-1" in err
+
+
+def _pids(out: Path) -> dict[str, int]:
+    return {p["name"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
+
+
+@pytest.mark.timeout(300)
+def test_kill_9_of_agents_leaves_the_result_bit_identical(launch):
+    """kill -9 of a UGV and the UAV in the same tick, then of the UGV again: each resumes from
+    its checkpoint, the clock waits for it, and the run equals the clean in-process run."""
+    rng = np.random.default_rng()
+    ticks = 150
+    first = int(rng.integers(0.2 * ticks, 0.5 * ticks))
+    second = int(rng.integers(0.6 * ticks, 0.8 * ticks))
+    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", "25")
+    with _connect(endpoint, out) as session:
+        tap = Tap(session, "vpm/*/metrics")
+        tap.wait_tick(first)
+        pids = _pids(out)
+        for name in ("ugv-1", "uav"):
+            os.kill(pids[name], signal.SIGKILL)
+        tap.wait_tick(second)
+        deadline = time.monotonic() + 60
+        while _pids(out)["ugv-1"] == pids["ugv-1"]:  # its restart is under way
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        os.kill(_pids(out)["ugv-1"], signal.SIGKILL)
+        _, err = _finish(proc)
+    summary = _summary(out)
+    assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
+    assert summary["restarts_by_agent"] == {"ugv-1": 2, "uav": 1}
+    assert summary["deadline_misses"] == 0 and summary["complete"]
+    assert "resumed ugv-1 from its checkpoint" in (out / "logs" / "ugv-1.log").read_text()
 
 
 def _garbage(agent_keys: list[str], run: str) -> list[tuple[str, bytes]]:

@@ -100,8 +100,9 @@ def test_emulated_hosts_equal_inprocess(tmp_path):
 @pytest.mark.timeout(300)
 def test_partition_misses_only_that_hosts_agents_and_they_rejoin(tmp_path):
     summary = _emulate(
-        tmp_path, "--hosts", "3", "--ticks", "160", "--rate", "25", "--partition", "h2:40:30"
-    )
+        tmp_path, "--hosts", "3", "--ticks", "160", "--rate", "25", "--partition", "h2:40:30",
+        "--on-fault", "skip",
+    )  # fmt: skip
     assert summary["ticks"] == 160 and summary["complete"]
     cut = _agents_of(summary, "h2")
     misses = summary["deadline_misses_by_agent"]
@@ -122,8 +123,9 @@ def test_partition_misses_only_that_hosts_agents_and_they_rejoin(tmp_path):
 @pytest.mark.timeout(300)
 def test_killed_host_comes_back_and_the_run_completes(tmp_path):
     summary = _emulate(
-        tmp_path, "--hosts", "3", "--ticks", "300", "--rate", "20", "--kill-host", "h1:30:20"
-    )
+        tmp_path, "--hosts", "3", "--ticks", "300", "--rate", "20", "--kill-host", "h1:30:20",
+        "--on-fault", "skip",
+    )  # fmt: skip
     assert summary["ticks"] == 300 and summary["complete"]
     (fault,) = summary["faults"]
     assert fault["kind"] == "kill-host" and fault["host"] == "h1" and fault["ticks"] >= 20
@@ -131,6 +133,23 @@ def test_killed_host_comes_back_and_the_run_completes(tmp_path):
     assert set(_agents_of(summary, "h1")) <= back
     h1 = next(h for h in summary["hosts"] if h["name"] == "h1")
     assert h1["exit_code"] == 0
+
+
+@pytest.mark.timeout(300)
+def test_faults_under_wait_leave_the_result_bit_identical(tmp_path):
+    """The default policy: the clock waits for a cut-off host and for a killed one, whose agents
+    resume from their checkpoints; the run equals the clean in-process run, with no miss."""
+    summary = _emulate(
+        tmp_path, "--hosts", "3", "--ticks", "120", "--rate", "25",
+        "--partition", "h2:30:20", "--kill-host", "h1:70:20",
+    )  # fmt: skip
+    assert summary["latency_per_tick"] == _inprocess(120)
+    assert summary["deadline_misses"] == 0
+    kinds = [(f["kind"], f["host"]) for f in summary["faults"]]
+    assert kinds == [("partition", "h2"), ("kill-host", "h1")]
+    h1 = tmp_path / "emu" / "hosts" / "h1" / "logs"
+    resumed = [a for a in _agents_of(summary, "h1") if "resumed" in (h1 / f"{a}.log").read_text()]
+    assert resumed == _agents_of(summary, "h1")
 
 
 OBSERVER = textwrap.dedent(

@@ -1,0 +1,142 @@
+"""Agent checkpoints: an agent's whole state and the command it is about to send, saved after
+every step and before the command goes out, so a restarted process resumes exactly there.
+
+A checkpoint is the agent object pickled, except for read-only knowledge that a fresh build of the
+same agent already holds (the map, its visibility table, a trained policy's weights): those are
+written as references and re-attached from the fresh agent on load, which keeps a checkpoint of a
+VPM UGV at about 25 KB. What is read-only: the team's map objects, and the attribute paths an agent
+class lists in `checkpoint_static` (e.g. `("pm",)`). A plug-in that lists none is pickled whole,
+which is correct and only slower.
+
+Files are written atomically (temp file, then rename) in two alternating generations, each with a
+SHA-256 of its content: a checkpoint torn by a crash, or damaged later, is detected and the other
+generation is used. A checkpoint records the run's instance id: one left by an earlier run into the
+same folder is never taken for this run's.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import logging
+import os
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from comms.messages import Command, decode, encode
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"VPMCKPT1"
+CHECKPOINTS_DIR = "checkpoints"
+
+
+def _resolve(obj: Any, path: str) -> Any:
+    for part in path.split("."):
+        obj = getattr(obj, part, None)
+        if obj is None:
+            return None
+    return obj
+
+
+def static_objects(agent: Any, team_objects: tuple = ()) -> dict[int, str]:
+    """id -> reference of every read-only object of `agent` that a fresh build also holds."""
+    refs = {id(o): f"team.{i}" for i, o in enumerate(team_objects) if o is not None}
+    for path in getattr(type(agent), "checkpoint_static", ()):
+        obj = _resolve(agent, path)
+        if obj is not None:
+            refs[id(obj)] = f"agent.{path}"
+    return refs
+
+
+class _Pickler(pickle.Pickler):
+    def __init__(self, file: io.BytesIO, refs: dict[int, str]) -> None:
+        super().__init__(file, protocol=5)
+        self._refs = refs
+
+    def persistent_id(self, obj: Any) -> str | None:
+        return self._refs.get(id(obj))
+
+
+class _Unpickler(pickle.Unpickler):
+    def __init__(self, file: io.BytesIO, fresh: Any, team_objects: tuple) -> None:
+        super().__init__(file)
+        self._fresh = fresh
+        self._team = team_objects
+
+    def persistent_load(self, ref: str) -> Any:
+        kind, _, rest = ref.partition(".")
+        obj = self._team[int(rest)] if kind == "team" else _resolve(self._fresh, rest)
+        if obj is None:
+            raise pickle.UnpicklingError(f"checkpoint refers to {ref}, which a fresh agent lacks")
+        return obj
+
+
+@dataclass(frozen=True)
+class Restored:
+    agent: Any
+    tick: int  # the last tick the agent stepped
+    command: Command  # what it answered then (sent again if the world asks again)
+
+
+class CheckpointStore:
+    """The checkpoints of one agent process: `save` after each step, `load` at start."""
+
+    def __init__(self, directory: Path, name: str, instance: str, team_objects: tuple = ()) -> None:
+        self.directory = Path(directory)
+        self.name = name
+        self.instance = instance
+        self.team_objects = team_objects
+        self._refs: dict[int, str] | None = None
+        self._generation = 0
+        self.directory.mkdir(parents=True, exist_ok=True)
+
+    def _path(self, generation: int) -> Path:
+        return self.directory / f"{self.name}.{generation}.ckpt"
+
+    def save(self, agent: Any, tick: int, command: Command) -> None:
+        if self._refs is None:
+            self._refs = static_objects(agent, self.team_objects)
+        buf = io.BytesIO()
+        _Pickler(buf, self._refs).dump((self.instance, tick, encode(command), agent))
+        body = buf.getvalue()
+        data = MAGIC + hashlib.sha256(body).digest() + body
+        path = self._path(self._generation)
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+        self._generation ^= 1
+
+    def _read(self, path: Path, fresh: Any) -> Restored | None:
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            return None
+        body = data[len(MAGIC) + 32 :]
+        if data[: len(MAGIC)] != MAGIC or hashlib.sha256(body).digest() != data[len(MAGIC) : 40]:
+            log.warning("checkpoint %s is damaged (truncated or corrupt): not used", path)
+            return None
+        try:
+            instance, tick, command, agent = _Unpickler(
+                io.BytesIO(body), fresh, self.team_objects
+            ).load()
+        except Exception as e:  # a checkpoint of another version of the code, say
+            log.warning("checkpoint %s cannot be loaded (%s): not used", path, e)
+            return None
+        if instance != self.instance:
+            return None  # an earlier run's
+        return Restored(agent, tick, decode(command, Command))
+
+    def load(self, fresh: Any) -> Restored | None:
+        """The newest usable checkpoint of this run (None: start fresh); `fresh` is a newly built
+        agent whose read-only knowledge the checkpoint's references are re-attached from."""
+        found = [(g, r) for g in (0, 1) if (r := self._read(self._path(g), fresh)) is not None]
+        if not found:
+            return None
+        generation, best = max(found, key=lambda item: item[1].tick)
+        # The next save overwrites the other generation, never the one just loaded.
+        self._generation = generation ^ 1
+        return best

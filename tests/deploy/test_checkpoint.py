@@ -1,0 +1,147 @@
+"""Agent checkpoints: a restored agent continues exactly as the one that was killed."""
+
+from __future__ import annotations
+
+import pytest
+
+from agents.process import run_agent
+from comms.messages import Command, Observation
+from deploy.runtime.checkpoint import CheckpointStore
+from deploy.scenario.config import load_scenario
+from deploy.scenario.team import build_team, make_agent, make_lockstep
+
+
+def _team(*sets: str):
+    return build_team(load_scenario("paper-ugv", ['uav.policy="ppo"', *sets]))
+
+
+def _shared(team) -> tuple:
+    return (team.table, team.occupancy, team.ugv_starts, *team.shared.values())
+
+
+def _drive(agents: dict, lock, ticks: range) -> list:
+    """Step the whole team in lockstep; returns the commands."""
+    out = []
+    for _ in ticks:
+        commands = {n: a.step(lock.observation(n)) for n, a in agents.items()}
+        lock.advance(commands)
+        out.append(commands)
+    return out
+
+
+@pytest.mark.parametrize("name", ["ugv-1", "uav"])
+def test_a_restored_agent_steps_exactly_as_the_original(tmp_path, name):
+    team = _team()
+    lock = make_lockstep(team)
+    agents = {n: make_agent(team, n) for n in team.names}
+    store = CheckpointStore(tmp_path, name, "run-1", _shared(team))
+    for commands in _drive(agents, lock, range(25)):
+        store.save(agents[name], lock.tick - 1, commands[name])
+    # A new process: a fresh team and agent, then the checkpoint.
+    team2 = _team()
+    fresh = make_agent(team2, name)
+    restored = CheckpointStore(tmp_path, name, "run-1", _shared(team2)).load(fresh)
+    assert restored is not None and restored.tick == 24
+    assert restored.command == commands[name]
+    # The original goes on; a replay of the same team from the start, with the restored agent
+    # swapped in at tick 25, must give the same commands.
+    later = _drive(agents, lock, range(10))
+    lock_copy = make_lockstep(team)
+    agents_copy = {n: make_agent(team, n) for n in team.names}
+    _drive(agents_copy, lock_copy, range(25))
+    agents_copy[name] = restored.agent
+    replay = _drive(agents_copy, lock_copy, range(10))
+    assert [c[name] for c in later] == [c[name] for c in replay]
+    # Its map knowledge is the fresh agent's, not a copy.
+    if name == "uav":
+        assert restored.agent.occupancy is fresh.occupancy
+    else:
+        assert restored.agent.pm is fresh.pm
+
+
+def test_damaged_or_foreign_checkpoints_are_not_used(tmp_path, caplog):
+    team = _team()
+    agent = make_agent(team, "ugv-0")
+    store = CheckpointStore(tmp_path, "ugv-0", "run-1", _shared(team))
+    store.save(agent, 7, Command("ugv-0", 7, (1,)))
+    store.save(agent, 8, Command("ugv-0", 8, (2,)))
+    newest = max(tmp_path.glob("ugv-0.*.ckpt"), key=lambda p: p.stat().st_mtime_ns)
+    newest.write_bytes(newest.read_bytes()[:-100])  # torn by a crash
+    restored = CheckpointStore(tmp_path, "ugv-0", "run-1", _shared(team)).load(agent)
+    assert restored.tick == 7 and restored.command.moves == (1,)  # the previous one
+    assert f"checkpoint {newest} is damaged" in caplog.text
+    assert CheckpointStore(tmp_path, "ugv-0", "run-2", _shared(team)).load(agent) is None
+    assert CheckpointStore(tmp_path / "none", "ugv-0", "run-1").load(agent) is None
+
+
+def test_vpm_checkpoint_is_small(tmp_path):
+    team = _team()
+    agent = make_agent(team, "ugv-0")
+    store = CheckpointStore(tmp_path, "ugv-0", "r", _shared(team))
+    store.save(agent, 0, Command("ugv-0", 0))
+    size = next(tmp_path.glob("*.ckpt")).stat().st_size
+    assert size < 100_000  # the map and its visibility table are references, not copies
+    uav = make_agent(team, "uav")
+    CheckpointStore(tmp_path, "uav", "r", _shared(team)).save(uav, 0, Command("uav", 0))
+    assert (tmp_path / "uav.0.ckpt").stat().st_size < 200_000  # the policy's weights too
+
+
+class Link:
+    """A scripted world: hands out observations, records what comes back."""
+
+    def __init__(self, batches: list[list[Observation]]) -> None:
+        self.batches = batches
+        self.sent: list[Command] = []
+        self.rejected = 0
+
+    def observations(self, timeout: float) -> list[Observation]:
+        return self.batches.pop(0) if self.batches else [Observation("a", 10, (0, 0))]
+
+    def ignore(self, why: str) -> None:
+        self.rejected += 1
+
+    def send_command(self, cmd: Command) -> None:
+        self.sent.append(cmd)
+
+    def send_telemetry(self, telemetry) -> None:
+        pass
+
+    def world_seen(self) -> bool:
+        return True
+
+    def world_gone(self) -> bool:
+        return False
+
+
+class Counting:
+    name = "a"
+
+    def __init__(self) -> None:
+        self.steps: list[int] = []
+
+    def step(self, obs: Observation) -> Command:
+        self.steps.append(obs.tick)
+        return Command("a", obs.tick, (len(self.steps) % 5,))
+
+    def telemetry(self):
+        from comms.messages import Telemetry
+
+        return Telemetry("a", self.steps[-1] if self.steps else 0)
+
+
+def test_asked_again_it_answers_the_same_and_never_steps_twice():
+    saved = []
+
+    class Store:
+        def save(self, agent, tick, command):
+            saved.append((tick, command))
+
+    obs = [Observation("a", t, (0, 0)) for t in range(10)]
+    agent = Counting()
+    link = Link([[obs[3]], [obs[3]], [obs[4]], [obs[4], obs[4]], [obs[2]]])
+    assert run_agent(agent, link, 10, store=Store(), resume=(2, Command("a", 2, (4,)))) == 0
+    assert agent.steps == [3, 4]  # 2 was stepped before the restart; 3 and 4 once each
+    assert [c.tick for c in link.sent] == [3, 3, 4, 4]
+    assert link.sent[0] == link.sent[1] and link.sent[2] == link.sent[3]
+    assert [t for t, _ in saved] == [3, 4]
+    assert link.rejected == 1  # tick 2 again, behind its last answer's: ignored
