@@ -174,7 +174,11 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--rate", type=float, metavar="HZ", help="at most HZ ticks a second")
     parser.add_argument(
-        "--deadline", type=float, default=10.0, metavar="S", help="seconds to wait for a command"
+        "--deadline",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="seconds to wait for a command (under --on-fault skip)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_secure_arguments(parser)
@@ -335,7 +339,11 @@ def _world_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--rate", type=float, metavar="HZ", help="at most HZ ticks a second")
     parser.add_argument(
-        "--deadline", type=float, default=10.0, metavar="S", help="seconds to wait for a command"
+        "--deadline",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="seconds to wait for a command (under --on-fault skip)",
     )
     parser.add_argument(
         "--start-timeout",
@@ -498,7 +506,11 @@ def _emulate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, metavar="S", help="override the scenario's seed")
     parser.add_argument("--rate", type=float, metavar="HZ", help="at most HZ ticks a second")
     parser.add_argument(
-        "--deadline", type=float, default=10.0, metavar="S", help="seconds to wait for a command"
+        "--deadline",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="seconds to wait for a command (under --on-fault skip)",
     )
     parser.add_argument(
         "--placement", metavar="FILE", help='TOML: host = ["agent", ...] (default round-robin)'

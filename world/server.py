@@ -15,11 +15,12 @@ import dataclasses
 import logging
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from comms.keys import COORDINATOR, WORLD, Keys
-from comms.messages import Command
+from comms.messages import Command, TickReport
 from comms.transport import Presence, Receiver, Sender
 from world.lockstep import Lockstep
 
@@ -38,7 +39,7 @@ class ServerError(RuntimeError):
 
 @dataclass(frozen=True)
 class ServerParams:
-    deadline_s: float = 10.0  # how long to wait for the commands of one tick
+    deadline_s: float = 10.0  # how long to wait for the commands of one tick (under "skip")
     start_timeout_s: float = 180.0  # how long to wait for everyone to come up
     end_timeout_s: float = 60.0  # how long to wait for the coordinator to finish recording
     rate_hz: float | None = None  # at most this many ticks a second (None: as fast as they come)
@@ -61,6 +62,10 @@ class ServerStats:
     rejected: int = 0  # bad payloads and commands for a future tick, a duplicate or no agent
     rejoined: list[tuple[str, int]] = field(default_factory=list)  # (agent, tick) of each rejoin
 
+    def for_checkpoint(self) -> ServerStats:
+        """The counters a restarted world goes on from, without the wall-time samples."""
+        return dataclasses.replace(self, tick_s=[], tick_s_last=deque(maxlen=TICK_S_LAST))
+
     def add_tick(self, seconds: float) -> None:
         """Count one tick's wall time, in memory that does not grow with the run."""
         if self.ticks < TICK_S_KEPT:
@@ -72,12 +77,27 @@ class ServerStats:
 
 
 class WorldServer:
-    def __init__(self, lock: Lockstep, session: Any, keys: Keys, params: ServerParams) -> None:
-        """`session`: an open session from comms.session (the run's router)."""
+    def __init__(
+        self,
+        lock: Lockstep,
+        session: Any,
+        keys: Keys,
+        params: ServerParams,
+        checkpoint: Callable[[int, tuple], None] | None = None,
+        resumed: tuple[ServerStats, TickReport | None] | None = None,
+    ) -> None:
+        """`session`: an open session from comms.session (the run's router). `checkpoint(tick,
+        state)` is called after every tick, before its report goes out; `resumed` is the stats
+        and last report of a checkpoint `lock` was restored from."""
         self.lock = lock
         self.keys = keys
         self.params = params
         self.stats = ServerStats()
+        self._checkpoint = checkpoint
+        self._resend: TickReport | None = None
+        if resumed is not None:
+            self.stats, self._resend = resumed
+        self._rejected_before = self.stats.rejected
         self._names = lock.names
         self._commands_in = Receiver(session, keys.all_cmd, Command)
         self._obs_out = {n: Sender(session, keys.obs(n)) for n in self._names}
@@ -91,19 +111,24 @@ class WorldServer:
             raise ServerError(
                 f"not up after {self.params.start_timeout_s:g} s: {', '.join(sorted(missing))}"
             )
-        self.stats.ready_at = time.time()
+        self.stats.ready_at = self.stats.ready_at or time.time()
         self.presence.poll()  # the start is not a rejoin
+        if self._resend is not None:  # restarted: it may not have gone out before the crash
+            self._metrics_out.send(self._resend)
         period = 1.0 / self.params.rate_hz if self.params.rate_hz else 0.0
-        for _ in range(ticks):
+        while self.lock.tick < ticks:
             started = time.perf_counter()
             if not self.stats.first_tick_at:
                 self.stats.first_tick_at = time.time()
             commands = self._collect()
             report = self.lock.advance(commands)
-            self.stats.rejected = self._commands_in.rejected
-            self._metrics_out.send(
-                dataclasses.replace(report, rejected_bad=report.rejected_bad + self.stats.rejected)
+            self.stats.rejected = self._rejected_before + self._commands_in.rejected
+            report = dataclasses.replace(
+                report, rejected_bad=report.rejected_bad + self.stats.rejected
             )
+            if self._checkpoint is not None:
+                self._checkpoint(self.lock.tick, (self.lock, self.stats.for_checkpoint(), report))
+            self._metrics_out.send(report)
             self.stats.add_tick(time.perf_counter() - started)
             if period:
                 time.sleep(max(0.0, started + period - time.perf_counter()))
@@ -138,13 +163,16 @@ class WorldServer:
         tick = self.lock.tick
         self._changes(tick)
         wait = self.params.on_fault == "wait"
+        # Under "wait" a live agent that does not answer is waited for as long as an absent one:
+        # a hung process is its supervisor's to notice, kill and restart from its checkpoint.
+        patience = self.params.fault_timeout_s if wait else self.params.deadline_s
         now = time.monotonic()
         # Each agent still owed an answer, and until when it may take to give it.
         due: dict[str, float] = {}
         for name in self._names:
             if name in self.presence.alive:
                 self._publish(name)
-                due[name] = now + self.params.deadline_s
+                due[name] = now + patience
             elif wait:
                 due[name] = now + self.params.fault_timeout_s
         commands: dict[str, Command] = {}
@@ -155,7 +183,7 @@ class WorldServer:
                     continue
                 if up and (wait or name not in due):  # back: it answers this tick
                     self._publish(name)
-                    due[name] = now + self.params.deadline_s
+                    due[name] = now + patience
                 elif not up and name in due:
                     if wait:
                         due[name] = now + self.params.fault_timeout_s

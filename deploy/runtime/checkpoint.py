@@ -1,5 +1,6 @@
-"""Agent checkpoints: an agent's whole state and the command it is about to send, saved after
-every step and before the command goes out, so a restarted process resumes exactly there.
+"""Checkpoints: an agent's whole state and the command it is about to send, saved after every
+step and before the command goes out, so a restarted process resumes exactly there; and the
+world's lockstep after every tick, before that tick's report and the next observations go out.
 
 A checkpoint is the agent object pickled, except for read-only knowledge that a fresh build of the
 same agent already holds (the map, its visibility table, a trained policy's weights): those are
@@ -78,7 +79,7 @@ class _Unpickler(pickle.Unpickler):
 class Restored:
     agent: Any
     tick: int  # the last tick the agent stepped
-    command: Command  # what it answered then (sent again if the world asks again)
+    command: Command | None  # what it answered then (sent again if the world asks again)
 
 
 class CheckpointStore:
@@ -96,11 +97,13 @@ class CheckpointStore:
     def _path(self, generation: int) -> Path:
         return self.directory / f"{self.name}.{generation}.ckpt"
 
-    def save(self, agent: Any, tick: int, command: Command) -> None:
+    def save(self, agent: Any, tick: int, command: Command | None = None) -> None:
+        """Save `agent` (any state: the world saves its lockstep) as of `tick`."""
         if self._refs is None:
             self._refs = static_objects(agent, self.team_objects)
         buf = io.BytesIO()
-        _Pickler(buf, self._refs).dump((self.instance, tick, encode(command), agent))
+        answer = None if command is None else encode(command)
+        _Pickler(buf, self._refs).dump((self.instance, tick, answer, agent))
         body = buf.getvalue()
         data = MAGIC + hashlib.sha256(body).digest() + body
         path = self._path(self._generation)
@@ -128,7 +131,7 @@ class CheckpointStore:
             return None
         if instance != self.instance:
             return None  # an earlier run's
-        return Restored(agent, tick, decode(command, Command))
+        return Restored(agent, tick, None if command is None else decode(command, Command))
 
     def load(self, fresh: Any) -> Restored | None:
         """The newest usable checkpoint of this run (None: start fresh); `fresh` is a newly built

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -22,6 +23,8 @@ CONNECT_TIMEOUT_MS = 180_000  # children start with the world and keep trying to
 PROCESSES_FILE = "processes.json"  # written by the supervisor: who runs now
 READY_FILE = "world.ready"  # written by the world server once it listens
 STATS_FILE = "world.json"  # written by the world server at the end: its timings
+HEARTBEAT_ENV = "VPM_HEARTBEAT"  # the file a child touches to say it is alive
+HEARTBEAT_S = 0.5
 
 
 def agent_names(sc: Scenario) -> list[str]:
@@ -61,7 +64,9 @@ def _terminate(signum: int, frame: object) -> None:
 
 
 def start_child(name: str) -> None:
-    """Log to stderr, turn SIGTERM into a clean exit, and exit if the supervisor dies."""
+    """Log to stderr, turn SIGTERM into a clean exit, exit if the supervisor dies, and beat the
+    heart the supervisor watches (a file touched every HEARTBEAT_S; a stopped or hung process
+    stops touching it)."""
     logging.basicConfig(
         level=logging.INFO,
         stream=sys.stderr,
@@ -71,10 +76,14 @@ def start_child(name: str) -> None:
     # Zenoh's callbacks need the GIL: a busy main thread should hand it over quickly.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     parent = os.getppid()
+    heartbeat = os.environ.get(HEARTBEAT_ENV)
 
     def guard() -> None:
         while os.getppid() == parent:
-            time.sleep(0.5)
+            if heartbeat:  # the supervisor's sign that this process still runs (not stopped)
+                with contextlib.suppress(OSError):
+                    Path(heartbeat).touch()
+            time.sleep(HEARTBEAT_S)
         os.kill(os.getpid(), signal.SIGTERM)  # the supervisor is gone: do not outlive it
 
     threading.Thread(target=guard, name="orphan-guard", daemon=True).start()

@@ -29,10 +29,22 @@ from pathlib import Path
 from agents.process import WORLD_LOST
 from comms.secure import tls_endpoint
 from deploy.runtime.checkpoint import CHECKPOINTS_DIR
-from deploy.runtime.child import PROCESSES_FILE, READY_FILE, STATS_FILE, agent_names, write_scenario
+from deploy.runtime.child import (
+    HEARTBEAT_ENV,
+    PROCESSES_FILE,
+    READY_FILE,
+    STATS_FILE,
+    agent_names,
+    write_scenario,
+)
 from deploy.scenario.config import Scenario, build_map, start_positions
 
 STOP_GRACE_S = 3.0  # SIGTERM, then SIGKILL after this long
+# A child whose heartbeat (deploy.runtime.child) is older than this is hung or stopped (SIGSTOP, a
+# deadlock): it is killed and restarted from its checkpoint. Generous, since a long numba kernel
+# holds the GIL, and the heart beats from a Python thread.
+HANG_S = 10.0
+START_GRACE_S = 120.0  # the same before the first beat: imports on a loaded machine take time
 COORDINATOR_FINISH_S = 600.0  # the recorder may lag the ticks; it has every report queued
 
 
@@ -61,6 +73,7 @@ class Child:
     restarts: int = 0
     restart_at: float | None = None
     exits: list[int] = field(default_factory=list)
+    started_at: float = 0.0
 
 
 def _failed(child: Child, what: str) -> SupervisorError:
@@ -87,8 +100,15 @@ class ProcessGroup:
         self.logs = self.out / "logs"
         self.instance = ""  # this start of the run; agents' checkpoints carry it
 
+    def _heartbeat(self, child: Child) -> Path:
+        return self.logs / f"{child.name}.heartbeat"
+
     def _spawn(self, child: Child) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0")
+        beat = self._heartbeat(child)
+        beat.unlink(missing_ok=True)
+        env[HEARTBEAT_ENV] = str(beat)
+        child.started_at = time.monotonic()
         # Eight processes import the same modules: let the first compile them for the others.
         env.pop("PYTHONDONTWRITEBYTECODE", None)
         out = open(child.log_path, "ab") if child.log_path else None  # noqa: SIM115
@@ -168,7 +188,10 @@ class ProcessGroup:
                 self._spawn(child)
             return
         rc = child.proc.poll()
-        if rc is None or rc == 0:
+        if rc is None:
+            self._check_heart(child, now)
+            return
+        if rc == 0:
             return
         if rc == WORLD_LOST:  # a restart would only wait again
             raise _failed(child, f"{child.name} lost the world before the run ended")
@@ -177,6 +200,17 @@ class ProcessGroup:
             raise _failed(child, f"{child.name} kept failing ({child.restarts} restarts)")
         child.restart_at = now + self.params.backoff_s * 2**child.restarts
         say(f"{child.name} exited with code {rc} (log: {child.log_path})")
+
+    def _check_heart(self, child: Child, now: float) -> None:
+        """Kill a child that stopped beating (its restart then follows as for a crash)."""
+        try:
+            age, limit = time.time() - self._heartbeat(child).stat().st_mtime, HANG_S
+        except FileNotFoundError:  # not beating yet: still importing, on a busy machine maybe
+            age, limit = now - child.started_at, START_GRACE_S
+        if age > limit:
+            say(f"{child.name} has not moved for {age:.0f} s (stopped or hung): killing it")
+            _signal_group(child.proc, signal.SIGKILL)
+            child.proc.wait()
 
     def _prepare_out(self, stale: tuple[str, ...]) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
@@ -264,11 +298,9 @@ class Supervisor(ProcessGroup):
     def _watch(self) -> None:
         world, coord = self.children["world"], self.children["coordinator"]
         while True:
-            rc = world.proc.poll()
-            if rc is not None:
-                if rc != 0:
-                    raise _failed(world, "the world server failed")
+            if world.proc.poll() == 0 and world.restart_at is None:
                 break
+            self._tend(world)  # a crashed world goes on from its checkpoint
             rc = coord.proc.poll()
             if rc is not None and rc != 0:
                 raise _failed(coord, "the coordinator failed")

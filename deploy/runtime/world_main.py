@@ -14,6 +14,7 @@ from comms.secure import access_control
 from comms.session import open_router
 from comms.transport import SpecServer
 from deploy.runtime.certs import read_names
+from deploy.runtime.checkpoint import CHECKPOINTS_DIR, CheckpointStore
 from deploy.runtime.child import (
     READY_FILE,
     STATS_FILE,
@@ -40,7 +41,21 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     start_child("world")
     sc = read_scenario(args.scenario)
-    lock = make_lockstep(build_team(sc))
+    team = build_team(sc)
+    lock = make_lockstep(team)
+    # After every tick the lockstep is saved (the map and its table are references, not copies);
+    # a restarted world goes on from the last good one.
+    store = CheckpointStore(
+        args.out / CHECKPOINTS_DIR, "world", args.instance,
+        (team.table, team.occupancy, team.table.occupancy, lock.world.occupancy,
+         lock.world.latency.sight),
+    )  # fmt: skip
+    resumed = None
+    restored = store.load(lock)
+    if restored is not None:
+        lock, stats, report = restored.agent
+        resumed = (stats, report)
+        log.info("resumed the world from its checkpoint of tick %d", restored.tick)
     secure = credentials(args, WORLD)
     acl = None
     if secure is not None:  # every agent of the run, and the host routers vpm certs named
@@ -57,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     spec = build_spec(sc, args.run, args.instance)
     with session:
         specs = SpecServer(session, keys, spec)
-        server = WorldServer(lock, session, keys, params)
+        save = lambda tick, state: store.save(state, tick)  # noqa: E731
+        server = WorldServer(lock, session, keys, params, save, resumed)
         (args.out / READY_FILE).write_text(args.endpoint + "\n")
         log.info("up: listening on %s; run spec %s", args.endpoint, spec.digest)
         try:

@@ -310,6 +310,27 @@ def test_kill_9_of_agents_leaves_the_result_bit_identical(launch):
     assert "resumed ugv-1 from its checkpoint" in (out / "logs" / "ugv-1.log").read_text()
 
 
+@pytest.mark.timeout(300)
+def test_a_stopped_agent_is_detected_restarted_and_changes_nothing(launch):
+    """SIGSTOP of a UGV (it would stay stopped for good): its heartbeat stops, the supervisor
+    kills and restarts it from its checkpoint, and the run equals the clean one, in far less
+    extra wall time than the 60 s a person would wait."""
+    ticks = 120
+    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", "25")
+    with _connect(endpoint, out) as session:
+        tap = Tap(session, "vpm/*/metrics")
+        tap.wait_tick(40)
+        os.kill(_pids(out)["ugv-2"], signal.SIGSTOP)
+        stopped = time.monotonic()
+        _, err = _finish(proc)
+        waited = time.monotonic() - stopped
+    summary = _summary(out)
+    assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
+    assert summary["restarts_by_agent"] == {"ugv-2": 1} and summary["deadline_misses"] == 0
+    assert "ugv-2 has not moved" in err
+    assert waited < 45  # 80 ticks at 25 Hz, plus about 10 s to notice and a restart
+
+
 def _garbage(agent_keys: list[str], run: str) -> list[tuple[str, bytes]]:
     """Bad payloads for every key of the run: random, truncated, oversized, wrong kind, future."""
     rng = np.random.default_rng(0)
