@@ -186,6 +186,39 @@ def _world_ticks(out: Path) -> list[float]:
     return json.loads((out / "world.json").read_text())["tick_s"]
 
 
+def checkpoint_ms(sc: Scenario, ticks: int = 30, saves: int = 200) -> dict:
+    """Milliseconds to save one checkpoint, per process kind, after `ticks` ticks of the run."""
+    from comms.messages import Command as Cmd
+    from deploy.runtime.checkpoint import CheckpointStore
+    from world.server import ServerStats
+
+    team = build_team(sc)
+    lock = make_lockstep(team)
+    agents = {n: make_agent(team, n) for n in team.names}
+    for _ in range(ticks):
+        report = lock.advance({n: a.step(lock.observation(n)) for n, a in agents.items()})
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="vpm-ckpt-") as tmp:
+        world = CheckpointStore(
+            Path(tmp), "world", "bench",
+            (team.table, team.occupancy, team.table.occupancy, lock.world.occupancy,
+             lock.world.latency.sight),
+        )  # fmt: skip
+        shared = (team.table, team.occupancy, team.ugv_starts, *team.shared.values())
+        cases = {"world": (world, (lock, ServerStats(), report), None)}
+        for name in ("ugv-0", "uav"):
+            if name in agents:
+                store = CheckpointStore(Path(tmp), name, "bench", shared)
+                cases[name] = (store, agents[name], Cmd(name, ticks, (0,)))
+        for name, (store, state, command) in cases.items():
+            t0 = time.perf_counter()
+            for i in range(saves):
+                store.save(state, i, command)
+            out[name] = round((time.perf_counter() - t0) / saves * 1e3, 3)
+            out[f"{name}_bytes"] = max(p.stat().st_size for p in Path(tmp).glob(f"{name}.*.ckpt"))
+    return out
+
+
 def bench_transport(
     scenario: str = "paper-ugv", overhead_ticks: int = 300, episode_ticks: int | None = None
 ) -> dict:
@@ -241,6 +274,7 @@ def bench_transport(
         "bare_lockstep_ms": round(1e3 * bare_tick, 3),
         "raw_zenoh_lockstep_ms": round(1e3 * raw_tick, 3),
         "bare_lockstep_ms_api_notes": BARE_LOCKSTEP_MS,
+        "checkpoint_ms_per_tick": checkpoint_ms(sc),
         "targets": TARGETS,
     }
     return figures
