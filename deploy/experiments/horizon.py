@@ -1,26 +1,36 @@
 """`vpm experiment horizon`: paper Fig. 6, average latency against the planning horizon tq.
 
 For each planner (vpm, vpm-t, vpm-o), each tq and each seed (a different random map and start per
-seed), one in-process run of the scenario without its UAV, as in the paper's UGV experiment.
-Writes horizon.csv (raw results), horizon.png (means with 95% confidence bands, the paper's
-published values beside them) and horizon.md (the table, with the share of the VPM-O to VPM-T gap
-that belief closes).
+seed), one in-process run of the scenario without its UAV, as in the paper's UGV experiment; the
+runs go one after another, on local processes (--workers) or on a Dask cluster (--cluster), with
+the same horizon.csv from each (docs/experiments.md). Writes horizon.csv (raw results),
+horizon.png (means with 95% confidence bands, the paper's published values beside them) and
+horizon.md (the table, with the share of the VPM-O to VPM-T gap that belief closes).
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import os
 import sys
+import tempfile
 from collections import defaultdict
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Mapping
 from pathlib import Path
 
-from tqdm import tqdm
-
-from deploy.scenario.config import load_scenario
+from comms.messages import RunSpec
+from deploy.experiments import executor
+from deploy.experiments.executor import (
+    DEFAULT_CONNECT_TIMEOUT,
+    Backend,
+    Sweep,
+    SweepError,
+    parse_cluster,
+    run_sweep,
+)
+from deploy.runtime.spec import build_spec, install_spec
+from deploy.scenario.config import UGV_PLANNERS, Scenario, load_scenario, with_changes
 from deploy.scenario.plugins import is_plugin
 
 PLANNERS = ("vpm", "vpm-t", "vpm-o")
@@ -66,18 +76,68 @@ def mean_ci(values: list[float]) -> tuple[float, float]:
     return mean, t95(n - 1) * sd / math.sqrt(n)
 
 
-def _one_run(job: tuple[str, list[str]]) -> float:
+_INSTALLED: dict[str, Scenario] = {}  # per process: the base scenario, by its spec's digest
+_FILES: list[tempfile.TemporaryDirectory] = []  # where those scenarios' files were unpacked
+
+
+def _base_scenario(spec: RunSpec) -> Scenario:
+    """The sweep's scenario as shipped, built once per process (its files unpacked next to it)."""
+    if spec.digest not in _INSTALLED:
+        where = tempfile.TemporaryDirectory(prefix="vpm-horizon-")
+        _FILES.append(where)  # removed when the process exits
+        _INSTALLED[spec.digest] = install_spec(spec, Path(where.name))
+    return _INSTALLED[spec.digest]
+
+
+def _changes(job: Mapping) -> dict:
+    return {"ugv.planner": job["planner"], "ugv.tq": job["tq"], "seed": job["seed"]}
+
+
+def _episode(spec: RunSpec, job: Mapping) -> dict:
+    """One run: the sweep's scenario with this job's planner, tq and seed."""
     from deploy.runtime.local import run_inprocess
 
-    scenario, overrides = job
-    return run_inprocess(load_scenario(scenario, overrides), None, progress=False)["avg_latency"]
+    sc = with_changes(_base_scenario(spec), _changes(job))
+    return {"avg_latency": run_inprocess(sc, None, progress=False)["avg_latency"]}
 
 
-def _init_worker() -> None:
-    # Workers already run in parallel: one numba thread each keeps the cores from oversubscribing.
-    import numba
-
-    numba.set_num_threads(1)
+def horizon_sweep(
+    scenario: str = "paper-ugv",
+    seeds: int = 10,
+    tqs=TQS,
+    planners=PLANNERS,
+    ticks: int | None = None,
+    extra: list[str] | None = None,
+) -> Sweep:
+    """Every (planner, tq, seed) episode of the sweep. The scenario is loaded here and shipped
+    by value (with its map file), so workers need no copy of it; a bad one fails here."""
+    base_overrides = ["uav.enabled=false", *(extra or [])]
+    if ticks is not None:
+        base_overrides.append(f"ticks={ticks}")
+    base = load_scenario(scenario, base_overrides)
+    spec = build_spec(base, "horizon")
+    jobs = []
+    for planner in planners:
+        for tq in tqs:
+            with_changes(base, _changes({"planner": planner, "tq": tq, "seed": 0}))  # fail fast
+            jobs += [{"planner": planner, "tq": tq, "seed": seed} for seed in range(seeds)]
+    plugins = tuple(dict.fromkeys(p.partition(":")[0] for p in planners if is_plugin(p)))
+    return Sweep(
+        name="horizon",
+        key=(("planner", str), ("tq", int), ("seed", int)),
+        values=(("avg_latency", float),),
+        jobs=jobs,
+        fn=_episode,
+        shared=spec,
+        # What decides a run besides its key: a resume must share it.
+        constants={"scenario": scenario, "set": base_overrides, "spec_digest": spec.digest},
+        describe=lambda job: (
+            f"planner={job['planner']} tq={job['tq']} seed={job['seed']} of {scenario}"
+        ),
+        modules=plugins,
+        desc="horizon",
+        unit="run",
+    )
 
 
 def run_horizon(
@@ -90,41 +150,17 @@ def run_horizon(
     workers: int = 1,
     extra: list[str] | None = None,
     progress: bool = True,
+    cluster: str | None = None,
+    resume: bool = False,
+    connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
 ) -> list[dict]:
-    out.mkdir(parents=True, exist_ok=True)
-    jobs, keys = [], []
-    for planner in planners:
-        for tq in tqs:
-            for seed in range(seeds):
-                overrides = [
-                    f'ugv.planner="{planner}"',
-                    f"ugv.tq={tq}",
-                    f"seed={seed}",
-                    "uav.enabled=false",
-                    *(extra or []),
-                ]
-                if ticks is not None:
-                    overrides.append(f"ticks={ticks}")
-                load_scenario(scenario, overrides)  # fail fast, before any worker starts
-                jobs.append((scenario, overrides))
-                keys.append((planner, tq, seed))
-    bar = tqdm(total=len(jobs), desc="horizon", unit="run", disable=not progress)
-    rows = []
-    if workers <= 1:
-        results = []
-        for job in jobs:
-            results.append(_one_run(job))
-            bar.update(1)
-    else:
-        with ProcessPoolExecutor(workers, initializer=_init_worker) as pool:
-            results = []
-            for value in pool.map(_one_run, jobs):
-                results.append(value)
-                bar.update(1)
-    bar.close()
-    for (planner, tq, seed), value in zip(keys, results, strict=True):
-        rows.append({"planner": planner, "tq": tq, "seed": seed, "avg_latency": value})
-    write_outputs(out, rows)
+    """Run the sweep (serially, on `workers` local processes, or on the Dask `cluster`), write
+    horizon.csv, horizon.png and horizon.md under `out`; returns the CSV's rows."""
+    sweep = horizon_sweep(scenario, seeds, tqs, planners, ticks, extra)
+    cluster = None if cluster is None else parse_cluster(cluster)
+    backend = Backend(workers, cluster, connect_timeout)
+    rows = run_sweep(sweep, Path(out), backend, resume, progress)
+    write_outputs(Path(out), rows)
     return rows
 
 
@@ -136,10 +172,7 @@ def summarise(rows: list[dict]) -> dict[tuple[str, int], tuple[float, float, int
 
 
 def write_outputs(out: Path, rows: list[dict]) -> None:
-    with open(out / "horizon.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["planner", "tq", "seed", "avg_latency"])
-        w.writeheader()
-        w.writerows(rows)
+    """horizon.md and horizon.png from the rows (horizon.csv is the sweep's own)."""
     stats = summarise(rows)
     (out / "horizon.md").write_text(markdown_table(stats))
     plot(stats, out / "horizon.png")
@@ -231,10 +264,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--workers",
         type=int,
-        default=os.cpu_count() or 1,
-        help="parallel worker processes (default: all cores)",
+        default=None,
+        help="parallel local worker processes (default: all cores)",
     )
-    parser.add_argument("--out", type=Path, default=Path("runs/horizon"), help="output folder")
+    parser.add_argument("--out", type=Path, default=None, help="output folder (runs/horizon)")
     parser.add_argument(
         "--set",
         dest="overrides",
@@ -243,22 +276,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="extra scenario override (repeatable)",
     )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    executor.add_arguments(parser)
 
 
 def main(args: argparse.Namespace) -> int:
     tqs = [int(v) for v in str(args.tq).split(",") if v]
     planners = [p for p in str(args.planners).split(",") if p]
-    bad = [p for p in planners if p not in PLANNERS and not is_plugin(p)]
+    bad = [p for p in planners if p not in UGV_PLANNERS and not is_plugin(p)]
     if bad:
         print(
-            f"vpm: error: --planners: unknown {bad}; expected some of {PLANNERS} "
+            f"vpm: error: --planners: unknown {bad}; expected some of {UGV_PLANNERS} "
             "or plug-ins (module:factory)",
             file=sys.stderr,
         )
         return 2
-    rows = run_horizon(
-        args.out, args.scenario, args.seeds, tqs, planners, args.ticks, args.workers, args.overrides
+    out = None
+    try:
+        out, resume = executor.out_from_args(args, Path("runs/horizon"))
+        backend = executor.backend_from_args(args, os.cpu_count() or 1)
+        sweep = horizon_sweep(args.scenario, args.seeds, tqs, planners, args.ticks, args.overrides)
+        rows = run_sweep(sweep, out, backend, resume, progress=not args.no_progress)
+    except SweepError as e:
+        return executor.report_failure(e, out, "horizon")
+    write_outputs(out, rows)
+    print((out / "horizon.md").read_text())
+    print(
+        f"wrote {out}/horizon.csv, horizon.png, horizon.md ({len(rows)} runs; "
+        f"per-run wall times in horizon-timing.csv)"
     )
-    print((args.out / "horizon.md").read_text())
-    print(f"wrote {args.out}/horizon.csv, horizon.png, horizon.md ({len(rows)} runs)")
     return 0

@@ -3,75 +3,96 @@
 Fig. 8 varies the number of obstacles with 4 UGVs; Fig. 9 the number of UGVs with 40 obstacles.
 Each point is `seeds` episodes of the paper's UAV setup (100x100, FOV 30, speed 6, 10 particles,
 1000 ticks); every policy meets the same worlds (episode seed = seed index), so the comparison is
-paired. Writes `uav.csv` (one row per episode), `uav.png` (means with 95% confidence bands) and
+paired. The episodes run one after another, on local processes (--workers) or on a Dask cluster
+(--cluster), with the same `uav.csv` from each (docs/experiments.md). Writes `uav.csv` (one row
+per episode; wall times in `uav-timing.csv`), `uav.png` (means with 95% confidence bands) and
 `uav.md` (the table).
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import time
-from concurrent.futures import ProcessPoolExecutor
+import hashlib
+import sys
+import tempfile
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from agents.uav.policies import POLICIES
+from deploy.experiments import executor
+from deploy.experiments.executor import (
+    DEFAULT_CONNECT_TIMEOUT,
+    Backend,
+    Sweep,
+    SweepError,
+    parse_cluster,
+    run_sweep,
+)
 
 OBSTACLES = (10, 20, 30, 40, 50)
 UGVS = (2, 4, 6, 8, 10)
-FIELDS = ("figure", "obstacles", "n_ugvs", "policy", "seed", "episodic_reward", "wall_s")
+KEY = (("figure", str), ("obstacles", int), ("n_ugvs", int), ("policy", str), ("seed", int))
+VALUES = (("episodic_reward", float),)
+FIELDS = tuple(name for name, _ in KEY + VALUES)  # uav.csv; wall times are in uav-timing.csv
 
 
 @dataclass(frozen=True)
-class Task:
-    figure: str
-    obstacles: int
-    n_ugvs: int
-    policy: str
-    seed: int
+class Shared:
+    """What every episode of a sweep shares: its length and the PPO policy file, by value (so
+    workers on other machines need no copy of it)."""
+
     episode_ticks: int
-    checkpoint: str | None
+    checkpoint_name: str | None = None
+    checkpoint: bytes | None = None
 
 
-def run_episode(task: Task) -> dict:
-    """One episode of one policy; returns a CSV row."""
+_CHECKPOINTS: dict[str, Path] = {}  # per process: each shipped policy file, unpacked once
+_FILES: list[tempfile.TemporaryDirectory] = []  # where (removed when the process exits)
+
+
+def _checkpoint_path(shared: Shared) -> Path | None:
+    if shared.checkpoint is None:
+        return None  # the shipped policy (agents/uav/policies/ppo_uav.pt)
+    digest = hashlib.sha256(shared.checkpoint).hexdigest()
+    if digest not in _CHECKPOINTS:
+        where = tempfile.TemporaryDirectory(prefix="vpm-uav-")
+        _FILES.append(where)
+        path = Path(where.name) / (shared.checkpoint_name or "policy.pt")
+        path.write_bytes(shared.checkpoint)
+        _CHECKPOINTS[digest] = path
+    return _CHECKPOINTS[digest]
+
+
+def run_episode(shared: Shared, task: Mapping) -> dict:
+    """One episode of one policy (`task`: the key columns); returns its episodic reward."""
     import torch
 
     from agents.uav.env import UAVSearchEnv
     from agents.uav.policies import make_policy
 
     torch.set_num_threads(1)
-    t0 = time.perf_counter()
     env = UAVSearchEnv(
-        obstacles=task.obstacles, n_ugvs=task.n_ugvs, episode_ticks=task.episode_ticks
+        obstacles=task["obstacles"], n_ugvs=task["n_ugvs"], episode_ticks=shared.episode_ticks
     )
-    env.reset(seed=task.seed)
+    env.reset(seed=task["seed"])
     c = env.config
     policy = make_policy(
-        task.policy,
+        task["policy"],
         env.occupancy.shape,
-        np.random.default_rng(task.seed + 7_919),
+        np.random.default_rng(task["seed"] + 7_919),
         c.fov,
         c.speed,
         c.heatmap_cell,
-        task.checkpoint,
+        _checkpoint_path(shared),
     )
     total, truncated = 0.0, False
     while not truncated:
         _, reward, _, truncated, _ = env.step(policy.act(env.uav_state()) - 1)
         total += reward
-    return {
-        "figure": task.figure,
-        "obstacles": task.obstacles,
-        "n_ugvs": task.n_ugvs,
-        "policy": task.policy,
-        "seed": task.seed,
-        "episodic_reward": total,
-        "wall_s": round(time.perf_counter() - t0, 4),
-    }
+    return {"episodic_reward": total}
 
 
 def tasks(
@@ -79,9 +100,8 @@ def tasks(
     policies: tuple[str, ...],
     obstacles: tuple[int, ...],
     ugvs: tuple[int, ...],
-    episode_ticks: int,
-    checkpoint: str | None,
-) -> list[Task]:
+) -> list[dict]:
+    """Every episode's key, in uav.csv's order."""
     out = []
     for figure, points in (
         ("fig8", [(o, 4) for o in obstacles]),
@@ -91,9 +111,54 @@ def tasks(
             for policy in policies:
                 for seed in range(seeds):
                     out.append(
-                        Task(figure, n_obstacles, n_ugvs, policy, seed, episode_ticks, checkpoint)
+                        {
+                            "figure": figure,
+                            "obstacles": n_obstacles,
+                            "n_ugvs": n_ugvs,
+                            "policy": policy,
+                            "seed": seed,
+                        }
                     )
     return out
+
+
+def uav_sweep(
+    seeds: int = 50,
+    policies: tuple[str, ...] = POLICIES,
+    obstacles: tuple[int, ...] = OBSTACLES,
+    ugvs: tuple[int, ...] = UGVS,
+    episode_ticks: int = 1000,
+    checkpoint: str | None = None,
+) -> Sweep:
+    unknown = set(policies) - set(POLICIES)
+    if unknown:
+        raise ValueError(f"unknown UAV policies {sorted(unknown)}; expected some of {POLICIES}")
+    data = None
+    if checkpoint is not None and "ppo" in policies:
+        try:
+            data = Path(checkpoint).read_bytes()
+        except OSError as e:
+            raise SweepError(f"--checkpoint {checkpoint}: {e.strerror}") from None
+    shared = Shared(episode_ticks, Path(checkpoint).name if data else None, data)
+    return Sweep(
+        name="uav",
+        key=KEY,
+        values=VALUES,
+        jobs=tasks(seeds, tuple(policies), tuple(obstacles), tuple(ugvs)),
+        fn=run_episode,
+        shared=shared,
+        # What decides an episode besides its key: a resume must share it.
+        constants={
+            "ticks": episode_ticks,
+            "checkpoint": None if data is None else hashlib.sha256(data).hexdigest(),
+        },
+        describe=lambda t: (
+            f"policy={t['policy']} obstacles={t['obstacles']} n_ugvs={t['n_ugvs']} "
+            f"seed={t['seed']} ({t['figure']})"
+        ),
+        desc="experiment uav",
+        unit="episode",
+    )
 
 
 def summarise(rows: list[dict]) -> dict[tuple[str, int, str], tuple[float, float, int]]:
@@ -165,42 +230,24 @@ def run_uav_experiment(
     episode_ticks: int = 1000,
     checkpoint: str | None = None,
     progress: bool = True,
+    cluster: str | None = None,
+    resume: bool = False,
+    connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
 ) -> dict:
-    """Run every episode, write uav.csv, uav.png and uav.md under `out`; returns the summary."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    unknown = set(policies) - set(POLICIES)
-    if unknown:
-        raise ValueError(f"unknown UAV policies {sorted(unknown)}; expected some of {POLICIES}")
-    todo = tasks(seeds, tuple(policies), tuple(obstacles), tuple(ugvs), episode_ticks, checkpoint)
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    """Run every episode (serially, on `workers` local processes, or on the Dask `cluster`),
+    write uav.csv, uav.png and uav.md under `out`; returns the summary."""
+    sweep = uav_sweep(seeds, policies, obstacles, ugvs, episode_ticks, checkpoint)
+    cluster = None if cluster is None else parse_cluster(cluster)
+    backend = Backend(workers, cluster, connect_timeout)
+    rows = run_sweep(sweep, Path(out), backend, resume, progress)
+    return write_outputs(Path(out), rows, tuple(policies), seeds)
 
-        bar = tqdm(total=len(todo), desc="experiment uav", unit="episode")
-    rows = []
-    if workers <= 1:
-        for task in todo:
-            rows.append(run_episode(task))
-            if bar is not None:
-                bar.update()
-    else:
-        import multiprocessing as mp
 
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            for row in pool.map(run_episode, todo, chunksize=8):
-                rows.append(row)
-                if bar is not None:
-                    bar.update()
-    if bar is not None:
-        bar.close()
-    with (out / "uav.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
+def write_outputs(out: Path, rows: list[dict], policies: tuple[str, ...], seeds: int) -> dict:
+    """uav.png and uav.md from the rows (uav.csv is the sweep's own); returns the summary."""
     summary = summarise(rows)
-    plot(summary, tuple(policies), out / "uav.png")
-    (out / "uav.md").write_text(markdown(summary, tuple(policies), seeds))
+    plot(summary, policies, out / "uav.png")
+    (out / "uav.md").write_text(markdown(summary, policies, seeds))
     return summary
 
 
@@ -209,30 +256,40 @@ def _ints(text: str) -> tuple[int, ...]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=Path("runs/experiment-uav"))
+    parser.add_argument(
+        "--out", type=Path, default=None, help="output folder (runs/experiment-uav)"
+    )
     parser.add_argument("--seeds", type=int, default=50, help="episodes per point and policy")
-    parser.add_argument("--workers", type=int, default=1, help="worker processes")
+    parser.add_argument("--workers", type=int, default=None, help="local worker processes (1)")
     parser.add_argument("--policies", type=lambda s: tuple(s.split(",")), default=POLICIES)
     parser.add_argument("--obstacles", type=_ints, default=OBSTACLES, help="Fig. 8's x values")
     parser.add_argument("--ugvs", type=_ints, default=UGVS, help="Fig. 9's x values")
     parser.add_argument("--ticks", type=int, default=1000, help="episode length")
     parser.add_argument("--checkpoint", default=None, help="PPO policy file (default: shipped)")
     parser.add_argument("--no-progress", action="store_true")
+    executor.add_arguments(parser)
 
 
 def main(args: argparse.Namespace) -> int:
-    run_uav_experiment(
-        args.out,
-        args.seeds,
-        args.workers,
-        args.policies,
-        args.obstacles,
-        args.ugvs,
-        args.ticks,
-        args.checkpoint,
-        progress=not args.no_progress,
-    )
-    print((args.out / "uav.md").read_text())
+    unknown = sorted(set(args.policies) - set(POLICIES))
+    if unknown:
+        print(
+            f"vpm: error: --policies: unknown {unknown}; expected some of {POLICIES}",
+            file=sys.stderr,
+        )
+        return 2
+    out = None
+    try:
+        out, resume = executor.out_from_args(args, Path("runs/experiment-uav"))
+        backend = executor.backend_from_args(args, 1)
+        sweep = uav_sweep(
+            args.seeds, args.policies, args.obstacles, args.ugvs, args.ticks, args.checkpoint
+        )
+        rows = run_sweep(sweep, out, backend, resume, progress=not args.no_progress)
+    except SweepError as e:
+        return executor.report_failure(e, out, "uav")
+    write_outputs(out, rows, tuple(args.policies), args.seeds)
+    print((out / "uav.md").read_text())
     return 0
 
 
