@@ -1,21 +1,25 @@
 """`vpm bench NAME`: benchmark figures printed as JSON (never asserted: figures, not flaky tests).
 
 Each benchmark lives in its own module and is imported only when asked for, so that
-`vpm bench visibility` needs neither torch nor Zenoh.
+`vpm bench visibility` needs neither torch nor Zenoh. A module that defines
+`add_arguments(parser)` takes arguments (`vpm bench soak --ticks N`): its function is called with
+the parsed ones as keywords; the others take none.
 """
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import json
 import sys
 
-# name -> (module, function); the function takes no arguments and returns the figures.
+# name -> (module, function); the function returns the figures.
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "visibility": ("deploy.bench.visibility", "bench_visibility"),
     "planner": ("deploy.bench.planner", "bench_planner"),
     "uav": ("deploy.bench.uav", "bench_uav"),
     "transport": ("deploy.bench.transport", "bench_transport"),
+    "soak": ("deploy.bench.soak", "bench_soak"),
 }
 
 
@@ -26,12 +30,18 @@ def main(name: str, args=None) -> int:
             file=sys.stderr,
         )
         return 2
-    if args:
+    module_name, function = BENCHMARKS[name]
+    module = importlib.import_module(module_name)
+    kwargs = {}
+    if hasattr(module, "add_arguments"):
+        parser = argparse.ArgumentParser(prog=f"vpm bench {name}")
+        module.add_arguments(parser)
+        kwargs = vars(parser.parse_args(list(args or [])))  # exits 2 on bad arguments
+    elif args:
         print(
             f"vpm: error: benchmark {name!r} takes no arguments, got {' '.join(args)}",
             file=sys.stderr,
         )
         return 2
-    module, function = BENCHMARKS[name]
-    print(json.dumps(getattr(importlib.import_module(module), function)(), indent=2))
+    print(json.dumps(getattr(module, function)(**kwargs), indent=2))
     return 0

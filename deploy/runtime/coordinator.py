@@ -16,12 +16,14 @@ import os
 import sys
 import time
 from array import array
+from collections import deque
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
 from comms.keys import COORDINATOR, WORLD, Keys
-from comms.messages import Telemetry, TickReport
+from comms.messages import BadMessage, Telemetry, TickReport, decode
 from comms.session import open_client
 from comms.transport import Presence, Receiver
 from deploy.output.recorder import Recorder
@@ -38,17 +40,56 @@ from deploy.runtime.summary import make_summary, write_summary
 from deploy.scenario.config import Scenario, build_map
 
 RECORDER_NICENESS = 10
-# How far the recorder may fall behind the world, in reports: at most PENDING decoded here, and
-# QUEUED more waiting in Zenoh's queue. When the queue is full Zenoh's thread waits for a free
-# slot, and through the run's reliable, blocking publishers the world waits too: a recorder
-# slower than the ticks paces the run instead of holding an ever longer backlog (at 4 ms a tick
-# of recording, a random-planner run used to gain about 100 MB a minute). 2048 reports is about
-# 8 s of recording, and a few MB.
-PENDING = 1024
-QUEUED = 1024
-TELEMETRY_BACKLOG = 1 << 16  # telemetry is taken as it comes, so its queue never fills
+# What the world and the agents send is taken out of Zenoh's queues at every look (at most
+# FLUSH_BATCH recorded ticks apart), as bytes: a sample left waiting in Zenoh's queue may pin a
+# whole 64 kB receive buffer, and a report with its step's telemetry takes about 8 kB decoded
+# against 3 kB as bytes. Only the next PENDING reports and their telemetry are decoded. Zenoh's
+# queues are not let fill before BACKLOG messages of a kind wait here (its thread would wait, then
+# the world's router, which drops a link blocked for 5 s: whole stretches of reports lost), so a
+# recorder slower than the world keeps a backlog of about 3 kB per tick it is behind.
+BACKLOG = 1 << 20
+PENDING = 64
+FLUSH_BATCH = 4
+# Rerun encodes and writes what is logged on threads of its own; on a busy machine they fall
+# behind and what waits for them grew by tens of MB. Waiting for them this often bounds it (and
+# keeps run.rrd on disk at most about this old).
+RRD_FLUSH_S = 1.0
 TELEMETRY_WAIT_S = 0.2  # how long a report waits for the telemetry of its step
 log = logging.getLogger("vpm.coordinator")
+
+
+class Inbox(Receiver):
+    """A polled Receiver whose messages are taken out of Zenoh's queue as bytes as soon as they
+    are there (freeing its receive buffer) and decoded one by one, in order, when needed."""
+
+    def __init__(self, session, key_expr: str, kind: type, limit: int = BACKLOG) -> None:
+        super().__init__(session, key_expr, kind, maxsize=limit, polled=True)
+        self.limit = limit
+        self.raw: deque[tuple[str, bytes | None]] = deque()  # None: an oversized payload
+
+    def take(self, timeout: float = 0.0) -> int:
+        """Move what waits in Zenoh's queue here (waiting up to `timeout` for a first message if
+        none is here); returns how many."""
+        taken = 0
+        wait = 0.0 if self.raw else timeout
+        while len(self.raw) < self.limit and (item := self._next(wait)) is not None:
+            self.raw.append((sys.intern(item[0]), item[1]))  # one key string per sender
+            taken += 1
+            wait = 0.0
+        return taken
+
+    def next(self) -> tuple[str, Any] | None:
+        """The oldest valid (key, message) taken, or None when none is left."""
+        while self.raw:
+            key, payload = self.raw.popleft()
+            if payload is None:
+                self.reject(key, f"payload larger than {self.channel.max_bytes} bytes")
+                continue
+            try:
+                return key, decode(payload, self.kind, self.channel.max_bytes)
+            except BadMessage as e:
+                self.reject(key, str(e))
+        return None
 
 
 def read_processes(out_dir: Path) -> tuple[list[dict], int]:
@@ -78,20 +119,19 @@ class Coordinator:
             occupancy,
             self.names,
         )
-        self.pending: dict[int, TickReport] = {}  # taken, not yet recorded: ticks past `logged`
+        self.pending: dict[int, TickReport] = {}  # decoded, not yet recorded: past `logged`
         self.per_tick = array("d")  # avg_latency of each recorded tick, in tick order
-        self.received = 0  # reports taken: each tick of 1..T at most once
-        self.last: TickReport | None = None  # the report of the highest tick taken
+        self.received = 0  # reports accepted: each tick of 1..T at most once
+        self.last: TickReport | None = None  # the report of the highest tick accepted
         self.lost = 0  # ticks given up on (never came while later ones did)
         self.telemetry: dict[int, dict[str, Telemetry]] = {}
         self.agent_rejected: dict[str, int] = {}
         self.ignored = 0  # well-formed reports or telemetry that cannot belong to this run
         self.logged = 0  # the last tick handed to the recorder (or given up on)
         self._waiting_since: float | None = None
-        self._metrics = Receiver(session, keys.metrics, TickReport, maxsize=QUEUED, polled=True)
-        self._telemetry = Receiver(
-            session, keys.all_telemetry, Telemetry, maxsize=TELEMETRY_BACKLOG, polled=True
-        )
+        self._rrd_flushed = time.monotonic()
+        self._metrics = Inbox(session, keys.metrics, TickReport)
+        self._telemetry = Inbox(session, keys.all_telemetry, Telemetry)
         self.presence = Presence(session, keys, COORDINATOR)
 
     @property
@@ -99,27 +139,32 @@ class Coordinator:
         return self._metrics.rejected + self._telemetry.rejected
 
     def _seen(self, tick: int) -> bool:
-        """Whether a report for `tick` was taken already. Every tick up to `logged` was (or was
-        given up on), and the rest are pending: no record of all past ticks is needed."""
+        """Whether a report for `tick` was accepted already. Every tick up to `logged` was (or was
+        given up on), and the rest are pending: no record of all past ticks is needed. Reports are
+        decoded in the order they came, so a second one for a tick is always decoded after it."""
         return tick <= self.logged or tick in self.pending
 
     def _take(self, timeout: float) -> int:
-        """Take reports while there is room for them, and all telemetry; returns reports taken."""
-        taken = 0
-        while len(self.pending) < PENDING:
-            got = self._metrics.recv(timeout if not taken else 0)
-            if got is None:
-                break
+        """Take everything that came (waiting up to `timeout` for a report if none is waiting),
+        then decode the next reports and their telemetry; returns how many messages came."""
+        came = self._metrics.take(timeout) + self._telemetry.take()
+        self._decode()
+        return came
+
+    def _decode(self) -> None:
+        while len(self.pending) < PENDING and (got := self._metrics.next()) is not None:
             key, report = got
             if not 1 <= report.tick <= self.sc.ticks or self._seen(report.tick):
                 self._metrics.reject(key, f"report for tick {report.tick}")
                 continue
             self.pending[report.tick] = report
             self.received += 1
-            taken += 1
             if self.last is None or report.tick > self.last.tick:
                 self.last = report
-        for key, tel in self._telemetry.drain():
+        # Telemetry comes about in tick order: decode it up to the pending reports' steps.
+        horizon = self.logged + PENDING
+        while (got := self._telemetry.next()) is not None:
+            key, tel = got
             name = key.rsplit("/", 1)[-1]
             if tel.agent != name or name not in self.names or not 0 <= tel.tick < self.sc.ticks:
                 self._telemetry.reject(key, f"telemetry of {tel.agent} at tick {tel.tick}")
@@ -127,12 +172,13 @@ class Coordinator:
             self.agent_rejected[name] = max(self.agent_rejected.get(name, 0), tel.rejected_bad)
             if tel.tick >= self.logged:  # else it came after its tick was recorded
                 self.telemetry.setdefault(tel.tick, {})[name] = tel
-        return taken
+            if tel.tick > horizon:
+                break
 
     def _skip_gap(self) -> None:
         """Give up on the ticks before the earliest pending one. Reports come in order on one
         reliable publisher, so a tick missing while PENDING later ones wait is not coming (and
-        waiting for it would stop taking reports, and with them the world, for good)."""
+        waiting for it would stop decoding reports for good)."""
         first = min(self.pending)
         self.lost += first - self.logged - 1
         log.error("no report for ticks %d..%d: recording without them", self.logged + 1, first - 1)
@@ -140,27 +186,37 @@ class Coordinator:
             del self.telemetry[tick]
         self.logged = first - 1
 
+    def _ready(self) -> bool:
+        """Whether the next tick may be recorded now without waiting for its telemetry."""
+        tick = self.logged + 1
+        if tick not in self.pending:
+            return len(self.pending) >= PENDING  # a gap that will not fill (see _skip_gap)
+        step = self.telemetry.get(tick - 1, {})
+        return len(step) == len(self.names) or tick + 1 in self.pending
+
     def _flush(self, final: bool = False) -> int:
-        """Record every report whose telemetry is in (or waited long enough); returns how many."""
+        """Record reports whose telemetry is in (or waited long enough), at most FLUSH_BATCH of
+        them unless `final`; returns how many."""
         done = 0
-        while self.pending:
+        while self.pending and (final or done < FLUSH_BATCH):
             tick = self.logged + 1
             if tick not in self.pending:
                 if not (final or len(self.pending) >= PENDING):
                     break
                 self._skip_gap()
                 continue
-            step = self.telemetry.get(tick - 1, {})
-            ready = final or len(step) == len(self.names) or tick + 1 in self.pending
-            if not ready:
+            if not (final or self._ready()):
                 now = time.monotonic()
                 self._waiting_since = self._waiting_since or now
                 if now - self._waiting_since < TELEMETRY_WAIT_S:
                     break
+            step = self.telemetry.pop(tick - 1, {})
             report = self.pending.pop(tick)
             self.recorder.log_tick(report, [step[n] for n in self.names if n in step])
+            if time.monotonic() - self._rrd_flushed > RRD_FLUSH_S:
+                self.recorder.rec.flush()  # Recorder has no flush of its own but close()
+                self._rrd_flushed = time.monotonic()
             self.per_tick.append(report.avg_latency)
-            self.telemetry.pop(tick - 1, None)
             self.logged = tick
             self._waiting_since = None
             done += 1
@@ -170,17 +226,25 @@ class Coordinator:
         """Record until the last report is in, or the world went away and its reports are used up."""
         started = time.monotonic()
         while self.logged < self.sc.ticks:
-            self._take(0.05)
+            self._take(0.0 if self._ready() else 0.05)
             bar.update(self._flush())
             if self.presence.gone(WORLD):
                 break
             if WORLD not in self.presence.seen and time.monotonic() - started > start_timeout_s:
                 break
         # Behind (recording is the slowest part): whatever is still queued was sent before the
-        # world left, so take it all, recording as it comes.
-        while self.received < self.sc.ticks and self._take(0.5):
-            bar.update(self._flush())
-        bar.update(self._flush(final=True))
+        # world left, so take it all, recording as it comes, until nothing more comes.
+        while self.received < self.sc.ticks:
+            came = self._take(0.0 if self._ready() else 0.5)
+            done = self._flush()
+            bar.update(done)
+            if not came and not done:
+                break
+        while True:  # the rest, without waiting for telemetry any more
+            self._decode()
+            if not self.pending:
+                break
+            bar.update(self._flush(final=True))
 
     def summary(self, wall_s: float, endpoint: str) -> dict:
         last = self.last

@@ -1,0 +1,239 @@
+"""A short soak: `vpm bench soak` as real processes, every process's memory flat over the run."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deploy.bench.soak import Samples, _slope, memory_figures, rss_mb, wall_figures
+
+TICKS = 3000
+# Generous: keeping every report cost the coordinator 40-100 MB per 1000 ticks; now every process
+# stays within a few MB past the warm-up.
+MAX_MB_PER_1000_TICKS = 15.0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _vpm() -> list[str]:
+    script = Path(sys.executable).with_name("vpm")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "deploy.cli"]
+
+
+def _kill_run(proc: subprocess.Popen, out: Path) -> None:
+    """Whatever happened, leave no process of the run behind."""
+    pids = [proc.pid]
+    with contextlib.suppress(OSError, ValueError):
+        pids += [p["pid"] for p in json.loads((out / "processes.json").read_text())]
+    for pid in pids:
+        for kill in (os.killpg, os.kill):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                kill(pid, signal.SIGKILL)
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(5)
+
+
+def _growth(samples: list, name: str) -> float:
+    """MB per 1000 ticks from the median RSS over 30-45% of the ticks to the median over 85-100%:
+    past the warm-up (Rerun's buffers fill over the first thousand ticks or so), and medians, so
+    that one sample caught in a passing peak cannot fail the test."""
+
+    def median(lo: float, hi: float) -> float:
+        return statistics.median(
+            rss[name] for _, tick, rss in samples if lo * TICKS <= tick < hi * TICKS and name in rss
+        )
+
+    return (median(0.85, 1.0) - median(0.30, 0.45)) / (0.55 * TICKS / 1000)
+
+
+@pytest.mark.timeout(150)
+def test_short_soak_keeps_every_process_flat(tmp_path):
+    out = tmp_path / "run"
+    argv = [*_vpm(), "bench", "soak", "--ticks", str(TICKS), "--sample", "0.5"]
+    argv += ["--listen", f"tcp/127.0.0.1:{_free_port()}", "--out", str(out)]
+    proc = subprocess.Popen(
+        argv,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "RERUN_ANALYTICS": "0"},
+        start_new_session=True,
+    )
+    try:
+        stdout, stderr = proc.communicate(timeout=140)
+    finally:
+        _kill_run(proc, out)
+    assert proc.returncode == 0, f"rc {proc.returncode}\n{stdout}\n{stderr}"
+    figures = json.loads(stdout)
+    assert figures["complete"] is True
+    assert figures["rrd_bytes_per_tick"] > 0
+    assert figures["wall_ms_per_tick_start"] and figures["wall_ms_per_tick_end"]
+    procs = figures["processes"]
+    assert {"world", "coordinator", "supervisor", "uav", "ugv-0"} <= set(procs)
+    samples = json.loads((out / "soak.json").read_text())["rss"]
+    for name, p in procs.items():
+        assert p["samples"] >= 5, name
+        assert _growth(samples, name) < MAX_MB_PER_1000_TICKS, (name, p)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ticks"] == TICKS and len(summary["latency_per_tick"]) == TICKS
+
+
+def test_figures_from_samples():
+    samples = Samples(
+        ticks=[(0.1 * i, 10 * i) for i in range(101)],  # 10 ticks per 0.1 s: 10 ms a tick
+        rss=[(0.1 * i, 10 * i, {"w": 100 + 0.002 * 10 * i}) for i in range(1, 101)],
+    )
+    memory = memory_figures(samples, 1000)["w"]
+    assert memory["mb_per_1000_ticks"] == pytest.approx(2.0)
+    assert memory["rss_mb_at_10pct"] == pytest.approx(100.2)
+    assert memory["rss_mb_at_100pct"] == pytest.approx(102.0)
+    wall = wall_figures(samples, 1000)
+    assert wall["wall_ms_per_tick_start"] == pytest.approx(10.0)
+    assert wall["wall_ms_per_tick_end"] == pytest.approx(10.0)
+    assert _slope([(1, 5.0)]) is None
+
+
+def test_rss_of_this_process_and_of_none():
+    assert rss_mb(os.getpid()) > 1
+    assert rss_mb(2**22 + 1) is None  # above the kernel's pid_max: never a process
+
+
+# --- the coordinator keeps no report once recorded ---------------------------------------------
+
+
+class _Inbox:
+    """Stands in for the coordinator's Inbox: messages put in by the test, already decoded."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        self.items: list[tuple[str, object]] = []
+        self.rejected = 0
+
+    @property
+    def raw(self) -> list[tuple[str, object]]:
+        return self.items
+
+    def take(self, timeout: float = 0.0) -> int:
+        return 0
+
+    def next(self) -> tuple[str, object] | None:
+        return self.items.pop(0) if self.items else None
+
+    def reject(self, key: str, why: str) -> None:
+        self.rejected += 1
+
+    def close(self) -> None:
+        pass
+
+
+class _Recorder:
+    def __init__(self) -> None:
+        self.ticks: list[int] = []
+
+    def log_tick(self, report, telemetry) -> None:
+        self.ticks.append(report.tick)
+
+    def close(self) -> None:
+        pass
+
+
+def _report(tick: int):
+    import numpy as np
+
+    from comms.messages import TickReport
+
+    return TickReport(
+        tick, 0.5 + tick / 1000, np.zeros((5, 2), np.int32), None, np.zeros((50, 50), np.uint8),
+        (), sent=tick, delivered=tick, dropped_range=0, dropped_other=0,
+    )  # fmt: skip
+
+
+@pytest.fixture
+def coordinator(monkeypatch, tmp_path):
+    import deploy.runtime.coordinator as coord_mod
+    from comms.keys import Keys
+    from deploy.scenario.config import load_scenario
+
+    recorder = _Recorder()
+    monkeypatch.setattr(coord_mod, "Inbox", _Inbox)
+    monkeypatch.setattr(coord_mod, "Presence", lambda *a, **k: None)
+    monkeypatch.setattr(coord_mod.Recorder, "for_scenario", lambda *a, **k: recorder)
+    sc = load_scenario("paper-ugv", ['ugv.planner="random"', "ticks=20"])
+    coord = coord_mod.Coordinator(sc, None, Keys("t"), tmp_path, "t")
+    return coord, recorder
+
+
+def _feed(coord, ticks) -> None:
+    coord._metrics.items += [("vpm/t/metrics", _report(t)) for t in ticks]
+    coord._take(0)
+    while coord.pending:
+        coord._flush(final=True)
+        coord._decode()
+
+
+def test_coordinator_drops_recorded_reports_and_still_rejects_duplicates(coordinator):
+    coord, recorder = coordinator
+    _feed(coord, range(1, 11))
+    assert recorder.ticks == list(range(1, 11)) and not coord.pending
+    _feed(coord, [3, 10, 0, 21])  # seen (and dropped) ticks, and two out of the run
+    assert coord._metrics.rejected == 4
+    _feed(coord, range(11, 21))
+    summary = coord.summary(1.0, "tcp/127.0.0.1:1")
+    assert summary["complete"] is True and summary["ticks"] == 20
+    assert summary["latency_per_tick"] == [0.5 + t / 1000 for t in range(1, 21)]
+    assert summary["messages"]["sent"] == 20
+    assert summary["rejected_bad_by"]["coordinator"] == 4
+
+
+def test_coordinator_backlog_is_bounded_and_a_lost_tick_is_given_up(coordinator, monkeypatch):
+    import deploy.runtime.coordinator as coord_mod
+
+    monkeypatch.setattr(coord_mod, "PENDING", 4)
+    monkeypatch.setattr(coord_mod, "TELEMETRY_WAIT_S", 0.0)  # no agent sends any here
+    coord, recorder = coordinator
+    coord._metrics.items += [("k", _report(t)) for t in (1, 2, 4, 5, 6, 7, 8, 9)]  # 3 is lost
+    coord._take(0)
+    assert len(coord.pending) == 4 and len(coord._metrics.items) == 4  # the rest: as bytes
+    coord._flush()
+    assert recorder.ticks == [1, 2]  # 3 may still come while there is room
+    coord._take(0)
+    coord._flush()
+    assert recorder.ticks == [1, 2, 4, 5, 6, 7] and coord.lost == 1  # full: 3 is not coming
+    _feed(coord, [3])
+    assert coord._metrics.rejected == 1
+    summary = coord.summary(1.0, "e")
+    assert summary["complete"] is False and summary["ticks"] == 8
+
+
+def test_inbox_takes_bytes_now_and_decodes_them_in_order():
+    import time
+
+    from comms.messages import TickReport, encode
+    from comms.session import free_port, loopback_endpoint, open_router
+    from deploy.runtime.coordinator import Inbox
+
+    with open_router(loopback_endpoint(free_port())) as session:
+        inbox = Inbox(session, "vpm/t/metrics", TickReport, limit=3)
+        pub = session.declare_publisher("vpm/t/metrics")
+        for payload in (encode(_report(1)), b"\xc1 not msgpack", encode(_report(2)), b"x"):
+            pub.put(payload)  # delivered in this session, into Zenoh's queue of 3
+            deadline = time.monotonic() + 10
+            while not inbox.take(0.1) and len(inbox.raw) < 3 and time.monotonic() < deadline:
+                pass
+        assert len(inbox.raw) == 3  # at its limit: the fourth waits in Zenoh's queue
+        assert inbox.next()[1].tick == 1
+        assert inbox.next()[1].tick == 2 and inbox.rejected == 1  # the garbage between
+        assert inbox.take(1.0) == 1 and inbox.next() is None and inbox.rejected == 2
+        inbox.close()
