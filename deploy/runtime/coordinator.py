@@ -20,6 +20,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
 
 from comms.keys import COORDINATOR, WORLD, Keys
@@ -54,6 +55,7 @@ FLUSH_BATCH = 4
 # behind and what waits for them grew by tens of MB. Waiting for them this often bounds it (and
 # keeps run.rrd on disk at most about this old).
 RRD_FLUSH_S = 1.0
+WORLD_GONE_S = 300.0  # how long a world gone mid-run is waited for (a restart, a partition)
 TELEMETRY_WAIT_S = 0.2  # how long a report waits for the telemetry of its step
 log = logging.getLogger("vpm.coordinator")
 
@@ -151,9 +153,22 @@ class Coordinator:
         self._decode()
         return came
 
+    def _resent(self, report: TickReport) -> bool:
+        """The world's last report sent again by a restarted world (the same tick, the same
+        truth): not a bad message, and nothing new."""
+        last = self.last
+        return (
+            last is not None
+            and report.tick == last.tick
+            and report.avg_latency == last.avg_latency
+            and np.array_equal(report.ugv_positions, last.ugv_positions)
+        )
+
     def _decode(self) -> None:
         while len(self.pending) < PENDING and (got := self._metrics.next()) is not None:
             key, report = got
+            if self._resent(report):  # a restarted world sends its last report again
+                continue
             if not 1 <= report.tick <= self.sc.ticks or self._seen(report.tick):
                 self._metrics.reject(key, f"report for tick {report.tick}")
                 continue
@@ -225,11 +240,18 @@ class Coordinator:
     def run(self, bar: tqdm, start_timeout_s: float = 180.0) -> None:
         """Record until the last report is in, or the world went away and its reports are used up."""
         started = time.monotonic()
+        gone_since: float | None = None
         while self.logged < self.sc.ticks:
             self._take(0.0 if self._ready() else 0.05)
             bar.update(self._flush())
             if self.presence.gone(WORLD):
-                break
+                # Before the last tick that is a crash (the supervisor restarts the world from
+                # its checkpoint) or a partition: wait for it, a while.
+                gone_since = gone_since or time.monotonic()
+                if time.monotonic() - gone_since > WORLD_GONE_S:
+                    break
+            else:
+                gone_since = None
             if WORLD not in self.presence.seen and time.monotonic() - started > start_timeout_s:
                 break
         # Behind (recording is the slowest part): whatever is still queued was sent before the

@@ -311,6 +311,26 @@ def test_kill_9_of_agents_leaves_the_result_bit_identical(launch):
 
 
 @pytest.mark.timeout(300)
+def test_kill_9_of_the_world_leaves_the_result_bit_identical(launch):
+    """The world server killed mid-run is restarted from its checkpoint of the last tick on the
+    same endpoint; every client reconnects, and the run and its recording are whole."""
+    ticks = 120
+    at = int(np.random.default_rng().integers(0.2 * ticks, 0.8 * ticks))
+    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", "25")
+    with _connect(endpoint, out) as session:
+        tap = Tap(session, "vpm/*/metrics")
+        tap.wait_tick(at)
+        os.kill(_pids(out)["world"], signal.SIGKILL)
+        _, err = _finish(proc)
+    summary = _summary(out)
+    assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
+    assert summary["restarts_by_agent"] == {"world": 1} and summary["deadline_misses"] == 0
+    assert summary["complete"] and summary["messages"]["rejected_bad"] == 0
+    assert "resumed the world from its checkpoint" in (out / "logs" / "world.log").read_text()
+    assert _rrd("verify", str(out / "run.rrd")).returncode == 0
+
+
+@pytest.mark.timeout(300)
 def test_a_stopped_agent_is_detected_restarted_and_changes_nothing(launch):
     """SIGSTOP of a UGV (it would stay stopped for good): its heartbeat stops, the supervisor
     kills and restarts it from its checkpoint, and the run equals the clean one, in far less
