@@ -9,8 +9,8 @@ VPM UGV at about 25 KB. What is read-only: the team's map objects, and the attri
 class lists in `checkpoint_static` (e.g. `("pm",)`). A plug-in that lists none is pickled whole,
 which is correct and only slower.
 
-Files are written atomically (temp file, then rename) in two alternating generations, each with a
-SHA-256 of its content: a checkpoint torn by a crash, or damaged later, is detected and the other
+Files are written in two alternating generations, each with a SHA-256 of its content, so no write
+needs to be atomic: a checkpoint torn by a crash, or damaged later, is detected and the other
 generation is used. A checkpoint records the run's instance id: one left by an earlier run into the
 same folder is never taken for this run's.
 """
@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import io
 import logging
-import os
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,6 +91,7 @@ class CheckpointStore:
         self.team_objects = team_objects
         self._refs: dict[int, str] | None = None
         self._generation = 0
+        self._files: list = [None, None]
         self.directory.mkdir(parents=True, exist_ok=True)
 
     def _path(self, generation: int) -> Path:
@@ -106,11 +106,15 @@ class CheckpointStore:
         _Pickler(buf, self._refs).dump((self.instance, tick, answer, agent))
         body = buf.getvalue()
         data = MAGIC + hashlib.sha256(body).digest() + body
-        path = self._path(self._generation)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
+        # Overwritten in place, no rename: a write torn by a crash fails its checksum, and the
+        # other generation is used. Keeping both files open saves an open and a rename a tick.
+        f = self._files[self._generation]
+        if f is None:
+            f = self._files[self._generation] = open(self._path(self._generation), "wb")  # noqa: SIM115
+        f.seek(0)
+        f.write(data)
+        f.truncate()
+        f.flush()
         self._generation ^= 1
 
     def _read(self, path: Path, fresh: Any) -> Restored | None:
