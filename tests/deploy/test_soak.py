@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import signal
@@ -187,7 +188,14 @@ def test_coordinator_drops_recorded_reports_and_still_rejects_duplicates(coordin
     coord, recorder = coordinator
     _feed(coord, range(1, 11))
     assert recorder.ticks == list(range(1, 11)) and not coord.pending
-    _feed(coord, [3, 10, 0, 21])  # seen (and dropped) ticks, and two out of the run
+    _feed(coord, [3, 0, 21])  # a seen (and dropped) tick, and two out of the run
+    assert coord._metrics.rejected == 3
+    # The latest report again, unchanged, is a restarted world's resend: taken silently. Another
+    # report for that tick is not.
+    _feed(coord, [10])
+    assert coord._metrics.rejected == 3
+    coord._metrics.items.append(("vpm/t/metrics", dataclasses.replace(_report(10), avg_latency=0.9)))
+    coord._take(0)
     assert coord._metrics.rejected == 4
     _feed(coord, range(11, 21))
     summary = coord.summary(1.0, "tcp/127.0.0.1:1")
