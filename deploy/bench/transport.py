@@ -189,7 +189,7 @@ def _world_ticks(out: Path) -> list[float]:
 def checkpoint_ms(sc: Scenario, ticks: int = 30, saves: int = 200) -> dict:
     """Milliseconds to save one checkpoint, per process kind, after `ticks` ticks of the run."""
     from comms.messages import Command as Cmd
-    from deploy.runtime.checkpoint import CheckpointStore
+    from deploy.runtime.checkpoint import CheckpointStore, agent_references, world_references
     from world.server import ServerStats
 
     team = build_team(sc)
@@ -199,12 +199,8 @@ def checkpoint_ms(sc: Scenario, ticks: int = 30, saves: int = 200) -> dict:
         report = lock.advance({n: a.step(lock.observation(n)) for n, a in agents.items()})
     out = {}
     with tempfile.TemporaryDirectory(prefix="vpm-ckpt-") as tmp:
-        world = CheckpointStore(
-            Path(tmp), "world", "bench",
-            (team.table, team.occupancy, team.table.occupancy, lock.world.occupancy,
-             lock.world.latency.sight),
-        )  # fmt: skip
-        shared = (team.table, team.occupancy, team.ugv_starts, *team.shared.values())
+        world = CheckpointStore(Path(tmp), "world", "bench", world_references(team, lock))
+        shared = agent_references(team)
         cases = {"world": (world, (lock, ServerStats(), report), None)}
         for name in ("ugv-0", "uav"):
             if name in agents:

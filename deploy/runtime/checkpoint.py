@@ -30,6 +30,7 @@ from comms.messages import Command, decode, encode
 log = logging.getLogger(__name__)
 
 MAGIC = b"VPMCKPT1"
+HEADER = len(MAGIC) + 32  # the magic, then the body's SHA-256
 CHECKPOINTS_DIR = "checkpoints"
 
 
@@ -49,6 +50,19 @@ def static_objects(agent: Any, team_objects: tuple = ()) -> dict[int, str]:
         if obj is not None:
             refs[id(obj)] = f"agent.{path}"
     return refs
+
+
+def agent_references(team: Any) -> tuple:
+    """The team's read-only objects an agent may hold (the map, its table, the starts, and what
+    agents in one process share): call it after the agent is built, which may add to the last."""
+    return (team.table, team.occupancy, team.ugv_starts, *team.shared.values())
+
+
+def world_references(team: Any, lock: Any) -> tuple:
+    """The read-only objects the world's lockstep holds: the map, its visibility table, and the
+    latency field's sight lists (1.2 MB of a paper-ugv world's 1.3)."""
+    world = lock.world
+    return (team.table, team.occupancy, team.table.occupancy, world.occupancy, world.latency.sight)
 
 
 class _Pickler(pickle.Pickler):
@@ -122,8 +136,11 @@ class CheckpointStore:
             data = path.read_bytes()
         except FileNotFoundError:
             return None
-        body = data[len(MAGIC) + 32 :]
-        if data[: len(MAGIC)] != MAGIC or hashlib.sha256(body).digest() != data[len(MAGIC) : 40]:
+        body = data[HEADER:]
+        if (
+            data[: len(MAGIC)] != MAGIC
+            or hashlib.sha256(body).digest() != data[len(MAGIC) : HEADER]
+        ):
             log.warning("checkpoint %s is damaged (truncated or corrupt): not used", path)
             return None
         try:

@@ -14,7 +14,7 @@ from comms.secure import access_control
 from comms.session import open_router
 from comms.transport import SpecServer
 from deploy.runtime.certs import read_names
-from deploy.runtime.checkpoint import CHECKPOINTS_DIR, CheckpointStore
+from deploy.runtime.checkpoint import CHECKPOINTS_DIR, CheckpointStore, world_references
 from deploy.runtime.child import (
     READY_FILE,
     STATS_FILE,
@@ -46,10 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     # After every tick the lockstep is saved (the map and its table are references, not copies);
     # a restarted world goes on from the last good one.
     store = CheckpointStore(
-        args.out / CHECKPOINTS_DIR, "world", args.instance,
-        (team.table, team.occupancy, team.table.occupancy, lock.world.occupancy,
-         lock.world.latency.sight),
-    )  # fmt: skip
+        args.out / CHECKPOINTS_DIR, "world", args.instance, world_references(team, lock)
+    )
     resumed = None
     restored = store.load(lock)
     if restored is not None:

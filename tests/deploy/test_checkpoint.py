@@ -6,7 +6,7 @@ import pytest
 
 from agents.process import run_agent
 from comms.messages import Command, Observation
-from deploy.runtime.checkpoint import CheckpointStore
+from deploy.runtime.checkpoint import CheckpointStore, agent_references
 from deploy.scenario.config import load_scenario
 from deploy.scenario.team import build_team, make_agent, make_lockstep
 
@@ -16,7 +16,7 @@ def _team(*sets: str):
 
 
 def _shared(team) -> tuple:
-    return (team.table, team.occupancy, team.ugv_starts, *team.shared.values())
+    return agent_references(team)
 
 
 def _drive(agents: dict, lock, ticks: range) -> list:
