@@ -159,19 +159,13 @@ def _render(args: argparse.Namespace) -> int:
 # --- run ------------------------------------------------------------------------------------------
 
 
-def _run_arguments(parser: argparse.ArgumentParser) -> None:
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """What every command that carries out a run takes: the scenario, where its output goes,
+    its length and seed, its pace, and what to do when a process is absent."""
     add_scenario_arguments(parser, optional=True)
     parser.add_argument("--out", metavar="DIR", help="output folder (default runs/SCENARIO-TIME)")
-    parser.add_argument(
-        "--inprocess", action="store_true", help="run every agent in this process instead"
-    )
     parser.add_argument("--ticks", type=int, metavar="N", help="override the scenario's ticks")
     parser.add_argument("--seed", type=int, metavar="S", help="override the scenario's seed")
-    parser.add_argument(
-        "--listen",
-        metavar="ENDPOINT",
-        help="the world server's endpoint (default tcp/127.0.0.1:<a free port>)",
-    )
     parser.add_argument("--rate", type=float, metavar="HZ", help="at most HZ ticks a second")
     parser.add_argument(
         "--deadline",
@@ -181,18 +175,35 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
         help="seconds to wait for a command (under --on-fault skip)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_secure_arguments(parser)
     add_fault_argument(parser)
 
 
-def _run_scenario(args: argparse.Namespace) -> Scenario:
-    """The scenario with --set, --ticks and --seed applied."""
+def _run_arguments(parser: argparse.ArgumentParser) -> None:
+    add_run_arguments(parser)
+    parser.add_argument(
+        "--inprocess", action="store_true", help="run every agent in this process instead"
+    )
+    parser.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        help="the world server's endpoint (default tcp/127.0.0.1:<a free port>)",
+    )
+    add_secure_arguments(parser)
+
+
+def _overrides(args: argparse.Namespace) -> list[str]:
+    """--set, with --ticks and --seed as the same overrides."""
     overrides = list(args.set)
     if args.ticks is not None:
         overrides.append(f"ticks={args.ticks}")
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
-    return load_scenario(args.scenario, overrides)
+    return overrides
+
+
+def _run_scenario(args: argparse.Namespace) -> Scenario:
+    """The scenario with --set, --ticks and --seed applied."""
+    return load_scenario(args.scenario, _overrides(args))
 
 
 def _out_dir(args: argparse.Namespace, sc: Scenario) -> Path:
@@ -321,29 +332,18 @@ def _exposure(endpoint: str, args: argparse.Namespace) -> str | None:
 
 
 def _world_arguments(parser: argparse.ArgumentParser) -> None:
-    add_scenario_arguments(parser, optional=True)
+    add_run_arguments(parser)
     parser.add_argument(
         "--listen",
         required=True,
         metavar="ENDPOINT",
         help="where the world's router listens, e.g. tcp/192.168.1.10:7447 (hosts connect here)",
     )
-    parser.add_argument("--out", metavar="DIR", help="output folder (default runs/SCENARIO-TIME)")
-    parser.add_argument("--ticks", type=int, metavar="N", help="override the scenario's ticks")
-    parser.add_argument("--seed", type=int, metavar="S", help="override the scenario's seed")
     parser.add_argument(
         "--agents",
         default="",
         metavar="NAMES",
         help="agents to run on this machine too (comma-separated, or 'all'; default none)",
-    )
-    parser.add_argument("--rate", type=float, metavar="HZ", help="at most HZ ticks a second")
-    parser.add_argument(
-        "--deadline",
-        type=float,
-        default=10.0,
-        metavar="S",
-        help="seconds to wait for a command (under --on-fault skip)",
     )
     parser.add_argument(
         "--start-timeout",
@@ -352,9 +352,7 @@ def _world_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="seconds to wait for every agent to join (default 600)",
     )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_secure_arguments(parser)
-    add_fault_argument(parser)
 
 
 def _world(args: argparse.Namespace) -> int:
@@ -499,19 +497,8 @@ def _certs(args: argparse.Namespace) -> int:
 
 
 def _emulate_arguments(parser: argparse.ArgumentParser) -> None:
-    add_scenario_arguments(parser, optional=True)
+    add_run_arguments(parser)
     parser.add_argument("--hosts", type=int, metavar="N", help="emulated hosts h0..h{N-1}")
-    parser.add_argument("--out", metavar="DIR", help="output folder (default runs/SCENARIO-TIME)")
-    parser.add_argument("--ticks", type=int, metavar="N", help="override the scenario's ticks")
-    parser.add_argument("--seed", type=int, metavar="S", help="override the scenario's seed")
-    parser.add_argument("--rate", type=float, metavar="HZ", help="at most HZ ticks a second")
-    parser.add_argument(
-        "--deadline",
-        type=float,
-        default=10.0,
-        metavar="S",
-        help="seconds to wait for a command (under --on-fault skip)",
-    )
     parser.add_argument(
         "--placement", metavar="FILE", help='TOML: host = ["agent", ...] (default round-robin)'
     )
@@ -536,8 +523,6 @@ def _emulate_arguments(parser: argparse.ArgumentParser) -> None:
         "--cleanup", action="store_true", help="remove what a killed emulation left, and exit"
     )
     add_secure_arguments(parser, listens=False)
-    add_fault_argument(parser)
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _emulate(args: argparse.Namespace) -> int:
@@ -568,11 +553,7 @@ def _emulate(args: argparse.Namespace) -> int:
         )
     if args.hosts is None or args.hosts < 1:
         return fail("--hosts: expected the number of emulated hosts, at least 1")
-    overrides = list(args.set)
-    if args.ticks is not None:
-        overrides.append(f"ticks={args.ticks}")
-    if args.seed is not None:
-        overrides.append(f"seed={args.seed}")
+    overrides = _overrides(args)
     sc = load_scenario(args.scenario, overrides)
     hosts = em.host_names(args.hosts)
     try:
