@@ -116,14 +116,21 @@ class Receiver:
             item = self._next(left)
             if item is None:
                 return None
-            key, payload = item
-            if payload is None:
-                self.reject(key, f"payload larger than {self.channel.max_bytes} bytes")
-                continue
-            try:
-                return key, decode(payload, self.kind, self.channel.max_bytes)
-            except BadMessage as e:
-                self.reject(key, str(e))
+            message = self.decode(*item)
+            if message is not None:
+                return item[0], message
+
+    def decode(self, key: str, payload: bytes | None) -> Any:
+        """The message in `payload`, or None after counting and logging why it is bad (None:
+        a payload the callback found too big)."""
+        if payload is None:
+            self.reject(key, f"payload larger than {self.channel.max_bytes} bytes")
+            return None
+        try:
+            return decode(payload, self.kind, self.channel.max_bytes)
+        except BadMessage as e:
+            self.reject(key, str(e))
+            return None
 
     def drain(self) -> list[tuple[str, Any]]:
         """Every valid message waiting now, in arrival order."""

@@ -24,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from comms.keys import COORDINATOR, WORLD, Keys
-from comms.messages import BadMessage, Telemetry, TickReport, decode
+from comms.messages import Telemetry, TickReport
 from comms.session import open_client
 from comms.transport import Presence, Receiver
 from deploy.output.recorder import Recorder
@@ -84,13 +84,9 @@ class Inbox(Receiver):
         """The oldest valid (key, message) taken, or None when none is left."""
         while self.raw:
             key, payload = self.raw.popleft()
-            if payload is None:
-                self.reject(key, f"payload larger than {self.channel.max_bytes} bytes")
-                continue
-            try:
-                return key, decode(payload, self.kind, self.channel.max_bytes)
-            except BadMessage as e:
-                self.reject(key, str(e))
+            message = self.decode(key, payload)
+            if message is not None:
+                return key, message
         return None
 
 
