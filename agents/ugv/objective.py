@@ -10,13 +10,17 @@ cells the path sees, never to the map: a path's visits are built from the cells 
 go out of view at each unit step (precomputed per cell and direction), and a cell's cost is a few
 table lookups per run of unseen ticks.
 
-Cells are indexed by their row in the visibility table (0..n_free-1). Kernels take three groups of
-arrays, always in this order: the map's `Sight.arrays` (free_rc, vis_ptr, vis_idx, step_ptr,
-step_idx); one round's horizon tables (prefix, tq, rate, l_max, sat); and reusable scratch (visits, touched,
-since: visits all zero and since all -1 between calls).
+Cells are indexed by their row in the visibility table (0..n_free-1). The hot kernels take three
+groups of arrays one by one, always in this order: the map's `SightArrays` (free_rc, vis_ptr,
+vis_idx, step_ptr, step_idx); one round's `Horizon` (prefix, tq, rate, l_max, sat); and reusable
+scratch (visits, touched, since: visits all zero and since all -1 between calls). Callers hold the
+first two as named tuples, built by name (`SightArrays.of`, `Horizon.build`), and pass them whole
+wherever a kernel runs once per path or tree rather than once per cell.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -50,6 +54,49 @@ def horizon_tables(l0: np.ndarray, tq: int, rate: float, l_max: float) -> np.nda
 def saturation(rate: float, l_max: float) -> int:
     """Ticks of growth from 0 that stay at or below l_max."""
     return 1 << 30 if rate <= 0.0 else int(np.floor(l_max / rate))
+
+
+class Horizon(NamedTuple):
+    """One planning round's horizon: the unseen-latency table and how latency grows."""
+
+    prefix: np.ndarray
+    """(n_free, tq + 1): see horizon_tables."""
+    tq: int
+    """Ticks planned, 1..MAX_TQ."""
+    rate: float
+    """Latency growth per tick."""
+    l_max: float
+    """Latency cap."""
+    sat: int
+    """saturation(rate, l_max)."""
+
+    @classmethod
+    def build(cls, l0: np.ndarray, tq: int, rate: float, l_max: float) -> Horizon:
+        """The horizon of a round that starts from the believed latency `l0` (n_free,)."""
+        return cls(horizon_tables(l0, tq, rate, l_max), tq, rate, l_max, saturation(rate, l_max))
+
+
+class SightArrays(NamedTuple):
+    """A map's visibility lists (world.sight.Sight), by name, as the kernels take them."""
+
+    free_rc: np.ndarray
+    vis_ptr: np.ndarray
+    vis_idx: np.ndarray
+    step_ptr: np.ndarray
+    step_idx: np.ndarray
+    max_step: int
+    """The longest enter or leave list of a unit step."""
+
+    @classmethod
+    def of(cls, sight: Sight) -> SightArrays:
+        return cls(
+            free_rc=sight.free_rc,
+            vis_ptr=sight.vis_ptr,
+            vis_idx=sight.vis_idx,
+            step_ptr=sight.step_ptr,
+            step_idx=sight.step_idx,
+            max_step=sight.max_step,
+        )
 
 
 @njit(cache=True)
@@ -103,10 +150,11 @@ def cell_gain(base, bits, cost, c, prefix, tq, rate, l_max, sat) -> float:
 
 
 @njit(cache=True)
-def base_costs(base, prefix, tq, rate, l_max, sat) -> np.ndarray:
+def base_costs(base: np.ndarray, h: Horizon) -> np.ndarray:
+    """cell_cost of every cell seen on the ticks `base` (n_free,) over the horizon `h`."""
     out = np.empty(base.shape[0])
     for c in range(base.shape[0]):
-        out[c] = cell_cost(base[c], c, prefix, tq, rate, l_max, sat)
+        out[c] = cell_cost(base[c], c, h.prefix, h.tq, h.rate, h.l_max, h.sat)
     return out
 
 

@@ -11,19 +11,20 @@ passed in: RRT samples are drawn here and handed to the kernels.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
 
 from agents.ugv.objective import (
     MAX_TQ,
+    Horizon,
     Sight,
+    SightArrays,
     add_path,
     base_costs,
-    horizon_tables,
     latency_after,
     or_path,
-    saturation,
 )
 from agents.ugv.rrt import (
     build_rrt,
@@ -54,12 +55,26 @@ class PlannerParams:
             raise ValueError("simulations and rrt_nodes must be >= 1 and rrt_edge >= 1")
 
 
+class RRTMap(NamedTuple):
+    """What growing an RRT needs of the map besides its cells (see rrt.build_rrt), by name."""
+
+    grid_index: np.ndarray
+    """(rows, cols): each cell's table row, -1 for obstacles."""
+    edge_masks: np.ndarray
+    """Visibility masks within one RRT edge of each cell."""
+    offset_k: np.ndarray
+    """(2 reach + 1, 2 reach + 1): an offset's bit in edge_masks, -1 beyond an edge."""
+    reach: int
+    """The longest edge, in whole cells."""
+
+
 class PlannerMap:
     """What planning needs of the (known) map, computed once per agent."""
 
     def __init__(self, table: VisibilityTable, rrt_edge: float) -> None:
         self.table = table
         self.sight = Sight(table)
+        self.lists = SightArrays.of(self.sight)
         self.n_free = self.sight.n_free
         self.free_rc = self.sight.free_rc
         self.free_index_grid = self.sight.grid_index
@@ -70,6 +85,7 @@ class PlannerMap:
         self.offset_k = np.full((side, side), -1, dtype=np.int64)
         for k, (dr, dc) in enumerate(disk_offsets(rrt_edge)):
             self.offset_k[dr + self.reach, dc + self.reach] = k
+        self.rrt = RRTMap(self.free_index_grid, self.edge_masks, self.offset_k, self.reach)
 
     def row(self, cell: tuple[int, int]) -> int:
         return int(self.free_index_grid[cell[0], cell[1]])
@@ -100,10 +116,9 @@ def grow_tree(
         pm.reach,
     )
     if params.rollout and l0 is not None:
-        vis_ptr, vis_idx = pm.sight.arrays[1:3]
         chain = greedy_chain(
             root, params.tq, l0, params.rate, params.l_max, pm.free_rc, pm.free_index_grid,
-            vis_ptr, vis_idx,
+            pm.lists.vis_ptr, pm.lists.vis_idx,
         )  # fmt: skip
         nodes, parent = with_chain(nodes, parent, chain)
     paths, length = rrt_tree_paths(nodes, parent, params.tq, pm.free_rc, pm.free_index_grid)
@@ -122,118 +137,62 @@ def sample(position_belief: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return position_belief[np.arange(n), rng.integers(0, p, size=n)]
 
 
-@njit(cache=True, parallel=True)
-def _simulate_all(
-    x,
-    samples,
-    orders,
-    me,
-    n_nodes,
-    edge,
-    edge_masks,
-    offset_k,
-    reach,
-    free_rc,
-    vis_ptr,
-    vis_idx,
-    step_ptr,
-    step_idx,
-    grid_index,
-    prefix,
-    l0_cost,
-    tq,
-    rate,
-    l_max,
-    sat,
-    max_step,
-    l0,
-    rollout,
+@njit(cache=True)
+def _simulate_one(
+    x, samples, order, me, n_nodes, edge, rollout, sight, rrt, h, l0, l0_cost, positions, team
 ):
-    """Every simulation (in parallel: they are independent, so results do not depend on the
-    thread count): RRTs from x[s], greedy assignment in the order orders[s]. Returns the paths
-    (S, N, tq) and, per simulation, the ticks on which robot `me`'s teammates see each cell."""
-    sims, n = x.shape
+    """One simulation: RRTs from the sampled positions x (N,), then robot by robot in `order`
+    the path that lowers the objective most given those already given. Fills `positions`
+    (N, tq) and `team` (n_free,): the ticks on which robot `me`'s teammates see each cell."""
+    free_rc, vis_ptr, vis_idx = sight.free_rc, sight.vis_ptr, sight.vis_idx
+    step_ptr, step_idx = sight.step_ptr, sight.step_idx
+    grid_index = rrt.grid_index
+    prefix, tq, rate, l_max, sat = h.prefix, h.tq, h.rate, h.l_max, h.sat
     n_free = free_rc.shape[0]
-    positions = np.empty((sims, n, tq), dtype=np.int64)
-    team = np.zeros((sims, n_free), dtype=np.uint64)
+    visits = np.zeros(n_free, dtype=np.uint64)
+    touched = np.zeros(n_free, dtype=np.int64)
+    since = np.full(n_free, -1, dtype=np.int64)
+    base = np.zeros(n_free, dtype=np.uint64)
+    base_cost = l0_cost.copy()
+    for j in order:
+        nodes, parent = build_rrt(
+            x[j], samples[j], n_nodes, edge, free_rc, grid_index, rrt.edge_masks, rrt.offset_k,
+            rrt.reach,
+        )  # fmt: skip
+        if rollout:
+            chain = greedy_chain(x[j], tq, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx)
+            nodes, parent = with_chain(nodes, parent, chain)
+        paths, length = rrt_tree_paths(nodes, parent, tq, free_rc, grid_index)
+        gains = tree_gains(
+            nodes, parent, paths, length, sight, base.reshape(1, n_free),
+            base_cost.reshape(1, n_free), h,
+        )  # fmt: skip
+        best = paths[np.argmax(gains)]  # the first of equals: staying put (0) wins ties
+        positions[j] = best
+        add_path(
+            best, free_rc, vis_ptr, vis_idx, step_ptr, step_idx, base, base_cost, prefix, tq,
+            rate, l_max, sat, visits, touched, since,
+        )  # fmt: skip
+        if j != me:
+            or_path(
+                best, tq, free_rc, vis_ptr, vis_idx, step_ptr, step_idx, team, visits,
+                touched, since,
+            )  # fmt: skip
+
+
+@njit(cache=True, parallel=True)
+def _simulate_all(xs, samples, orders, me, n_nodes, edge, rollout, sight, rrt, h, l0):
+    """Every simulation, in parallel: they are independent and each writes only its own rows,
+    so results do not depend on the thread count. Returns (positions (S, N, tq), team (S, n_free))."""
+    sims, n = xs.shape
+    positions = np.empty((sims, n, h.tq), dtype=np.int64)
+    team = np.zeros((sims, sight.free_rc.shape[0]), dtype=np.uint64)
+    l0_cost = h.prefix[:, h.tq].copy()  # every cell's cost when no robot sees it
     for s in prange(sims):
-        visits = np.zeros(n_free, dtype=np.uint64)
-        touched = np.zeros(n_free, dtype=np.int64)
-        since = np.full(n_free, -1, dtype=np.int64)
-        base = np.zeros(n_free, dtype=np.uint64)
-        base_cost = l0_cost.copy()
-        for jj in range(n):
-            j = orders[s, jj]
-            nodes, parent = build_rrt(
-                x[s, j],
-                samples[s, j],
-                n_nodes,
-                edge,
-                free_rc,
-                grid_index,
-                edge_masks,
-                offset_k,
-                reach,
-            )
-            if rollout:
-                chain = greedy_chain(
-                    x[s, j], tq, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx
-                )
-                nodes, parent = with_chain(nodes, parent, chain)
-            paths, length = rrt_tree_paths(nodes, parent, tq, free_rc, grid_index)
-            gains = tree_gains(
-                nodes,
-                parent,
-                paths,
-                length,
-                tq,
-                free_rc,
-                vis_ptr,
-                vis_idx,
-                step_ptr,
-                step_idx,
-                base.reshape(1, n_free),
-                base_cost.reshape(1, n_free),
-                prefix,
-                rate,
-                l_max,
-                sat,
-                max_step,
-            )
-            best = np.argmax(gains)  # the first of equals: staying put (0) wins ties
-            positions[s, j] = paths[best]
-            add_path(
-                paths[best],
-                free_rc,
-                vis_ptr,
-                vis_idx,
-                step_ptr,
-                step_idx,
-                base,
-                base_cost,
-                prefix,
-                tq,
-                rate,
-                l_max,
-                sat,
-                visits,
-                touched,
-                since,
-            )
-            if j != me:
-                or_path(
-                    paths[best],
-                    tq,
-                    free_rc,
-                    vis_ptr,
-                    vis_idx,
-                    step_ptr,
-                    step_idx,
-                    team[s],
-                    visits,
-                    touched,
-                    since,
-                )
+        _simulate_one(
+            xs[s], samples[s], orders[s], me, n_nodes, edge, rollout, sight, rrt, h, l0, l0_cost,
+            positions[s], team[s],
+        )  # fmt: skip
     return positions, team
 
 
@@ -241,7 +200,7 @@ def simulate(
     pm: PlannerMap,
     xs: np.ndarray,
     me: int,
-    horizon: tuple,
+    horizon: Horizon,
     params: PlannerParams,
     rng: np.random.Generator,
     l0: np.ndarray | None = None,
@@ -253,7 +212,6 @@ def simulate(
     sims, n = xs.shape
     samples = rng.integers(0, pm.n_free, size=(sims, n, 20 * params.rrt_nodes))
     orders = np.stack([rng.permutation(n) for _ in range(sims)])
-    prefix = horizon[0]
     return _simulate_all(
         xs,
         samples,
@@ -261,17 +219,11 @@ def simulate(
         me,
         params.rrt_nodes,
         params.rrt_edge,
-        pm.edge_masks,
-        pm.offset_k,
-        pm.reach,
-        *pm.sight.arrays,
-        pm.free_index_grid,
-        prefix,
-        prefix[:, params.tq].copy(),
-        *horizon[1:],
-        pm.sight.max_step,
-        np.zeros(pm.n_free) if l0 is None else l0,
         params.rollout and l0 is not None,
+        pm.lists,
+        pm.rrt,
+        horizon,
+        np.zeros(pm.n_free) if l0 is None else l0,
     )
 
 
@@ -303,7 +255,7 @@ def find_best_path(
     pm: PlannerMap,
     root: int,
     bases: np.ndarray,
-    horizon: tuple,
+    horizon: Horizon,
     params: PlannerParams,
     rng: np.random.Generator,
     l0: np.ndarray | None = None,
@@ -311,23 +263,8 @@ def find_best_path(
     """The robot's own RRT from its true position; the path of length tq that lowers the
     objective most on average over the simulations. Returns (positions (tq,), mean gain)."""
     nodes, parent, paths, length = grow_tree(pm, root, params, rng, l0)
-    costs = np.stack([base_costs(b, *horizon) for b in bases])
-    prefix, tq, rate, l_max, sat = horizon
-    gains = tree_gains(
-        nodes,
-        parent,
-        paths,
-        length,
-        tq,
-        *pm.sight.arrays,
-        bases,
-        costs,
-        prefix,
-        rate,
-        l_max,
-        sat,
-        pm.sight.max_step,
-    )
+    costs = np.stack([base_costs(b, horizon) for b in bases])
+    gains = tree_gains(nodes, parent, paths, length, pm.lists, bases, costs, horizon)
     best = int(np.argmax(gains))  # the first of equals: staying put (0) wins ties
     return paths[best], float(gains[best])
 
@@ -353,13 +290,7 @@ def plan_round(
     """One planning round of Algorithm 1 for robot `me`, whose own row of `position_belief`
     (N, P) holds its true position. `alone` (VPM-O): no belief about the teammates, so no
     simulations: the robot plans as if it were the only one."""
-    horizon = (
-        horizon_tables(l0, params.tq, params.rate, params.l_max),
-        params.tq,
-        params.rate,
-        params.l_max,
-        saturation(params.rate, params.l_max),
-    )
+    horizon = Horizon.build(l0, params.tq, params.rate, params.l_max)
     root = int(position_belief[me, 0])
     if alone:
         empty = np.zeros((1, pm.n_free), dtype=np.uint64)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from agents.ugv.objective import cell_gain, run_bits
+from agents.ugv.objective import Horizon, SightArrays, cell_gain, run_bits
 from world.sight import step_direction
 
 
@@ -31,25 +31,20 @@ def _log(c, top, seen, since, cur, log_cell, log_seen, log_since, log_cur):
 
 @njit(cache=True)
 def tree_gains(
-    nodes,
-    parent,
-    paths,
-    length,
-    tq,
-    free_rc,
-    vis_ptr,
-    vis_idx,
-    step_ptr,
-    step_idx,
-    bases,
-    costs,
-    prefix,
-    rate,
-    l_max,
-    sat,
-    max_step,
-):
-    """Mean over the S rows of `bases` of every node's candidate gain (n,)."""
+    nodes: np.ndarray,
+    parent: np.ndarray,
+    paths: np.ndarray,
+    length: np.ndarray,
+    sight: SightArrays,
+    bases: np.ndarray,
+    costs: np.ndarray,
+    h: Horizon,
+) -> np.ndarray:
+    """Mean over the S rows of `bases` (each with its base_costs row in `costs`) of every node's
+    candidate gain (n,)."""
+    free_rc, vis_ptr, vis_idx = sight.free_rc, sight.vis_ptr, sight.vis_idx
+    step_ptr, step_idx, max_step = sight.step_ptr, sight.step_idx, sight.max_step
+    prefix, tq, rate, l_max, sat = h.prefix, h.tq, h.rate, h.l_max, h.sat
     n = nodes.shape[0]
     sims, n_free = bases.shape
     root = nodes[0]

@@ -27,42 +27,32 @@ def _us_per_path(pm, params, rng, repeats: int = 20) -> tuple[float, float]:
     """Microseconds per candidate path evaluated, over RRTs' candidates, against the visits of
     four teammates already given paths (as in the greedy assignment): the planner's tree walk,
     and each path scored on its own (objective.path_gain)."""
-    from agents.ugv.objective import add_path, base_costs, horizon_tables, path_gain, saturation
+    from agents.ugv.objective import Horizon, add_path, base_costs, path_gain
     from agents.ugv.planner import grow_tree
     from agents.ugv.tree import tree_gains
 
     l0 = rng.random(pm.n_free)
-    prefix = horizon_tables(l0, params.tq, params.rate, params.l_max)
-    horizon = (prefix, params.tq, params.rate, params.l_max, saturation(params.rate, params.l_max))
+    h = Horizon.build(l0, params.tq, params.rate, params.l_max)
+    s = pm.lists
+    # The visibility lists one by one, as the per-path kernels take them.
+    lists = (s.free_rc, s.vis_ptr, s.vis_idx, s.step_ptr, s.step_idx)
     base = np.zeros(pm.n_free, dtype=np.uint64)
     scratch = pm.sight.scratch()
-    costs = base_costs(base, *horizon)
+    costs = base_costs(base, h)
     for _ in range(4):
         team = grow_tree(pm, int(rng.integers(pm.n_free)), params, rng)[2]
-        add_path(team[-1], *pm.sight.arrays, base, costs, *horizon, *scratch)
+        add_path(team[-1], *lists, base, costs, *h, *scratch)
     trees = [grow_tree(pm, int(rng.integers(pm.n_free)), params, rng) for _ in range(repeats)]
     n = sum(len(t[0]) for t in trees)
 
     def walk_trees() -> None:
         for nodes, parent, paths, length in trees:
-            tree_gains(
-                nodes,
-                parent,
-                paths,
-                length,
-                params.tq,
-                *pm.sight.arrays,
-                base[None],
-                costs[None],
-                prefix,
-                *horizon[2:],
-                pm.sight.max_step,
-            )
+            tree_gains(nodes, parent, paths, length, s, base[None], costs[None], h)
 
     def each_path() -> None:
         for _, _, paths, _ in trees:
             for path in paths:
-                path_gain(path, *pm.sight.arrays, base, costs, *horizon, *scratch)
+                path_gain(path, *lists, base, costs, *h, *scratch)
 
     walk_trees()
     each_path()

@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.ugv.objective import (
+    Horizon,
     Sight,
     base_costs,
     cell_cost,
@@ -63,8 +64,11 @@ def _walk(sight: Sight, start: int, steps: list[int], tq: int) -> np.ndarray:
 
 
 @settings(max_examples=60, deadline=None)
-@given(start=st.integers(0, 10_000), steps=st.lists(st.integers(0, 5), min_size=1, max_size=40),
-       tq=st.integers(1, 40))
+@given(
+    start=st.integers(0, 10_000),
+    steps=st.lists(st.integers(0, 5), min_size=1, max_size=40),
+    tq=st.integers(1, 40),
+)
 def test_path_visits_match_visible_lists(sight, start, steps, tq):
     path = _walk(sight, start % sight.n_free, steps, tq)
     visits, touched, since = sight.scratch()
@@ -91,16 +95,16 @@ def test_gain_is_the_objective_drop(sight, seed, tq, rate):
     l0 = rng.random(sight.n_free)
     other = _walk(sight, int(rng.integers(sight.n_free)), list(rng.integers(0, 5, 30)), tq)
     mine = _walk(sight, int(rng.integers(sight.n_free)), list(rng.integers(0, 5, 30)), tq)
-    prefix = horizon_tables(l0, tq, rate, 1.0)
-    horizon = (prefix, tq, rate, 1.0, saturation(rate, 1.0))
+    h = Horizon.build(l0, tq, rate, 1.0)
     base = np.zeros(sight.n_free, dtype=np.uint64)
     visits, touched, since = sight.scratch()
     n = path_visits(other, tq, *sight.arrays, visits, touched, since)
     base[touched[:n]] = visits[touched[:n]]
     visits[:] = 0
-    costs = base_costs(base, *horizon)
-    gain = path_gain(mine, *sight.arrays, base, costs, *horizon, visits, touched, since)
-    expected = _objective(sight, [other], l0, tq, rate) - _objective(sight, [other, mine], l0, tq,
-                                                                      rate)
+    costs = base_costs(base, h)
+    gain = path_gain(mine, *sight.arrays, base, costs, *h, visits, touched, since)
+    expected = _objective(sight, [other], l0, tq, rate) - _objective(
+        sight, [other, mine], l0, tq, rate
+    )
     assert gain == pytest.approx(expected, abs=1e-7)
     assert gain >= -1e-12

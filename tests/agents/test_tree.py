@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.ugv.objective import base_costs, horizon_tables, path_gain, path_visits, saturation
+from agents.ugv.objective import Horizon, base_costs, path_gain, path_visits
 from agents.ugv.planner import PlannerMap, PlannerParams, grow_tree
 from agents.ugv.tree import tree_gains
 from world.maps import random_map
@@ -31,8 +31,7 @@ def test_tree_gains_equal_path_gains(pm, seed, tq, sims, rate):
     rng = np.random.default_rng(seed)
     sight = pm.sight
     l0 = rng.random(pm.n_free)
-    prefix = horizon_tables(l0, tq, rate, 1.0)
-    horizon = (prefix, tq, rate, 1.0, saturation(rate, 1.0))
+    h = Horizon.build(l0, tq, rate, 1.0)
     bases = np.zeros((sims, pm.n_free), dtype=np.uint64)
     visits, touched, since = sight.scratch()
     for s in range(sims):
@@ -41,28 +40,14 @@ def test_tree_gains_equal_path_gains(pm, seed, tq, sims, rate):
             n = path_visits(other[2][-1], tq, *sight.arrays, visits, touched, since)
             bases[s, touched[:n]] |= visits[touched[:n]]
             visits[:] = 0
-    costs = np.stack([base_costs(b, *horizon) for b in bases])
+    costs = np.stack([base_costs(b, h) for b in bases])
     params = PlannerParams(tp=1, tq=tq, rollout=True)  # the greedy rollout hangs from the root
     nodes, parent, paths, length = grow_tree(pm, int(rng.integers(pm.n_free)), params, rng, l0)
-    got = tree_gains(
-        nodes,
-        parent,
-        paths,
-        length,
-        tq,
-        *sight.arrays,
-        bases,
-        costs,
-        prefix,
-        rate,
-        1.0,
-        saturation(rate, 1.0),
-        sight.max_step,
-    )
+    got = tree_gains(nodes, parent, paths, length, pm.lists, bases, costs, h)
     for q, path in enumerate(paths):
         expected = np.mean(
             [
-                path_gain(path, *sight.arrays, bases[s], costs[s], *horizon, visits, touched, since)
+                path_gain(path, *sight.arrays, bases[s], costs[s], *h, visits, touched, since)
                 for s in range(sims)
             ]
         )
