@@ -100,7 +100,7 @@ def layer_init(layer: nn.Linear, std: float = np.sqrt(2), bias: float = 0.0) -> 
     return layer
 
 
-class Agent(nn.Module):
+class ActorCritic(nn.Module):
     """A shared two-layer MLP trunk over the flattened observation, an actor head and a critic."""
 
     def __init__(self, obs_shape: tuple[int, ...], n_actions: int = 4, hidden: int = 128) -> None:
@@ -132,9 +132,9 @@ class Agent(nn.Module):
 
 
 class NumpyActor:
-    """The actor of an `Agent` in plain numpy: the same logits, ~10x cheaper for one observation."""
+    """The actor of an `ActorCritic` in plain numpy: the same logits, ~10x cheaper for one observation."""
 
-    def __init__(self, agent: Agent) -> None:
+    def __init__(self, agent: ActorCritic) -> None:
         sd = {k: v.detach().numpy().astype(np.float32) for k, v in agent.state_dict().items()}
         self.layers = [
             (sd["trunk.1.weight"].T, sd["trunk.1.bias"]),
@@ -178,21 +178,21 @@ def compute_gae(
     return advantages, advantages + values
 
 
-def save_policy(path: Path, agent: Agent, env_config: UAVSearchConfig, hidden: int) -> None:
+def save_policy(path: Path, agent: ActorCritic, env_config: UAVSearchConfig, hidden: int) -> None:
     """The actor-critic weights and what is needed to rebuild it and its observation."""
     state = {k: v.to(torch.float32) for k, v in agent.state_dict().items()}
     torch.save({"model": state, "env": asdict(env_config), "hidden": hidden}, path)
 
 
-def load_policy(path: str | Path) -> tuple[Agent, UAVSearchConfig]:
-    """Load a `save_policy` file (or a training checkpoint) as an eval-mode Agent and its env."""
+def load_policy(path: str | Path) -> tuple[ActorCritic, UAVSearchConfig]:
+    """Load a `save_policy` file (or a training checkpoint) as an eval-mode ActorCritic and its env."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no PPO checkpoint at {path} (train one with `vpm train-uav`)")
     blob = torch.load(path, map_location="cpu", weights_only=True)
     env_config = make_config(**blob["env"])
     side = env_config.ego_side()
-    agent = Agent((N_CHANNELS, side, side), hidden=int(blob["hidden"]))
+    agent = ActorCritic((N_CHANNELS, side, side), hidden=int(blob["hidden"]))
     agent.load_state_dict(blob["model"])
     agent.eval()
     return agent, env_config
@@ -205,6 +205,116 @@ def _write_row(path: Path, row: dict) -> None:
         if new:
             writer.writeheader()
         writer.writerow(row)
+
+
+@dataclass
+class Rollout:
+    """One rollout's samples, (T, N) per field: the observation at each step, what was done."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    logprobs: torch.Tensor
+    rewards: np.ndarray
+    """Scaled as learnt from (see PPOConfig.reward_scale)."""
+    dones: np.ndarray
+    """dones[t]: the observation at step t began a new episode."""
+    values: np.ndarray
+
+    @classmethod
+    def empty(cls, steps: int, envs: int, obs_shape: tuple[int, ...]) -> Rollout:
+        return cls(
+            obs=torch.zeros((steps, envs, *obs_shape)),
+            actions=torch.zeros((steps, envs), dtype=torch.long),
+            logprobs=torch.zeros((steps, envs)),
+            rewards=np.zeros((steps, envs)),
+            dones=np.zeros((steps, envs)),
+            values=np.zeros((steps, envs)),
+        )
+
+
+@dataclass(frozen=True)
+class Progress:
+    """Where training stands; a checkpoint carries it."""
+
+    update: int = 0
+    """The last update done."""
+    global_step: int = 0
+    episodes: int = 0
+    wall_s: float = 0.0
+
+
+def _rollout(
+    agent: ActorCritic,
+    envs: UAVSearchVecEnv,
+    buf: Rollout,
+    next_obs: torch.Tensor,
+    next_done: np.ndarray,
+    scale: float,
+) -> tuple[torch.Tensor, np.ndarray, list[float]]:
+    """Fill `buf` with one rollout from `next_obs`; returns the observation and done flags after
+    it, and the (unscaled) rewards of the episodes that ended in it."""
+    ended: list[float] = []
+    for step in range(buf.rewards.shape[0]):
+        buf.obs[step] = next_obs
+        buf.dones[step] = next_done
+        with torch.no_grad():
+            action, logprob, _, value = agent.get_action_and_value(next_obs)
+        buf.values[step] = value.flatten().numpy()
+        buf.actions[step], buf.logprobs[step] = action, logprob
+        obs, reward, term, trunc, infos = envs.step(action.numpy())
+        buf.rewards[step] = reward * scale
+        next_done = (term | trunc).astype(np.float64)
+        next_obs = torch.from_numpy(obs)
+        if "episode" in infos:
+            ended += infos["episode"]["r"][infos["_episode"]].tolist()
+    return next_obs, next_done, ended
+
+
+def save_checkpoint(
+    path: Path,
+    agent: ActorCritic,
+    optimizer: torch.optim.Optimizer,
+    rng: np.random.Generator,
+    progress: Progress,
+    config: PPOConfig,
+) -> None:
+    """Everything `load_checkpoint` needs to carry on exactly where training stopped."""
+    torch.save(
+        {
+            "model": agent.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            **asdict(progress),
+            "rng": rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "config": asdict(config),
+        },
+        path,
+    )
+
+
+def load_checkpoint(
+    path: Path, agent: ActorCritic, optimizer: torch.optim.Optimizer, rng: np.random.Generator
+) -> Progress:
+    """Restore a `save_checkpoint` file into `agent`, `optimizer`, `rng` and torch's generator."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    agent.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    rng.bit_generator.state = ckpt["rng"]
+    torch.set_rng_state(ckpt["torch_rng"])
+    return Progress(ckpt["update"], ckpt["global_step"], ckpt["episodes"], ckpt["wall_s"])
+
+
+def _learning_rate(config: PPOConfig, update: int) -> float:
+    """The step size of update 1..num_updates: annealed linearly to 0 when config.anneal_lr."""
+    if not config.anneal_lr:
+        return config.learning_rate
+    return config.learning_rate * (1.0 - (update - 1.0) / config.num_updates)
+
+
+def _progress_bar(done_updates: int, config: PPOConfig):
+    from tqdm import tqdm
+
+    return tqdm(desc="train-uav", unit="update", initial=done_updates, total=config.num_updates)
 
 
 def train(
@@ -222,82 +332,42 @@ def train(
     envs = UAVSearchVecEnv(config.num_envs, env_config, seed=config.seed)
     obs_shape = envs.single_observation_space.shape
     torch.manual_seed(config.seed)
-    agent = Agent(obs_shape, hidden=config.hidden)
+    agent = ActorCritic(obs_shape, hidden=config.hidden)
     optimizer = torch.optim.Adam(agent.parameters(), lr=config.learning_rate, eps=1e-5)
     rng = np.random.default_rng(config.seed)
-    start_update, global_step, episodes, wall_before = 1, 0, 0, 0.0
-    ckpt_path = out / "checkpoint.pt"
+    done, ckpt_path = Progress(), out / "checkpoint.pt"
     if resume and ckpt_path.is_file():
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        agent.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        start_update, global_step = ckpt["update"] + 1, ckpt["global_step"]
-        episodes, wall_before = ckpt["episodes"], ckpt["wall_s"]
-        rng.bit_generator.state = ckpt["rng"]
-        torch.set_rng_state(ckpt["torch_rng"])
+        done = load_checkpoint(ckpt_path, agent, optimizer, rng)
         envs = UAVSearchVecEnv(config.num_envs, env_config, seed=int(rng.integers(2**63)))
     elif (out / "progress.csv").exists():
         (out / "progress.csv").unlink()
 
     T, N = config.num_steps, config.num_envs
-    obs_buf = torch.zeros((T, N, *obs_shape))
-    actions = torch.zeros((T, N), dtype=torch.long)
-    logprobs = torch.zeros((T, N))
-    rewards = np.zeros((T, N))
-    dones = np.zeros((T, N))
-    values = np.zeros((T, N))
+    buf = Rollout.empty(T, N, obs_shape)
     scale = config.reward_scale / env_config.n_ugvs
-
-    next_obs = torch.from_numpy(envs.reset()[0])
-    next_done = np.zeros(N)
+    next_obs, next_done = torch.from_numpy(envs.reset()[0]), np.zeros(N)
+    start = done
     t_start = time.perf_counter()
-    updates = range(start_update, config.num_updates + 1)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(
-            updates,
-            desc="train-uav",
-            unit="update",
-            initial=start_update - 1,
-            total=config.num_updates,
-        )
-        updates = bar
-    update = start_update - 1
-    for update in updates:
+    bar = _progress_bar(start.update, config) if progress else None
+    for update in range(start.update + 1, config.num_updates + 1):
         t_update = time.perf_counter()
-        lr = config.learning_rate
+        lr = _learning_rate(config, update)
         if config.anneal_lr:
-            lr *= 1.0 - (update - 1.0) / config.num_updates
             optimizer.param_groups[0]["lr"] = lr
-        ended: list[float] = []
-        for step in range(T):
-            global_step += N
-            obs_buf[step] = next_obs
-            dones[step] = next_done
-            with torch.no_grad():
-                action, logprob, _, value = agent.get_action_and_value(next_obs)
-            values[step] = value.flatten().numpy()
-            actions[step], logprobs[step] = action, logprob
-            obs, reward, term, trunc, infos = envs.step(action.numpy())
-            rewards[step] = reward * scale
-            next_done = (term | trunc).astype(np.float64)
-            next_obs = torch.from_numpy(obs)
-            if "episode" in infos:
-                ended += infos["episode"]["r"][infos["_episode"]].tolist()
+        next_obs, next_done, ended = _rollout(agent, envs, buf, next_obs, next_done, scale)
         with torch.no_grad():
             next_value = agent.get_value(next_obs).flatten().numpy()
         adv, ret = compute_gae(
-            rewards, values, dones, next_value, next_done, config.gamma, config.gae_lambda
-        )
-        stats = _update(agent, optimizer, config, rng, obs_buf, actions, logprobs, adv, ret, values)
-        episodes += len(ended)
-        wall = wall_before + time.perf_counter() - t_start
+            buf.rewards, buf.values, buf.dones, next_value, next_done, config.gamma,
+            config.gae_lambda,
+        )  # fmt: skip
+        stats = _update(agent, optimizer, config, rng, buf, adv, ret)
+        wall = start.wall_s + time.perf_counter() - t_start
+        done = Progress(update, done.global_step + T * N, done.episodes + len(ended), wall)
         row = {
             "update": update,
-            "global_step": global_step,
-            "episodes": episodes,
+            "global_step": done.global_step,
+            "episodes": done.episodes,
             "episodic_reward": float(np.mean(ended)) if ended else "",
             **stats,
             "learning_rate": lr,
@@ -305,26 +375,15 @@ def train(
             "wall_s": wall,
         }
         _write_row(out / "progress.csv", row)
-        if bar is not None and ended:
-            bar.set_postfix(reward=f"{np.mean(ended):.0f}")
+        if bar is not None:
+            bar.update(1)
+            if ended:
+                bar.set_postfix(reward=f"{np.mean(ended):.0f}")
         last = update == config.num_updates or (
             max_wall_s is not None and time.perf_counter() - t_start > max_wall_s
         )
         if update % config.checkpoint_every == 0 or last:
-            torch.save(
-                {
-                    "model": agent.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "update": update,
-                    "global_step": global_step,
-                    "episodes": episodes,
-                    "wall_s": wall,
-                    "rng": rng.bit_generator.state,
-                    "torch_rng": torch.get_rng_state(),
-                    "config": asdict(config),
-                },
-                ckpt_path,
-            )
+            save_checkpoint(ckpt_path, agent, optimizer, rng, done, config)
             save_policy(out / "policy.pt", agent, env_config, config.hidden)
         if last:
             break
@@ -332,21 +391,29 @@ def train(
         bar.close()
     elapsed = time.perf_counter() - t_start
     return {
-        "updates": update,
-        "global_step": global_step,
-        "episodes": episodes,
-        "wall_s": wall_before + elapsed,
-        "samples_per_s": (global_step - (start_update - 1) * T * N) / max(elapsed, 1e-9),
+        "updates": done.update,
+        "global_step": done.global_step,
+        "episodes": done.episodes,
+        "wall_s": start.wall_s + elapsed,
+        "samples_per_s": (done.global_step - start.update * T * N) / max(elapsed, 1e-9),
     }
 
 
-def _update(agent, optimizer, config, rng, obs_buf, actions, logprobs, adv, ret, values) -> dict:
+def _update(
+    agent: ActorCritic,
+    optimizer: torch.optim.Optimizer,
+    config: PPOConfig,
+    rng: np.random.Generator,
+    buf: Rollout,
+    adv: np.ndarray,
+    ret: np.ndarray,
+) -> dict:
     """PPO's clipped-surrogate epochs over one batch."""
-    b_obs = obs_buf.reshape(-1, *obs_buf.shape[2:])
-    b_actions, b_logprobs = actions.reshape(-1), logprobs.reshape(-1)
+    b_obs = buf.obs.reshape(-1, *buf.obs.shape[2:])
+    b_actions, b_logprobs = buf.actions.reshape(-1), buf.logprobs.reshape(-1)
     b_adv = torch.as_tensor(adv.reshape(-1), dtype=torch.float32)
     b_ret = torch.as_tensor(ret.reshape(-1), dtype=torch.float32)
-    b_values = torch.as_tensor(values.reshape(-1), dtype=torch.float32)
+    b_values = torch.as_tensor(buf.values.reshape(-1), dtype=torch.float32)
     kls, pg, vl, ent = [], [], [], []
     for _ in range(config.update_epochs):
         order = rng.permutation(config.batch_size)
