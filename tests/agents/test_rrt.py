@@ -88,7 +88,7 @@ def test_greedy_chain_matches_its_definition(seed, steps, rate):
     pm = PlannerMap(table, 4.0)
     l0 = np.round(rng.random(pm.n_free), 2)  # ties happen, and must go the same way
     root = int(rng.integers(pm.n_free))
-    vis_ptr, vis_idx = pm.sight.arrays[1:3]
+    vis_ptr, vis_idx = pm.lists.vis_ptr, pm.lists.vis_idx
     chain = greedy_chain(root, steps, l0, rate, 1.0, pm.free_rc, pm.free_index_grid,
                          vis_ptr, vis_idx)  # fmt: skip
     expected = _reference_chain(table, pm.free_rc, pm.free_index_grid, root, steps, l0, rate, 1.0)
