@@ -65,6 +65,11 @@ class Keys:
         return f"{self.root}/metrics"
 
     @property
+    def ack(self) -> str:
+        """Coordinator -> world and agents: the Ack of the last tick recorded for good."""
+        return f"{self.root}/ack"
+
+    @property
     def all_cmd(self) -> str:
         return f"{self.root}/cmd/*"
 

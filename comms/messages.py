@@ -137,6 +137,14 @@ class Telemetry:
     rejected_bad: int = 0  # payloads this agent's process dropped as bad, since it started
 
 
+@dataclass(frozen=True)
+class Ack:
+    """Coordinator -> world and agents: every tick up to `tick` is recorded for good (in a closed
+    segment of the recording), so what was kept to send again for those ticks may go."""
+
+    tick: int
+
+
 # --- World -> hosts (what a host needs to run its agents) ---------------------------------------
 
 
@@ -177,6 +185,7 @@ _KINDS: dict[str, type] = {
         Command,
         TickReport,
         Telemetry,
+        Ack,
         RunFile,
         RunSpec,
     )
@@ -476,6 +485,10 @@ _MAX_TEXT = 1 << 20  # a scenario as JSON is a few KB
 _MAX_FILE = 1 << 26  # a map or a policy checkpoint
 
 
+def _ack(r: dict) -> Ack:
+    return Ack(_int(r.get("tick"), "Ack.tick", 0))
+
+
 def _text(v: Any, what: str, max_len: int = _MAX_TEXT) -> str:
     if not isinstance(v, str) or len(v) > max_len:
         raise BadMessage(f"{what}: expected a string of at most {max_len} characters")
@@ -525,6 +538,7 @@ _VALIDATORS = {
     Observation: _observation,
     Command: _command,
     TickReport: _tick_report,
+    Ack: _ack,
     Telemetry: _telemetry,
     RunFile: _run_file,
     RunSpec: _run_spec,

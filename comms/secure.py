@@ -104,12 +104,13 @@ def _agent_rules(prefix: str, agents: Iterable[str]) -> list[dict]:
     cmd = [f"{_ANY_RUN}/cmd/{a}" for a in agents] + [f"{_ANY_RUN}/telemetry/{a}" for a in agents]
     obs = [f"{_ANY_RUN}/obs/{a}" for a in agents]
     alive_own = [f"{_ANY_RUN}/alive/{a}" for a in agents]
+    ack = [f"{_ANY_RUN}/ack"]
     return [
         _rule(f"{prefix}-put", "ingress", _PUB, cmd),
-        _rule(f"{prefix}-sub", "ingress", ["declare_subscriber"], obs),
+        _rule(f"{prefix}-sub", "ingress", ["declare_subscriber"], obs + ack),
         _rule(f"{prefix}-token", "ingress", ["liveliness_token"], alive_own),
         _rule(f"{prefix}-watch", "ingress", _LIVE_WATCH, [f"{_ANY_RUN}/alive/*"]),
-        _rule(f"{prefix}-obs-out", "egress", _PUB, obs),
+        _rule(f"{prefix}-obs-out", "egress", _PUB, obs + ack),
         _rule(f"{prefix}-decl-out", "egress", _DECLARATIONS, [f"{PREFIX}/**"]),
         _rule(f"{prefix}-live-out", "egress", ["reply"], [f"{_ANY_RUN}/alive/*"]),
     ]
@@ -121,7 +122,8 @@ def _reader_rules(prefix: str, own_token: str | None) -> list[dict]:
         _rule(f"{prefix}-watch", "ingress", _LIVE_WATCH, [f"{_ANY_RUN}/alive/*"]),
         _rule(f"{prefix}-out", "egress", [*_PUB, *_DECLARATIONS, "reply"], [f"{PREFIX}/**"]),
     ]
-    if own_token:
+    if own_token:  # the coordinator: it also says how far it has recorded
+        rules.append(_rule(f"{prefix}-ack", "ingress", _PUB, [f"{_ANY_RUN}/ack"]))
         rules.append(
             _rule(
                 f"{prefix}-token",

@@ -13,13 +13,22 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Iterable
 from typing import Any
 
 import zenoh
 
-from comms.keys import ANY_RUN_SPEC, WORLD, Keys
-from comms.messages import DEFAULT_MAX_BYTES, BadMessage, Observation, RunSpec, decode, encode
+from comms.keys import ANY_RUN_SPEC, COORDINATOR, WORLD, Keys
+from comms.messages import (
+    DEFAULT_MAX_BYTES,
+    Ack,
+    BadMessage,
+    Observation,
+    RunSpec,
+    decode,
+    encode,
+)
 
 log = logging.getLogger(__name__)
 
@@ -158,6 +167,10 @@ class Sender:
     def send(self, message: Any) -> None:
         self._pub.put(encode(message))
 
+    def put(self, payload: bytes) -> None:
+        """Send a message already encoded."""
+        self._pub.put(payload)
+
     def close(self) -> None:
         self._pub.undeclare()
 
@@ -230,14 +243,21 @@ class Presence:
 
 
 class AgentLink:
-    """An agent process's side of the lockstep: its observations in, its command and telemetry out."""
+    """An agent process's side of the lockstep: its observations in, its command and telemetry out.
+
+    Telemetry is kept (encoded) until the coordinator acks its tick, and sent again whenever a
+    coordinator comes up: a restarted coordinator records what its predecessor lost."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, name: str) -> None:
         self.name = name
         self._world = WORLD
         self._obs_in = Receiver(session, keys.obs(name), Observation)
+        self._acks_in = Receiver(session, keys.ack, Ack)
         self._cmd_out = Sender(session, keys.cmd(name))
         self._telemetry_out = Sender(session, keys.telemetry(name), express=False)
+        self._kept: deque[tuple[int, bytes]] = deque()  # (tick, payload) not yet acked
+        self.acked = -1  # the coordinator's last ack (a tick of the world's reports)
+        self._latest = -1  # the tick of the latest telemetry sent
         self.presence = Presence(session, keys, name)  # after the subscriber: then we are reachable
 
     @property
@@ -258,17 +278,47 @@ class AgentLink:
         self._cmd_out.send(cmd)
 
     def send_telemetry(self, telemetry: Any) -> None:
-        self._telemetry_out.send(telemetry)
+        payload = encode(telemetry)
+        self._kept.append((telemetry.tick, payload))
+        self._latest = max(self._latest, telemetry.tick)
+        self._telemetry_out.put(payload)
+        self._tend()
+
+    def _tend(self) -> None:
+        """Forget acked telemetry (that of step t goes with the report of tick t + 1); send what
+        is kept again when a coordinator comes up."""
+        while (got := self._acks_in.recv(0)) is not None:
+            # Past the next report there is nothing to ack yet (the world counts forged ones).
+            if got[1].tick <= self._latest + 1:
+                self.acked = max(self.acked, got[1].tick)
+        while self._kept and self._kept[0][0] < self.acked:
+            self._kept.popleft()
+        if (COORDINATOR, True) in self.presence.poll():
+            for _, payload in self._kept:
+                self._telemetry_out.put(payload)
 
     def world_seen(self) -> bool:
-        self.presence.poll()
+        self._tend()
         return self._world in self.presence.seen
 
     def world_gone(self) -> bool:
-        return self.presence.gone(self._world)
+        self._tend()
+        return self._world in self.presence.seen and self._world not in self.presence.alive
+
+    def settle(self, ticks: int, timeout: float) -> bool:
+        """Wait until the coordinator has acked the run's last tick, `ticks` (so no telemetry
+        kept is needed any more), for up to `timeout`; False if it did not."""
+        deadline = time.monotonic() + timeout
+        while self.acked < ticks:
+            if time.monotonic() >= deadline:
+                return False
+            self._tend()
+            time.sleep(0.02)
+        return True
 
     def close(self) -> None:
         self.presence.close()
+        self._acks_in.close()
         self._obs_in.close()
         self._cmd_out.close()
         self._telemetry_out.close()

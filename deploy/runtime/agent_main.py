@@ -23,6 +23,9 @@ from deploy.runtime.child import (
 from deploy.scenario.team import build_team, make_agent
 
 log = logging.getLogger("vpm.agent")
+# After the run, how long telemetry is kept for a coordinator that has not recorded it all yet
+# (one being restarted, say).
+SETTLE_S = 120.0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,7 +50,10 @@ def main(argv: list[str] | None = None) -> int:
         link = AgentLink(session, Keys(args.run), args.name)
         log.info("up: %s on %s", args.name, args.endpoint)
         try:
-            return run_agent(agent, link, sc.ticks, store=store, resume=resume)
+            rc = run_agent(agent, link, sc.ticks, store=store, resume=resume)
+            if rc == 0 and not link.settle(sc.ticks, SETTLE_S):
+                log.warning("the coordinator did not record the run's end within %g s", SETTLE_S)
+            return rc
         finally:
             link.close()
 

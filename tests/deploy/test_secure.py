@@ -142,11 +142,14 @@ def test_acl_is_built_from_the_names():
     put = rules["a-ugv-0-put"]
     assert put["flows"] == ["ingress"]
     assert put["key_exprs"] == ["vpm/*/cmd/ugv-0", "vpm/*/telemetry/ugv-0"]
-    assert rules["a-ugv-0-sub"]["key_exprs"] == ["vpm/*/obs/ugv-0"]
+    assert rules["a-ugv-0-sub"]["key_exprs"] == ["vpm/*/obs/ugv-0", "vpm/*/ack"]
     assert rules["a-ugv-0-token"]["key_exprs"] == ["vpm/*/alive/ugv-0"]
-    for reader in ("coord", "obs"):  # readers never put
-        ingress = [r for r in acl["rules"] if r["id"].startswith(reader) and "ingress" in r["flows"]]
-        assert not any("put" in r["messages"] for r in ingress)
+    for reader in ("coord", "obs"):  # readers put nothing but the coordinator's acks
+        ingress = [
+            r for r in acl["rules"] if r["id"].startswith(reader) and "ingress" in r["flows"]
+        ]
+        puts = [k for r in ingress if "put" in r["messages"] for k in r["key_exprs"]]
+        assert puts == (["vpm/*/ack"] if reader == "coord" else [])
     world_puts = [
         k for r in acl["rules"] if "put" in r["messages"] and r["flows"] == ["ingress"]
         for k in r["key_exprs"] if "/obs/" in k or k.endswith("/metrics")
@@ -178,7 +181,9 @@ class Forger(threading.Thread):
                 continue
             obs = decode(sample.payload.to_bytes(), Observation)
             self.ticks.add(obs.tick)
-            self.session.put(f"vpm/{self.run_id}/cmd/ugv-0", encode(Command("ugv-0", obs.tick, (1,))))
+            self.session.put(
+                f"vpm/{self.run_id}/cmd/ugv-0", encode(Command("ugv-0", obs.tick, (1,)))
+            )
             fake = Observation("ugv-0", obs.tick + 1, (0, 0))
             self.session.put(f"vpm/{self.run_id}/obs/ugv-0", encode(fake))
             self.sent += 2
