@@ -7,6 +7,12 @@ is up: an agent that goes down is not waited for, and one that comes up mid-tick
 the current tick's observation at once and rejoins there. The run starts only once the coordinator
 and every agent are up, and ends only when the coordinator, having recorded every report, is gone. At the end every live
 agent is sent the observation of the tick past the last, which tells it the run is over.
+
+Every report is kept in a journal until the coordinator acknowledges it (an Ack: it is in a sealed
+segment of the recording) and sent again whenever a coordinator comes up, so a coordinator that
+crashed and was restarted misses nothing. The world runs at most `ahead_max` ticks past the last
+ack, which bounds the journal and the coordinator's backlog, and finishes once the last tick is
+acked.
 """
 
 from __future__ import annotations
@@ -17,10 +23,10 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from comms.keys import COORDINATOR, WORLD, Keys
-from comms.messages import Command, TickReport
+from comms.messages import Ack, Command, TickReport
 from comms.transport import Presence, Receiver, Sender
 from world.lockstep import Lockstep
 
@@ -45,6 +51,38 @@ class ServerParams:
     rate_hz: float | None = None  # at most this many ticks a second (None: as fast as they come)
     on_fault: str = "wait"  # "wait": the clock pauses for an absent agent; "skip": it stays
     fault_timeout_s: float = 120.0  # how long "wait" waits for an absent agent, per tick
+    # How far the world may run past the coordinator's last ack. More than the coordinator's
+    # segment (which it seals by time, too, so this never deadlocks), a few of them.
+    ahead_max: int = 1000
+
+
+class Journal(Protocol):
+    """Where the world keeps the reports the coordinator has not acknowledged."""
+
+    def append(self, report: TickReport) -> None: ...
+
+    def acked(self, tick: int) -> None:
+        """Forget the reports up to `tick`."""
+
+    def unacked(self) -> list[TickReport]:
+        """The reports kept, in tick order."""
+
+
+class MemoryJournal:
+    """A Journal in memory (a world that is never restarted)."""
+
+    def __init__(self) -> None:
+        self._reports: deque[TickReport] = deque()
+
+    def append(self, report: TickReport) -> None:
+        self._reports.append(report)
+
+    def acked(self, tick: int) -> None:
+        while self._reports and self._reports[0].tick <= tick:
+            self._reports.popleft()
+
+    def unacked(self) -> list[TickReport]:
+        return list(self._reports)
 
 
 @dataclass
@@ -85,23 +123,33 @@ class WorldServer:
         params: ServerParams,
         checkpoint: Callable[[int, tuple], None] | None = None,
         resumed: tuple[ServerStats, TickReport | None] | None = None,
+        journal: Journal | None = None,
     ) -> None:
         """`session`: an open session from comms.session (the run's router). `checkpoint(tick,
         state)` is called after every tick, before its report goes out; `resumed` is the stats
-        and last report of a checkpoint `lock` was restored from."""
+        and last report of a checkpoint `lock` was restored from, and `journal` holds the
+        reports not yet acknowledged (kept on disk, deploy.runtime.checkpoint.ReportLog, for a
+        world that may be restarted)."""
         self.lock = lock
         self.keys = keys
         self.params = params
         self.stats = ServerStats()
         self._checkpoint = checkpoint
-        self._resend: TickReport | None = None
+        self.journal = journal if journal is not None else MemoryJournal()
+        self.acked = 0  # the coordinator's last ack
         if resumed is not None:
-            self.stats, self._resend = resumed
+            self.stats, report = resumed
+            kept = self.journal.unacked()
+            if report is not None and (not kept or kept[-1].tick < report.tick):
+                self.journal.append(report)  # the crash came before it was journaled
+        kept = self.journal.unacked()
+        self.acked = kept[0].tick - 1 if kept else lock.tick
         self._rejected_before = self.stats.rejected
         self._names = lock.names
         self._commands_in = Receiver(session, keys.all_cmd, Command)
         self._obs_out = {n: Sender(session, keys.obs(n)) for n in self._names}
         self._metrics_out = Sender(session, keys.metrics, express=False)
+        self._acks_in = Receiver(session, keys.ack, Ack)
         self.presence = Presence(session, keys, WORLD)
 
     def run(self, ticks: int) -> ServerStats:
@@ -113,29 +161,85 @@ class WorldServer:
             )
         self.stats.ready_at = self.stats.ready_at or time.time()
         self.presence.poll()  # the start is not a rejoin
-        if self._resend is not None:  # restarted: it may not have gone out before the crash
-            self._metrics_out.send(self._resend)
+        self._resend()  # restarted: what the coordinator may not have had
         period = 1.0 / self.params.rate_hz if self.params.rate_hz else 0.0
         while self.lock.tick < ticks:
+            self._keep_pace()
             started = time.perf_counter()
             if not self.stats.first_tick_at:
                 self.stats.first_tick_at = time.time()
             commands = self._collect()
             report = self.lock.advance(commands)
-            self.stats.rejected = self._rejected_before + self._commands_in.rejected
+            self.stats.rejected = (
+                self._rejected_before + self._commands_in.rejected + self._acks_in.rejected
+            )
             report = dataclasses.replace(
                 report, rejected_bad=report.rejected_bad + self.stats.rejected
             )
             if self._checkpoint is not None:
                 self._checkpoint(self.lock.tick, (self.lock, self.stats.for_checkpoint(), report))
+            self.journal.append(report)
             self._metrics_out.send(report)
             self.stats.add_tick(time.perf_counter() - started)
             if period:
                 time.sleep(max(0.0, started + period - time.perf_counter()))
         self._announce_end()
-        if self.presence.wait_gone(COORDINATOR, self.params.end_timeout_s):
-            log.warning("the coordinator did not finish within %g s", self.params.end_timeout_s)
+        self._wait_recorded(ticks)
         return self.stats
+
+    def _resend(self) -> None:
+        """Send every report not yet acknowledged again (a coordinator came up)."""
+        kept = self.journal.unacked()
+        if kept:
+            log.info("sending reports of ticks %d..%d again", kept[0].tick, kept[-1].tick)
+        for report in kept:
+            self._metrics_out.send(report)
+
+    def _tend_coordinator(self, changes: list[tuple[str, bool]]) -> None:
+        """Take the coordinator's acks; send what it lacks when one (re)appears."""
+        acked = self.acked
+        while (got := self._acks_in.recv(0)) is not None:
+            key, ack = got
+            if ack.tick > self.lock.tick:  # no coordinator has what was never sent
+                self._acks_in.reject(key, f"ack of tick {ack.tick} at tick {self.lock.tick}")
+            else:
+                acked = max(acked, ack.tick)
+        if acked > self.acked:
+            self.acked = acked
+            self.journal.acked(acked)
+        if (COORDINATOR, True) in changes:
+            self._resend()
+
+    def _keep_pace(self) -> None:
+        """Wait while the world is `ahead_max` ticks past the coordinator's last ack."""
+        since = None
+        while True:
+            self._tend_coordinator(self._changes(self.lock.tick))
+            if self.lock.tick - self.acked < self.params.ahead_max:
+                return
+            now = time.monotonic()
+            if since is None or now - since > 30.0:
+                log.warning("waiting for the coordinator: recorded to tick %d of %d",
+                            self.acked, self.lock.tick)  # fmt: skip
+                since = now
+            time.sleep(0.01)
+
+    def _wait_recorded(self, ticks: int) -> None:
+        """Wait for the coordinator to ack the last tick (sending again to a restarted one), or
+        to be gone without coming back for `end_timeout_s`."""
+        gone_at = None
+        while self.acked < ticks:
+            changes = self._changes(ticks)
+            self._tend_coordinator(changes)
+            if COORDINATOR in self.presence.alive:
+                gone_at = None
+            else:
+                gone_at = gone_at or time.monotonic()
+                if time.monotonic() - gone_at > self.params.end_timeout_s:
+                    log.warning("the coordinator is gone; the recording stops at tick %d",
+                                self.acked)  # fmt: skip
+                    return
+            time.sleep(0.01)
 
     def _announce_end(self) -> None:
         """Tell every live agent the run is over: the observation of the tick past the last."""
@@ -148,9 +252,9 @@ class WorldServer:
         self._obs_out[name].send(self.lock.observation(name))
 
     def _changes(self, tick: int) -> list[tuple[str, bool]]:
-        """Liveliness changes of agents since the last look; an agent coming up has rejoined."""
-        changes = [(n, up) for n, up in self.presence.poll() if n in self._obs_out]
-        self.stats.rejoined += [(n, tick) for n, up in changes if up]
+        """Liveliness changes since the last look; an agent coming up has rejoined."""
+        changes = self.presence.poll()
+        self.stats.rejoined += [(n, tick) for n, up in changes if up and n in self._obs_out]
         return changes
 
     def _collect(self) -> dict[str, Command]:
@@ -161,7 +265,7 @@ class WorldServer:
         it to come back (a restart, a healed partition), sends it this tick's observation again,
         and takes its answer, for up to `fault_timeout_s` before counting a miss."""
         tick = self.lock.tick
-        self._changes(tick)
+        self._tend_coordinator(self._changes(tick))
         wait = self.params.on_fault == "wait"
         # Under "wait" a live agent that does not answer is waited for as long as an absent one:
         # a hung process is its supervisor's to notice, kill and restart from its checkpoint.
@@ -178,8 +282,10 @@ class WorldServer:
         commands: dict[str, Command] = {}
         while due:
             now = time.monotonic()
-            for name, up in self._changes(tick):
-                if name in commands:
+            changes = self._changes(tick)
+            self._tend_coordinator(changes)
+            for name, up in changes:
+                if name in commands or name not in self._obs_out:
                     continue
                 if up and (wait or name not in due):  # back: it answers this tick
                     self._publish(name)
@@ -213,5 +319,6 @@ class WorldServer:
     def close(self) -> None:
         self.presence.close()
         self._commands_in.close()
+        self._acks_in.close()
         for sender in (*self._obs_out.values(), self._metrics_out):
             sender.close()

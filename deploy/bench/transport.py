@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import statistics
@@ -187,9 +188,15 @@ def _world_ticks(out: Path) -> list[float]:
 
 
 def checkpoint_ms(sc: Scenario, ticks: int = 30, saves: int = 200) -> dict:
-    """Milliseconds to save one checkpoint, per process kind, after `ticks` ticks of the run."""
+    """Milliseconds to save one checkpoint, per process kind, after `ticks` ticks of the run; for
+    the world also the report log's append (`world_report_log`: the world pays both a tick)."""
     from comms.messages import Command as Cmd
-    from deploy.runtime.checkpoint import CheckpointStore, agent_references, world_references
+    from deploy.runtime.checkpoint import (
+        CheckpointStore,
+        ReportLog,
+        agent_references,
+        world_references,
+    )
     from world.server import ServerStats
 
     team = build_team(sc)
@@ -212,6 +219,12 @@ def checkpoint_ms(sc: Scenario, ticks: int = 30, saves: int = 200) -> dict:
                 store.save(state, i, command)
             out[name] = round((time.perf_counter() - t0) / saves * 1e3, 3)
             out[f"{name}_bytes"] = max(p.stat().st_size for p in Path(tmp).glob(f"{name}.*.ckpt"))
+        journal = ReportLog(Path(tmp) / "reports")
+        t0 = time.perf_counter()
+        for i in range(saves):
+            journal.append(dataclasses.replace(report, tick=i + 1))
+        out["world_report_log"] = round((time.perf_counter() - t0) / saves * 1e3, 3)
+        journal.close()
     return out
 
 

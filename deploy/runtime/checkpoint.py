@@ -13,6 +13,10 @@ Files are written in two alternating generations, each with a SHA-256 of its con
 needs to be atomic: a checkpoint torn by a crash, or damaged later, is detected and the other
 generation is used. A checkpoint records the run's instance id: one left by an earlier run into the
 same folder is never taken for this run's.
+
+Beside its checkpoint the world keeps a ReportLog: every report the coordinator has not yet
+acknowledged, appended as it goes out, so that a restarted world (or a whole run resumed) can send
+them again to a coordinator that lost them.
 """
 
 from __future__ import annotations
@@ -21,11 +25,13 @@ import hashlib
 import io
 import logging
 import pickle
+import struct
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from comms.messages import Command, decode, encode
+from comms.messages import BadMessage, Command, TickReport, decode, encode
 
 log = logging.getLogger(__name__)
 
@@ -164,3 +170,91 @@ class CheckpointStore:
         # The next save overwrites the other generation, never the one just loaded.
         self._generation = generation ^ 1
         return best
+
+
+REPORTS_MAX_BYTES = 1 << 24
+_RECORD = struct.Struct("<II")  # payload length, CRC-32 of the payload
+
+
+class ReportLog:
+    """The world's reports not yet acknowledged by the coordinator (world.server.Journal), on disk.
+
+    Append-only files of length-and-CRC framed reports, a new file every `per_file` ticks; a file
+    goes when every report in it is acknowledged. Opened again after a crash, it keeps what reads
+    whole up to tick `upto` (the tick the world resumed at) and cuts off the rest: a torn last
+    record, or reports of a tick whose checkpoint was lost and that the world will send anew."""
+
+    def __init__(self, directory: Path, upto: int = 0, per_file: int = 250) -> None:
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.per_file = per_file
+        self._files: list[tuple[int, int, Path]] = []  # (first tick, last tick, path), in order
+        self._out = None
+        for path in sorted(self.directory.glob("reports-*.log")):
+            ticks = self._recover(path, upto)
+            if ticks:
+                self._files.append((ticks[0], ticks[-1], path))
+            else:
+                path.unlink()
+
+    def _recover(self, path: Path, upto: int) -> list[int]:
+        """The ticks of `path`'s whole records up to `upto`; the file is cut after the last."""
+        ticks, good = [], 0
+        with open(path, "r+b") as f:
+            data = f.read()
+            while good + _RECORD.size <= len(data):
+                size, crc = _RECORD.unpack_from(data, good)
+                body = data[good + _RECORD.size : good + _RECORD.size + size]
+                if len(body) != size or zlib.crc32(body) != crc:
+                    after = f"tick {ticks[-1]}" if ticks else "its start"
+                    log.warning("report log %s is torn after %s: cut there", path, after)
+                    break
+                try:
+                    tick = decode(body, TickReport, REPORTS_MAX_BYTES).tick
+                except BadMessage:
+                    break
+                if tick > upto:
+                    break
+                ticks.append(tick)
+                good += _RECORD.size + size
+            f.truncate(good)
+        return ticks
+
+    def append(self, report: TickReport) -> None:
+        if self._out is None or report.tick - self._files[-1][0] >= self.per_file:
+            if self._out is not None:
+                self._out.close()
+            path = self.directory / f"reports-{report.tick:09d}.log"
+            self._out = open(path, "ab")  # noqa: SIM115
+            self._files.append((report.tick, report.tick, path))
+        body = encode(report)
+        self._out.write(_RECORD.pack(len(body), zlib.crc32(body)) + body)
+        self._out.flush()
+        first, _, path = self._files[-1]
+        self._files[-1] = (first, report.tick, path)
+
+    def acked(self, tick: int) -> None:
+        while self._files and self._files[0][1] <= tick:
+            _, _, path = self._files.pop(0)
+            if not self._files and self._out is not None:
+                self._out.close()
+                self._out = None
+            path.unlink(missing_ok=True)
+
+    def unacked(self) -> list[TickReport]:
+        if self._out is not None:
+            self._out.flush()
+        out = []
+        for _, _, path in self._files:
+            data, at = path.read_bytes(), 0
+            while at + _RECORD.size <= len(data):
+                size, _ = _RECORD.unpack_from(data, at)
+                at += _RECORD.size
+                out.append(decode(data[at : at + size], TickReport, REPORTS_MAX_BYTES))
+                at += size
+        return out
+
+    def close(self) -> None:
+        if self._out is not None:
+            self._out.close()
+            self._out = None

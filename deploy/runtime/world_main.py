@@ -14,7 +14,12 @@ from comms.secure import access_control
 from comms.session import open_router
 from comms.transport import SpecServer
 from deploy.runtime.certs import read_names
-from deploy.runtime.checkpoint import CHECKPOINTS_DIR, CheckpointStore, world_references
+from deploy.runtime.checkpoint import (
+    CHECKPOINTS_DIR,
+    CheckpointStore,
+    ReportLog,
+    world_references,
+)
 from deploy.runtime.child import (
     READY_FILE,
     STATS_FILE,
@@ -54,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         lock, stats, report = restored.agent
         resumed = (stats, report)
         log.info("resumed the world from its checkpoint of tick %d", restored.tick)
+    journal = ReportLog(args.out / CHECKPOINTS_DIR, upto=lock.tick)
     secure = credentials(args, WORLD)
     acl = None
     if secure is not None:  # every agent of the run, and the host routers vpm certs named
@@ -71,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     with session:
         specs = SpecServer(session, keys, spec)
         save = lambda tick, state: store.save(state, tick)  # noqa: E731
-        server = WorldServer(lock, session, keys, params, save, resumed)
+        server = WorldServer(lock, session, keys, params, save, resumed, journal)
         (args.out / READY_FILE).write_text(args.endpoint + "\n")
         log.info("up: listening on %s; run spec %s", args.endpoint, spec.digest)
         try:
@@ -82,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             server.close()
             specs.close()
+            journal.close()
     (args.out / STATS_FILE).write_text(
         json.dumps(
             {

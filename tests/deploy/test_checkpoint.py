@@ -145,3 +145,48 @@ def test_asked_again_it_answers_the_same_and_never_steps_twice():
     assert link.sent[0] == link.sent[1] and link.sent[2] == link.sent[3]
     assert [t for t, _ in saved] == [3, 4]
     assert link.rejected == 1  # tick 2 again, behind its last answer's: ignored
+
+
+# --- the world's report log ---------------------------------------------------------------------
+
+
+def _report(tick: int):
+    import numpy as np
+
+    from comms.messages import TickReport
+
+    return TickReport(
+        tick, tick / 1000, np.zeros((5, 2), np.int32), None, np.zeros((50, 50), np.uint8), (),
+        sent=tick, delivered=0, dropped_range=0, dropped_other=0,
+    )  # fmt: skip
+
+
+def test_report_log_keeps_what_is_not_acked_across_a_restart(tmp_path):
+    from deploy.runtime.checkpoint import ReportLog
+
+    log = ReportLog(tmp_path, per_file=10)
+    for tick in range(1, 26):
+        log.append(_report(tick))
+    assert len(list(tmp_path.glob("reports-*.log"))) == 3
+    log.acked(12)  # a file goes when all of it is acked: 1..10 does, 11..20 stays
+    assert [r.tick for r in log.unacked()] == list(range(11, 26))
+    assert len(list(tmp_path.glob("reports-*.log"))) == 2
+    log.close()
+    # Killed while appending tick 25: a torn record.
+    last = max(tmp_path.glob("reports-*.log"))
+    last.write_bytes(last.read_bytes()[:-7])
+    again = ReportLog(tmp_path, upto=25, per_file=10)
+    assert [r.tick for r in again.unacked()] == list(range(11, 25))
+    again.close()
+    # Resumed at tick 17 (its newest checkpoint was damaged): what came later is cut off, and
+    # the ticks the world runs again are appended after.
+    resumed = ReportLog(tmp_path, upto=17, per_file=10)
+    for tick in range(18, 31):
+        resumed.append(_report(tick))
+    assert [r.tick for r in resumed.unacked()] == list(range(11, 31))
+    assert resumed.unacked()[-1].sent == 30
+    resumed.acked(30)
+    assert resumed.unacked() == [] and not list(tmp_path.glob("reports-*.log"))
+    resumed.append(_report(31))
+    assert [r.tick for r in resumed.unacked()] == [31]
+    resumed.close()
