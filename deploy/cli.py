@@ -188,6 +188,14 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         help="the world server's endpoint (default tcp/127.0.0.1:<a free port>)",
     )
+    parser.add_argument(
+        "--resume",
+        metavar="DIR",
+        type=Path,
+        help="go on with the distributed run in DIR, stopped before its end (its supervisor "
+        "killed, the machine down), with the settings it was started with; the result is the "
+        "same as if it had never stopped",
+    )
     add_secure_arguments(parser)
 
 
@@ -212,7 +220,37 @@ def _out_dir(args: argparse.Namespace, sc: Scenario) -> Path:
     return Path("runs") / f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
+def _resume(args: argparse.Namespace) -> int:
+    from deploy.runtime.distributed import AlreadyFinished, SupervisorError, resume_distributed
+
+    given = [flag for flag, on in (
+        ("SCENARIO", args.scenario != DEFAULT_SCENARIO), ("--set", args.set), ("--ticks", args.ticks),
+        ("--seed", args.seed), ("--inprocess", args.inprocess), ("--listen", args.listen),
+        ("--rate", args.rate), ("--secure", args.secure), ("--out", args.out),
+    ) if on]  # fmt: skip
+    if given:
+        print(f"vpm: error: --resume goes on with the run's own settings; drop {', '.join(given)}",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    print(f"vpm: resuming the run in {args.resume}", flush=True)
+    try:
+        summary = resume_distributed(args.resume, progress=not args.no_progress)
+    except AlreadyFinished as done:
+        print(f"vpm: the run in {args.resume} is finished; nothing to do", flush=True)
+        summary = done.summary
+    except SupervisorError as e:
+        print(f"vpm: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("vpm: interrupted; every process was stopped (resume again)", file=sys.stderr)
+        return 130
+    _report(summary, args.resume)
+    return 0
+
+
 def _run(args: argparse.Namespace) -> int:
+    if args.resume is not None:
+        return _resume(args)
     sc = _run_scenario(args)
     out = _out_dir(args, sc)
     progress = not args.no_progress

@@ -82,12 +82,27 @@ class Recorder:
         self.vis_range = vis_range
         self.fov = fov
         self.heatmap_cell = heatmap_cell
+        self.run_id = run_id
         self._trails: dict[int | str, list[np.ndarray]] = {}
         self._last: dict[str, bytes] = {}  # what each entity showed when last logged
-        self.rec = rr.RecordingStream("vpm", recording_id=run_id)
-        self.rec.save(str(self.path))
-        self.rec.send_blueprint(self._blueprint())
+        self.rec = self._open(self.path, blueprint=True)
+
+    def _open(self, path: Path, blueprint: bool) -> rr.RecordingStream:
+        rec = rr.RecordingStream("vpm", recording_id=self.run_id)
+        rec.save(str(path))
+        if blueprint:
+            rec.send_blueprint(self._blueprint())
+        self.rec = rec
         self._log_static()
+        return rec
+
+    def rotate(self, path: str | Path, blueprint: bool = False) -> None:
+        """Close this file and go on in a new one at `path`, under the same recording id (a
+        segment: deploy.output.segments). The map and the styles are logged again, so each file
+        stands on its own; what was last shown is remembered across, so nothing is logged twice."""
+        self.close()
+        self.path = Path(path)
+        self._open(self.path, blueprint)
 
     @classmethod
     def for_scenario(cls, path: str | Path, run_id: str, sc, occupancy: np.ndarray, names):
@@ -163,9 +178,7 @@ class Recorder:
                 static=True,
             )
         rec.log("uav", rr.Points2D.from_fields(radii=0.9, colors=UAV_COLOUR), static=True)
-        rec.log(
-            "uav/trail", rr.LineStrips2D.from_fields(colors=UAV_COLOUR, radii=0.2), static=True
-        )
+        rec.log("uav/trail", rr.LineStrips2D.from_fields(colors=UAV_COLOUR, radii=0.2), static=True)
         if self.fov:
             rec.log(
                 "uav/fov",

@@ -25,6 +25,7 @@ READY_FILE = "world.ready"  # written by the world server once it listens
 STATS_FILE = "world.json"  # written by the world server at the end: its timings
 HEARTBEAT_ENV = "VPM_HEARTBEAT"  # the file a child touches to say it is alive
 HEARTBEAT_S = 0.5
+INCOMPLETE = 4  # coordinator exit code: done, but some ticks never came (a restart would not help)
 
 
 def agent_names(sc: Scenario) -> list[str]:

@@ -2,8 +2,14 @@
 
 It hears every TickReport on the metrics key and every agent's Telemetry on its own key, logs each
 tick through deploy.output.recorder.Recorder (a report together with the telemetry of the step behind
-it), shows progress, and when the last tick's report is in (or the world is gone) writes
-summary.json and leaves; its liveliness token going away tells the world the record is complete.
+it), shows progress, and when the last tick's report is in (or the world is gone) merges the
+recording and writes summary.json.
+
+It records in segments (deploy.output.segments) and, each time one is sealed, publishes an Ack of
+its last tick: the world and the agents keep every report and telemetry message not yet acked,
+and send them again when a coordinator comes up. So a coordinator killed at any point is
+restarted by its supervisor, takes up the sealed segments and its counters from disk, and records
+the rest as if it had never stopped.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ import dataclasses
 import json
 import logging
 import os
+import shutil
 import sys
 import time
 from array import array
@@ -24,12 +31,14 @@ import numpy as np
 from tqdm import tqdm
 
 from comms.keys import COORDINATOR, WORLD, Keys
-from comms.messages import Telemetry, TickReport
+from comms.messages import Ack, Telemetry, TickReport, decode, encode
 from comms.session import open_client
-from comms.transport import Presence, Receiver
+from comms.transport import Presence, Receiver, Sender
 from deploy.output.recorder import Recorder
+from deploy.output.segments import SEGMENTS_DIR, load_sealed, merge, seal, segment_path
 from deploy.runtime.child import (
     CONNECT_TIMEOUT_MS,
+    INCOMPLETE,
     PROCESSES_FILE,
     add_child_arguments,
     agent_names,
@@ -55,6 +64,10 @@ FLUSH_BATCH = 4
 # behind and what waits for them grew by tens of MB. Waiting for them this often bounds it (and
 # keeps run.rrd on disk at most about this old).
 RRD_FLUSH_S = 1.0
+# A segment is sealed (and acked) after this many ticks or seconds, whichever comes first: what a
+# crash can cost is re-recording one segment, and what the world and agents keep is about that much.
+SEGMENT_TICKS = 250
+SEGMENT_S = 10.0
 WORLD_GONE_S = 300.0  # how long a world gone mid-run is waited for (a restart, a partition)
 TELEMETRY_WAIT_S = 0.2  # how long a report waits for the telemetry of its step
 log = logging.getLogger("vpm.coordinator")
@@ -103,38 +116,83 @@ def read_processes(out_dir: Path) -> tuple[list[dict], int]:
 class Coordinator:
     """Records each report as soon as it may and then drops it: what the summary needs is kept
     as it goes (the latency of each tick, 8 bytes a tick, and the latest report's counters), so
-    the coordinator's memory does not grow with the length of the run."""
+    the coordinator's memory does not grow with the length of the run. Started again after a
+    crash, it goes on from its sealed segments."""
 
     def __init__(self, sc: Scenario, session, keys: Keys, out_dir: Path, run_id: str) -> None:
         occupancy = build_map(sc)  # the recorder needs the map only, not the visibility table
         self.sc = sc
         self.names = agent_names(sc)
         self.out_dir = out_dir
-        self.recorder = Recorder.for_scenario(
-            out_dir / "run.rrd",
-            run_id,
-            sc,
-            occupancy,
-            self.names,
-        )
+        self.segments_dir = out_dir / SEGMENTS_DIR
+        self.segments_dir.mkdir(parents=True, exist_ok=True)
+        sealed = load_sealed(self.segments_dir)
+        self.segments = sealed.paths  # sealed, in tick order
         self.pending: dict[int, TickReport] = {}  # decoded, not yet recorded: past `logged`
-        self.per_tick = array("d")  # avg_latency of each recorded tick, in tick order
-        self.received = 0  # reports accepted: each tick of 1..T at most once
-        self.last: TickReport | None = None  # the report of the highest tick accepted
-        self.lost = 0  # ticks given up on (never came while later ones did)
+        self.per_tick = array("d", sealed.per_tick)  # avg_latency of each recorded tick, in order
+        counters = sealed.counters
+        self.received = counters.get("received", 0)  # reports accepted: each tick at most once
+        last = counters.get("last")
+        # The report of the highest tick accepted.
+        self.last: TickReport | None = None if last is None else decode(last, TickReport, 1 << 24)
+        self.lost = counters.get("lost", 0)  # ticks given up on (never came while later ones did)
+        self.resent = counters.get("resent", 0)  # reports for a tick had already (sent again)
         self.telemetry: dict[int, dict[str, Telemetry]] = {}
-        self.agent_rejected: dict[str, int] = {}
-        self.ignored = 0  # well-formed reports or telemetry that cannot belong to this run
-        self.logged = 0  # the last tick handed to the recorder (or given up on)
+        self.agent_rejected: dict[str, int] = dict(counters.get("agent_rejected", {}))
+        self._rejected_before = counters.get("rejected", 0)
+        self.logged = sealed.last  # the last tick handed to the recorder (or given up on)
+        self.resumed = sealed.last  # ticks taken from sealed segments at start
+        self._segment_first = self.logged + 1
+        self._segment_at = time.monotonic()
         self._waiting_since: float | None = None
         self._rrd_flushed = time.monotonic()
+        self._recorded = self.last  # the report of the last tick recorded
+        self.recorder: Recorder | None = None
+        if self.logged < sc.ticks:
+            self.recorder = Recorder.for_scenario(
+                segment_path(self.segments_dir, self._segment_first),
+                run_id,
+                sc,
+                occupancy,
+                self.names,
+            )
         self._metrics = Inbox(session, keys.metrics, TickReport)
         self._telemetry = Inbox(session, keys.all_telemetry, Telemetry)
+        self._ack = Sender(session, keys.ack, express=False)
         self.presence = Presence(session, keys, COORDINATOR)
+        self._ack.send(Ack(self.logged))  # what the world and agents may forget already
 
     @property
     def rejected(self) -> int:
-        return self._metrics.rejected + self._telemetry.rejected
+        return self._rejected_before + self._metrics.rejected + self._telemetry.rejected
+
+    def _counters(self) -> dict:
+        """What a restarted coordinator goes on from, as of the last tick recorded (reports of
+        later ticks may be pending: they are sent again)."""
+        return {
+            "received": self.logged - self.lost,
+            "last": None if self._recorded is None else encode(self._recorded),
+            "lost": self.lost,
+            "resent": self.resent,
+            "agent_rejected": self.agent_rejected,
+            "rejected": self.rejected,
+        }
+
+    def _seal(self, final: bool = False) -> None:
+        """Seal the segment being written (its ticks are then recorded for good), tell the world
+        and the agents, and go on in a new one unless the run is recorded whole (or `final`)."""
+        path = self.recorder.path
+        self.recorder.close()
+        first = self._segment_first
+        seal(path, first, self.logged, list(self.per_tick[first - 1 :]), self._counters())
+        self.segments.append(path)
+        self._ack.send(Ack(self.logged))
+        self._segment_first = self.logged + 1
+        self._segment_at = time.monotonic()
+        if self.logged < self.sc.ticks and not final:
+            self.recorder.rotate(segment_path(self.segments_dir, self._segment_first))
+        else:
+            self.recorder = None
 
     def _seen(self, tick: int) -> bool:
         """Whether a report for `tick` was accepted already. Every tick up to `logged` was (or was
@@ -150,23 +208,29 @@ class Coordinator:
         return came
 
     def _resent(self, report: TickReport) -> bool:
-        """The world's last report sent again by a restarted world (the same tick, the same
-        truth): not a bad message, and nothing new."""
-        last = self.last
-        return (
-            last is not None
-            and report.tick == last.tick
-            and report.avg_latency == last.avg_latency
-            and np.array_equal(report.ugv_positions, last.ugv_positions)
+        """Whether a report for a tick had already is the world's sending it again (what it kept
+        for a coordinator that may have lost it): the same as the one had, where that is still
+        at hand (pending, or the latest); a tick recorded and dropped cannot be told apart."""
+        have = self.pending.get(report.tick)
+        if have is None and self.last is not None and self.last.tick == report.tick:
+            have = self.last
+        return have is None or (
+            report.avg_latency == have.avg_latency
+            and report.sent == have.sent
+            and np.array_equal(report.ugv_positions, have.ugv_positions)
         )
 
     def _decode(self) -> None:
         while len(self.pending) < PENDING and (got := self._metrics.next()) is not None:
             key, report = got
-            if self._resent(report):  # a restarted world sends its last report again
-                continue
-            if not 1 <= report.tick <= self.sc.ticks or self._seen(report.tick):
+            if not 1 <= report.tick <= self.sc.ticks:
                 self._metrics.reject(key, f"report for tick {report.tick}")
+                continue
+            if self._seen(report.tick):
+                if self._resent(report):
+                    self.resent += 1
+                else:
+                    self._metrics.reject(key, f"a second, different report for tick {report.tick}")
                 continue
             self.pending[report.tick] = report
             self.received += 1
@@ -224,17 +288,25 @@ class Coordinator:
             step = self.telemetry.pop(tick - 1, {})
             report = self.pending.pop(tick)
             self.recorder.log_tick(report, [step[n] for n in self.names if n in step])
-            if time.monotonic() - self._rrd_flushed > RRD_FLUSH_S:
-                self.recorder.rec.flush()  # Recorder has no flush of its own but close()
-                self._rrd_flushed = time.monotonic()
             self.per_tick.append(report.avg_latency)
             self.logged = tick
+            self._recorded = report
             self._waiting_since = None
             done += 1
+            now = time.monotonic()
+            full = tick - self._segment_first + 1 >= SEGMENT_TICKS
+            if full or now - self._segment_at > SEGMENT_S or tick == self.sc.ticks:
+                self._seal()
+            elif now - self._rrd_flushed > RRD_FLUSH_S:
+                self.recorder.rec.flush()  # Recorder has no flush of its own but close()
+                self._rrd_flushed = now
         return done
 
     def run(self, bar: tqdm, start_timeout_s: float = 180.0) -> None:
         """Record until the last report is in, or the world went away and its reports are used up."""
+        if self.resumed:
+            log.info("resumed from sealed segments: ticks 1..%d recorded", self.resumed)
+            bar.update(self.resumed)
         started = time.monotonic()
         gone_since: float | None = None
         while self.logged < self.sc.ticks:
@@ -263,6 +335,16 @@ class Coordinator:
             if not self.pending:
                 break
             bar.update(self._flush(final=True))
+        if self.recorder is not None and self.logged >= self._segment_first:
+            self._seal(final=True)  # an incomplete run: what did come is kept
+
+    def finish(self) -> None:
+        """Merge the sealed segments into run.rrd, then remove them."""
+        if not self.segments:
+            return
+        merge(self.segments, self.out_dir / "run.rrd")
+        shutil.rmtree(self.segments_dir)
+        self.segments = []
 
     def summary(self, wall_s: float, endpoint: str) -> dict:
         last = self.last
@@ -283,6 +365,7 @@ class Coordinator:
             listen=endpoint,
             # Each tick of 1..T is taken at most once, so T of them are every one of them.
             complete=self.received == self.sc.ticks,
+            reports_resent=self.resent,
             rejected_bad_by={
                 "world": world_bad,
                 "coordinator": self.rejected,
@@ -291,7 +374,9 @@ class Coordinator:
         )
 
     def close(self) -> None:
-        self.recorder.close()
+        if self.recorder is not None:
+            self.recorder.close()  # a segment not sealed: recorded again by a restart
+        self._ack.close()
         self._metrics.close()
         self._telemetry.close()
 
@@ -325,12 +410,13 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             bar.close()
             coord.close()
+        coord.finish()
         summary = coord.summary(time.time() - t0, args.endpoint)
         write_summary(args.out, summary)
         coord.presence.close()  # tells the world the record is complete
     if not summary["complete"]:
         log.error("recorded %d of %d ticks", summary["ticks"], sc.ticks)
-        return 1
+        return INCOMPLETE
     return 0
 
 

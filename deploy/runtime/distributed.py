@@ -7,6 +7,7 @@ the rest to join from other hosts (deploy/runtime/host.py).
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -14,13 +15,13 @@ from pathlib import Path
 from comms.keys import COORDINATOR, WORLD
 from comms.session import endpoint_address, free_port, loopback_endpoint
 from deploy.runtime.certs import check_team
-from deploy.runtime.child import agent_names
+from deploy.runtime.child import SCENARIO_FILE, agent_names, read_scenario
 from deploy.runtime.local import run_id, run_inprocess
-from deploy.runtime.supervisor import Supervisor, SupervisorError, SupervisorParams
+from deploy.runtime.supervisor import RUN_FILE, Supervisor, SupervisorError, SupervisorParams
 from deploy.scenario.config import Scenario, ScenarioError, with_changes
 from world.maps import MapError
 
-__all__ = ["SupervisorError", "default_endpoint", "run_distributed"]
+__all__ = ["SupervisorError", "default_endpoint", "resume_distributed", "run_distributed"]
 
 
 def default_endpoint() -> str:
@@ -86,3 +87,40 @@ def run_distributed(
     )
     warm_kernels(sc, progress)
     return supervisor.run()
+
+
+class AlreadyFinished(Exception):
+    """`vpm run --resume` of a run that ended: its summary, untouched."""
+
+    def __init__(self, summary: dict) -> None:
+        super().__init__("the run is finished")
+        self.summary = summary
+
+
+def resume_distributed(out_dir: str | Path, progress: bool = True) -> dict:
+    """Go on with the distributed run in `out_dir` from what its processes left there (their
+    checkpoints, the world's report log, the recording's sealed segments), with the settings it
+    was started with; returns its summary, which equals that of the run had it never stopped.
+    Raises AlreadyFinished for a run that is complete, SupervisorError for a folder that holds
+    no run to resume."""
+    out = Path(out_dir)
+    try:
+        record = json.loads((out / RUN_FILE).read_text())
+        sc = read_scenario(out / SCENARIO_FILE)
+    except (OSError, ValueError, KeyError) as e:
+        raise SupervisorError(f"{out} holds no distributed run to resume ({e})") from None
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        summary = None
+    if summary is not None and summary.get("complete"):
+        raise AlreadyFinished(summary)
+    params = dict(record["params"], progress=progress)
+    if params.get("secure") is not None:
+        params["secure"] = Path(params["secure"])
+    supervisor = Supervisor(
+        sc, out, record["endpoint"], record["run"], SupervisorParams(**params),
+        record["local_agents"],
+    )  # fmt: skip
+    warm_kernels(sc, progress)
+    return supervisor.run(resume=record)

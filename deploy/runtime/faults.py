@@ -65,7 +65,7 @@ def check_faults(
     faults: Sequence[Fault], hosts: Sequence[str], world_host: str, ticks: int
 ) -> None:
     """Every fault names an emulated host and falls inside the run; the world's host is not killed
-    (the world would need checkpoints to come back; see docs/distributed.md)."""
+    (it holds the emulator's watcher too, and would need `vpm world --resume`; docs/distributed.md)."""
     for f in faults:
         option = f"--{f.kind}"
         if f.host not in hosts:
@@ -74,7 +74,8 @@ def check_faults(
             raise FaultError(f"{option} {f.host}:{f.at}: tick {f.at} is past the run's {ticks}")
         if isinstance(f, KillHost) and f.host == world_host:
             raise FaultError(
-                f"{option} {f.host}: {world_host} runs the world, which cannot be restarted yet"
+                f"{option} {f.host}: {world_host} runs the world and the emulator's watcher, "
+                "and cannot be killed whole yet"
             )
 
 

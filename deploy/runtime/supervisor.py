@@ -8,11 +8,17 @@ process group so that a terminal's Ctrl-C reaches only the supervisor, which the
 The world server starts first (its router is the run's endpoint); once it says it listens, the
 coordinator and the agents connect to it. A crashed agent is restarted, with bounded retries and a
 growing backoff, and rejoins at the current tick; DIR/processes.json always lists who runs now.
+The world server and the coordinator are restarted the same way, each going on from what it left
+on disk (its checkpoint; the sealed segments of the recording).
+
+DIR/run.json says what was started (the run id, its instance, the endpoint, the settings), so a
+run whose supervisor died with all its children can be resumed from DIR alone (`vpm run --resume`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import shutil
@@ -28,9 +34,11 @@ from pathlib import Path
 
 from agents.process import WORLD_LOST
 from comms.secure import tls_endpoint
+from deploy.output.segments import SEGMENTS_DIR
 from deploy.runtime.checkpoint import CHECKPOINTS_DIR
 from deploy.runtime.child import (
     HEARTBEAT_ENV,
+    INCOMPLETE,
     PROCESSES_FILE,
     READY_FILE,
     STATS_FILE,
@@ -46,6 +54,7 @@ STOP_GRACE_S = 3.0  # SIGTERM, then SIGKILL after this long
 HANG_S = 10.0
 START_GRACE_S = 120.0  # the same before the first beat: imports on a loaded machine take time
 COORDINATOR_FINISH_S = 600.0  # the recorder may lag the ticks; it has every report queued
+RUN_FILE = "run.json"
 
 
 class SupervisorError(RuntimeError):
@@ -99,6 +108,7 @@ class ProcessGroup:
         self.children: dict[str, Child] = {}
         self.logs = self.out / "logs"
         self.instance = ""  # this start of the run; agents' checkpoints carry it
+        self.resumes = 0  # how many times the run was resumed (vpm run --resume)
 
     def _heartbeat(self, child: Child) -> Path:
         return self.logs / f"{child.name}.heartbeat"
@@ -238,12 +248,20 @@ class Supervisor(ProcessGroup):
                 f"no agent {', '.join(unknown)} in scenario {sc.name} (it has {', '.join(names)})"
             )
 
-    def run(self) -> dict:
-        """Carry out the run; returns summary.json's content. Raises SupervisorError."""
+    def run(self, resume: dict | None = None) -> dict:
+        """Carry out the run; returns summary.json's content. Raises SupervisorError.
+
+        `resume` is the run.json of a run that stopped before its end: every process goes on from
+        what it left in DIR (checkpoints, report log, sealed segments) instead of starting anew."""
         t0 = time.time()
         self._prepare_out((READY_FILE, STATS_FILE, "summary.json"))
-        self.instance = uuid.uuid4().hex
-        shutil.rmtree(self.out / CHECKPOINTS_DIR, ignore_errors=True)  # a fresh run
+        if resume is None:
+            self.instance = uuid.uuid4().hex
+            shutil.rmtree(self.out / CHECKPOINTS_DIR, ignore_errors=True)  # a fresh run
+            shutil.rmtree(self.out / SEGMENTS_DIR, ignore_errors=True)
+        else:
+            self.instance = resume["instance"]
+        self._write_run_file(0 if resume is None else resume.get("resumes", 0) + 1)
         scenario = write_scenario(self.sc, self.out)
         start_positions(self.sc, build_map(self.sc))  # a bad map or start fails here, at once
         p = self.params
@@ -267,6 +285,22 @@ class Supervisor(ProcessGroup):
             self.children[name] = self._agent_child(common, name)
         self._supervised(lambda: (self._start(), self._watch()))
         return self._finish(t0)
+
+    def _write_run_file(self, resumes: int) -> None:
+        params = dataclasses.asdict(self.params)
+        params["secure"] = None if self.params.secure is None else str(self.params.secure)
+        record = {
+            "run": self.run_id,
+            "instance": self.instance,
+            "endpoint": self.endpoint,
+            "local_agents": self.local_agents,
+            "params": params,
+            "resumes": resumes,
+        }
+        self.resumes = resumes
+        tmp = self.out / (RUN_FILE + ".tmp")
+        tmp.write_text(json.dumps(record, indent=1) + "\n")
+        tmp.replace(self.out / RUN_FILE)
 
     def _start(self) -> None:
         """Start everyone at once (clients keep trying to connect while the world comes up), then
@@ -297,24 +331,29 @@ class Supervisor(ProcessGroup):
 
     def _watch(self) -> None:
         world, coord = self.children["world"], self.children["coordinator"]
-        while True:
-            if world.proc.poll() == 0 and world.restart_at is None:
-                break
+
+        def done(child: Child) -> bool:
+            return child.restart_at is None and child.proc.poll() == 0
+
+        def tend_coordinator() -> None:
+            if coord.restart_at is None and coord.proc.poll() == INCOMPLETE:
+                raise _failed(coord, "the coordinator could not record every tick")
+            self._tend(coord)  # a crashed one goes on from its sealed segments
+
+        while not done(world):
             self._tend(world)  # a crashed world goes on from its checkpoint
-            rc = coord.proc.poll()
-            if rc is not None and rc != 0:
-                raise _failed(coord, "the coordinator failed")
+            tend_coordinator()
             for name in self.local_agents:
                 self._tend(self.children[name])
             time.sleep(0.05)
-        try:
-            coord.proc.wait(COORDINATOR_FINISH_S)
-        except subprocess.TimeoutExpired:
-            raise SupervisorError(
-                f"the coordinator did not finish within {COORDINATOR_FINISH_S:g} s of the world"
-            ) from None
-        if coord.proc.returncode != 0:
-            raise _failed(coord, "the coordinator failed")
+        deadline = time.monotonic() + COORDINATOR_FINISH_S
+        while not done(coord):
+            if time.monotonic() > deadline:
+                raise SupervisorError(
+                    f"the coordinator did not finish within {COORDINATOR_FINISH_S:g} s of the world"
+                )
+            tend_coordinator()
+            time.sleep(0.05)
         deadline = time.monotonic() + STOP_GRACE_S
         for child in self.children.values():
             if child.proc.poll() is None:
@@ -330,6 +369,7 @@ class Supervisor(ProcessGroup):
             {"name": c.name, "pid": c.proc.pid} for c in self.children.values()
         ]
         summary["restarts"] = sum(c.restarts for c in self.children.values())
+        summary["resumes"] = self.resumes
         summary["restarts_by_agent"] = {
             c.name: c.restarts for c in self.children.values() if c.restarts
         }

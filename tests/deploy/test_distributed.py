@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from comms.messages import BadMessage, Command, Observation, TickReport, decode, encode
+from comms.messages import Ack, BadMessage, Command, Observation, TickReport, decode, encode
 from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import load_scenario
 
@@ -216,7 +216,8 @@ def test_outside_client_sees_one_obs_and_cmd_key_per_agent(launch):
     obs_keys = {k.rsplit("/", 1)[1] for k, _ in samples if k.split("/")[2] == "obs"}
     cmd_keys = {k.rsplit("/", 1)[1] for k, _ in samples if k.split("/")[2] == "cmd"}
     assert obs_keys == agents and cmd_keys == agents
-    assert {k.split("/")[2] for k, _ in samples} == {"obs", "cmd", "metrics", "telemetry"}
+    kinds = {k.split("/")[2] for k, _ in samples}
+    assert kinds == {"obs", "cmd", "metrics", "telemetry", "ack"}
     seen_ticks = set()
     for key, payload in samples:
         raw = msgpack.unpackb(payload, raw=False)  # every payload is plain msgpack
@@ -330,6 +331,91 @@ def test_kill_9_of_the_world_leaves_the_result_bit_identical(launch):
     assert _rrd("verify", str(out / "run.rrd")).returncode == 0
 
 
+def _metric_rows(rrd: Path, entity: str = "/metrics/avg_latency") -> int:
+    """How many values of `entity` the recording holds over all ticks (its chunks' rows)."""
+    listing = _rrd("print", "-v", str(rrd)).stdout.splitlines()
+    column = f"- {entity} - data columns: [{entity}@Scalars"
+    return sum(int(line.split(" with ")[1].split()[0]) for line in listing if column in line)
+
+
+def _recorded_whole(out: Path, ticks: int) -> None:
+    """run.rrd verifies, holds every tick's metrics exactly once, and no segment is left."""
+    assert _rrd("verify", str(out / "run.rrd")).returncode == 0
+    assert _metric_rows(out / "run.rrd") == ticks
+    assert not (out / "segments").exists()
+
+
+@pytest.mark.timeout(300)
+def test_kill_9_of_the_coordinator_loses_nothing(launch):
+    """The coordinator killed at a random tick is restarted, takes up its sealed segments, and
+    is sent again every report and telemetry message it had not sealed: the result and the
+    recording equal a clean run's."""
+    ticks = 400  # two sealed segments of 250 ticks at most, so a kill may fall after a seal
+    at = int(np.random.default_rng().integers(0.2 * ticks, 0.8 * ticks))
+    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", "50")
+    with _connect(endpoint, out) as session:
+        tap = Tap(session, "vpm/*/metrics")
+        tap.wait_tick(at)
+        os.kill(_pids(out)["coordinator"], signal.SIGKILL)
+        _, err = _finish(proc)
+    summary = _summary(out)
+    assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
+    assert summary["restarts_by_agent"] == {"coordinator": 1}, err
+    assert summary["complete"] and summary["messages"]["rejected_bad"] == 0
+    _recorded_whole(out, ticks)
+
+
+@pytest.mark.timeout(300)
+def test_world_and_coordinator_killed_in_the_same_tick(launch):
+    ticks = 150
+    at = int(np.random.default_rng().integers(0.2 * ticks, 0.8 * ticks))
+    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", "25")
+    with _connect(endpoint, out) as session:
+        tap = Tap(session, "vpm/*/metrics")
+        tap.wait_tick(at)
+        pids = _pids(out)
+        for name in ("world", "coordinator"):
+            os.kill(pids[name], signal.SIGKILL)
+        _, err = _finish(proc)
+    summary = _summary(out)
+    assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
+    assert summary["restarts_by_agent"] == {"world": 1, "coordinator": 1}, err
+    assert summary["complete"] and summary["deadline_misses"] == 0
+    _recorded_whole(out, ticks)
+
+
+@pytest.mark.timeout(300)
+def test_a_run_killed_whole_is_resumed_to_the_same_result(launch, tmp_path):
+    """kill -9 of the supervisor and every process of the run, then `vpm run --resume DIR`: the
+    run goes on from its checkpoints, report log and sealed segments to the clean result. A
+    second --resume says the run is finished and changes nothing."""
+    ticks = 300
+    at = int(np.random.default_rng().integers(0.2 * ticks, 0.8 * ticks))
+    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", "40")
+    with _connect(endpoint, out) as session:
+        tap = Tap(session, "vpm/*/metrics")
+        tap.wait_tick(at)
+        _kill_run(proc, out)
+    assert not (out / "summary.json").exists()
+    resume = [*_vpm(), "run", "--resume", str(out), "--no-progress"]
+    done = subprocess.run(resume, capture_output=True, text=True, timeout=200, env=_env())
+    assert done.returncode == 0, done.stderr
+    summary = _summary(out)
+    assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
+    assert summary["complete"] and summary["resumes"] == 1 and summary["deadline_misses"] == 0
+    _recorded_whole(out, ticks)
+    again = subprocess.run(resume, capture_output=True, text=True, timeout=60, env=_env())
+    assert again.returncode == 0 and "finished; nothing to do" in again.stdout
+    assert _summary(out) == summary
+
+
+def test_resume_of_a_folder_without_a_run_fails_clearly(tmp_path):
+    from deploy.cli import main
+
+    assert main(["run", "--resume", str(tmp_path)]) == 1
+    assert main(["run", "--resume", str(tmp_path), "--ticks", "5"]) == 2
+
+
 @pytest.mark.timeout(300)
 def test_a_stopped_agent_is_detected_restarted_and_changes_nothing(launch):
     """SIGSTOP of a UGV (it would stay stopped for good): its heartbeat stops, the supervisor
@@ -376,9 +462,10 @@ def _garbage(agent_keys: list[str], run: str) -> list[tuple[str, bytes]]:
                 0,
             )
         ),  # fmt: skip
+        encode(Ack(10**6)),  # "recorded" far ahead: the world must not forget its reports
     ]
     out = []
-    for key in agent_keys + [f"vpm/{run}/metrics"]:
+    for key in agent_keys + [f"vpm/{run}/metrics", f"vpm/{run}/ack"]:
         for payload in junk:
             out.append((key, payload))
         if "/cmd/" in key:  # well-formed, but for a far-future tick

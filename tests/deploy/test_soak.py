@@ -140,11 +140,30 @@ class _Inbox:
 
 
 class _Recorder:
-    def __init__(self) -> None:
+    def __init__(self, path) -> None:
         self.ticks: list[int] = []
+        self.path = path
+        self.rec = self
 
     def log_tick(self, report, telemetry) -> None:
         self.ticks.append(report.tick)
+
+    def rotate(self, path) -> None:
+        self.path = path
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self.path.write_bytes(b"rrd")  # a segment file, as Rerun leaves it on close
+
+
+class _Sender:
+    def __init__(self, *args, **kwargs) -> None:
+        self.sent: list = []
+
+    def send(self, message) -> None:
+        self.sent.append(message)
 
     def close(self) -> None:
         pass
@@ -167,8 +186,9 @@ def coordinator(monkeypatch, tmp_path):
     from comms.keys import Keys
     from deploy.scenario.config import load_scenario
 
-    recorder = _Recorder()
+    recorder = _Recorder(tmp_path / "segments" / "seg-000000001.rrd")
     monkeypatch.setattr(coord_mod, "Inbox", _Inbox)
+    monkeypatch.setattr(coord_mod, "Sender", _Sender)
     monkeypatch.setattr(coord_mod, "Presence", lambda *a, **k: None)
     monkeypatch.setattr(coord_mod.Recorder, "for_scenario", lambda *a, **k: recorder)
     sc = load_scenario("paper-ugv", ['ugv.planner="random"', "ticks=20"])
@@ -188,21 +208,50 @@ def test_coordinator_drops_recorded_reports_and_still_rejects_duplicates(coordin
     coord, recorder = coordinator
     _feed(coord, range(1, 11))
     assert recorder.ticks == list(range(1, 11)) and not coord.pending
-    _feed(coord, [3, 0, 21])  # a seen (and dropped) tick, and two out of the run
-    assert coord._metrics.rejected == 3
-    # The latest report again, unchanged, is a restarted world's resend: taken silently. Another
-    # report for that tick is not.
+    # A seen (and dropped) tick is the world sending again what it kept; two are out of the run.
+    _feed(coord, [3, 0, 21])
+    assert coord._metrics.rejected == 2 and coord.resent == 1
+    # The latest report again, unchanged, is a resend too, taken silently. Another report for
+    # that tick is not.
     _feed(coord, [10])
-    assert coord._metrics.rejected == 3
-    coord._metrics.items.append(("vpm/t/metrics", dataclasses.replace(_report(10), avg_latency=0.9)))
+    assert coord._metrics.rejected == 2 and coord.resent == 2
+    coord._metrics.items.append(
+        ("vpm/t/metrics", dataclasses.replace(_report(10), avg_latency=0.9))
+    )
     coord._take(0)
-    assert coord._metrics.rejected == 4
+    assert coord._metrics.rejected == 3
     _feed(coord, range(11, 21))
     summary = coord.summary(1.0, "tcp/127.0.0.1:1")
     assert summary["complete"] is True and summary["ticks"] == 20
     assert summary["latency_per_tick"] == [0.5 + t / 1000 for t in range(1, 21)]
     assert summary["messages"]["sent"] == 20
-    assert summary["rejected_bad_by"]["coordinator"] == 4
+    assert summary["rejected_bad_by"]["coordinator"] == 3 and summary["reports_resent"] == 2
+    # The run's end sealed the last segment and said so.
+    assert coord._ack.sent[0].tick == 0 and coord._ack.sent[-1].tick == 20
+    assert coord.segments and coord.recorder is None
+
+
+def test_a_restarted_coordinator_goes_on_from_its_sealed_segments(coordinator, monkeypatch):
+    import deploy.runtime.coordinator as coord_mod
+    from comms.keys import Keys
+
+    monkeypatch.setattr(coord_mod, "SEGMENT_TICKS", 5)
+    coord, recorder = coordinator
+    _feed(coord, range(1, 13))  # sealed: 1..5 and 6..10; 11 and 12 are in an open segment
+    assert [a.tick for a in coord._ack.sent] == [0, 5, 10]
+    coord.close()  # killed: the open segment is not sealed
+    again = coord_mod.Coordinator(coord.sc, None, Keys("t"), coord.out_dir, "t")
+    assert again.logged == 10 and again._ack.sent[0].tick == 10
+    assert list(again.per_tick) == [0.5 + t / 1000 for t in range(1, 11)]
+    assert not (coord.out_dir / "segments" / "seg-000000011.rrd").exists()
+    _feed(again, range(9, 21))  # what the world kept is sent again: 9 and 10 were sealed
+    summary = again.summary(1.0, "e")
+    assert (
+        summary["complete"]
+        and summary["latency_per_tick"]
+        == coord_mod.array("d", [0.5 + t / 1000 for t in range(1, 21)]).tolist()
+    )
+    assert summary["reports_resent"] == 2 and summary["messages"]["sent"] == 20
 
 
 def test_coordinator_backlog_is_bounded_and_a_lost_tick_is_given_up(coordinator, monkeypatch):
@@ -219,8 +268,8 @@ def test_coordinator_backlog_is_bounded_and_a_lost_tick_is_given_up(coordinator,
     coord._take(0)
     coord._flush()
     assert recorder.ticks == [1, 2, 4, 5, 6, 7] and coord.lost == 1  # full: 3 is not coming
-    _feed(coord, [3])
-    assert coord._metrics.rejected == 1
+    _feed(coord, [3])  # too late: taken for a resend of a tick given up on
+    assert coord._metrics.rejected == 0 and coord.resent == 1
     summary = coord.summary(1.0, "e")
     assert summary["complete"] is False and summary["ticks"] == 8
 

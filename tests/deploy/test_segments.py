@@ -1,0 +1,72 @@
+"""The recording in segments: what a restarted coordinator takes up, and the merged run.rrd."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from comms.messages import TickReport
+from deploy.output.recorder import Recorder
+from deploy.output.segments import load_sealed, merge, seal, segment_path
+
+
+def _report(tick: int) -> TickReport:
+    return TickReport(
+        tick, tick / 100, np.array([[1, 1]], np.int32), None, np.zeros((4, 4), np.uint8), (),
+        sent=tick, delivered=0, dropped_range=0, dropped_other=0,
+    )  # fmt: skip
+
+
+def _record(directory: Path, stretches: list[tuple[int, int]], sealed: int) -> Recorder:
+    """Record the stretches of ticks, one segment each, sealing the first `sealed`."""
+    occupancy = np.zeros((4, 4), bool)
+    rec = Recorder(segment_path(directory, stretches[0][0]), "run-x", occupancy, ["ugv-0"], 2.0,
+                   None)  # fmt: skip
+    for k, (first, last) in enumerate(stretches):
+        if k:
+            rec.rotate(segment_path(directory, first))
+        for tick in range(first, last + 1):
+            rec.log_tick(_report(tick))
+        rec.close()
+        if k < sealed:
+            per_tick = [t / 100 for t in range(first, last + 1)]
+            seal(rec.path, first, last, per_tick, {"received": last})
+    return rec
+
+
+def test_only_sealed_segments_from_tick_one_on_are_taken_up(tmp_path):
+    _record(tmp_path, [(1, 5), (6, 9), (10, 12)], sealed=2)
+    (tmp_path / "seg-000000010.meta.tmp").write_bytes(b"torn")
+    found = load_sealed(tmp_path)
+    assert found.last == 9 and found.per_tick == [t / 100 for t in range(1, 10)]
+    assert found.counters == {"received": 9}
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "seg-000000001.meta", "seg-000000001.rrd", "seg-000000006.meta", "seg-000000006.rrd",
+    ]  # fmt: skip
+    # A gap (the first segment gone) makes the rest unusable: it all starts again.
+    (tmp_path / "seg-000000001.meta").unlink()
+    assert load_sealed(tmp_path).last == 0 and not list(tmp_path.iterdir())
+    assert load_sealed(tmp_path / "none").last == 0
+
+
+def test_sealed_segments_merge_into_one_recording(tmp_path):
+    _record(tmp_path, [(1, 5), (6, 9)], sealed=2)
+    found = load_sealed(tmp_path)
+    out = tmp_path / "run.rrd"
+    merge(found.paths, out)
+    rerun = Path(sys.executable).with_name("rerun")
+    env = {**os.environ, "RERUN_ANALYTICS": "0"}
+    assert (
+        subprocess.run([rerun, "rrd", "verify", out], env=env, capture_output=True).returncode == 0
+    )
+    listing = subprocess.run(
+        [rerun, "rrd", "print", "-v", out], env=env, capture_output=True, text=True
+    ).stdout
+    column = "- /metrics/avg_latency - data columns: [/metrics/avg_latency@Scalars"
+    rows = sum(int(line.split(" with ")[1].split()[0]) for line in listing.splitlines()
+               if column in line)  # fmt: skip
+    assert rows == 9
