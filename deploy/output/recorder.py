@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agents.base import UAV_NAME, ugv_index
 from agents.uav.lpf import weight_heatmap
 from comms.messages import Telemetry, TickReport
 
@@ -19,6 +20,17 @@ import rerun.blueprint as rrb  # noqa: E402
 
 UGV_COLOUR = (40, 90, 255)
 UAV_COLOUR = (255, 200, 0)
+PLAN_COLOUR = (160, 60, 200)
+BELIEF_COLOUR = (255, 0, 255)
+PARTICLE_COLOUR = (255, 140, 0)
+LINK_COLOUR = (255, 255, 255)
+METRIC_LABELS = (
+    ("avg_latency", "average latency"),
+    ("belief_error", "UGVs' position belief error (cells)"),
+    ("uav_belief_error", "UAV's position belief error (cells)"),
+    ("dropped", "messages dropped out of range (total)"),
+    ("planning_ms", "planning time, ms (max over agents)"),
+)
 TRAIL_TICKS = 50
 
 
@@ -60,8 +72,8 @@ def belief_error(t: Telemetry, truth: np.ndarray) -> float:
     if t.particles.ndim != 3 or len(t.particles) != len(truth) or t.particles.size == 0:
         return -1.0
     d = np.linalg.norm(t.particles - truth[:, None, :], axis=2).mean(axis=1)
-    own = int(t.agent[4:]) if t.agent.startswith("ugv-") and t.agent[4:].isdigit() else -1
-    keep = np.arange(len(truth)) != own
+    own = ugv_index(t.agent)
+    keep = np.arange(len(truth)) != (-1 if own is None else own)
     return float(d[keep].mean()) if keep.any() else -1.0
 
 
@@ -85,24 +97,26 @@ class Recorder:
         self.run_id = run_id
         self._trails: dict[int | str, list[np.ndarray]] = {}
         self._last: dict[str, bytes] = {}  # what each entity showed when last logged
-        self.rec = self._open(self.path, blueprint=True)
-
-    def _open(self, path: Path, blueprint: bool) -> rr.RecordingStream:
-        rec = rr.RecordingStream("vpm", recording_id=self.run_id)
-        rec.save(str(path))
-        if blueprint:
-            rec.send_blueprint(self._blueprint())
-        self.rec = rec
+        self.rec = rr.RecordingStream("vpm", recording_id=run_id)
+        self.rec.save(str(self.path))
+        self.rec.send_blueprint(self._blueprint())
         self._log_static()
-        return rec
 
-    def rotate(self, path: str | Path, blueprint: bool = False) -> None:
-        """Close this file and go on in a new one at `path`, under the same recording id (a
+    def rotate(self, path: str | Path) -> None:
+        """Finish this file and go on in a new one at `path`, under the same recording id (a
         segment: deploy.output.segments). The map and the styles are logged again, so each file
-        stands on its own; what was last shown is remembered across, so nothing is logged twice."""
-        self.close()
+        stands on its own; what was last shown is remembered across, so nothing is logged twice.
+
+        The same stream is pointed at the new file (the old one is complete when this returns):
+        a new RecordingStream per segment kept about 3 MB of the last one alive, each time."""
+        self.rec.flush()
         self.path = Path(path)
-        self._open(self.path, blueprint)
+        self.rec.save(str(self.path))
+        self._log_static()
+
+    def flush(self) -> None:
+        """Wait until everything logged is in the file."""
+        self.rec.flush()
 
     @classmethod
     def for_scenario(cls, path: str | Path, run_id: str, sc, occupancy: np.ndarray, names):
@@ -132,69 +146,40 @@ class Recorder:
             collapse_panels=True,
         )
 
+    def _styles(self) -> list[tuple[str, object]]:
+        """(entity, archetype with its styling only) of every entity a tick may show."""
+        styles: list[tuple[str, object]] = [
+            (f"metrics/{name}", rr.SeriesLines(names=label)) for name, label in METRIC_LABELS
+        ]
+        for index in (i for i in map(ugv_index, self.names) if i is not None):
+            base = f"ugv/{index}"
+            ring = [[self.vis_range, self.vis_range]]
+            styles += [
+                (base, rr.Points2D.from_fields(radii=0.6, colors=UGV_COLOUR, labels=[str(index)])),
+                (f"{base}/trail", rr.LineStrips2D.from_fields(colors=UGV_COLOUR, radii=0.12)),
+                (f"{base}/vision", rr.Ellipses2D.from_fields(half_sizes=ring, colors=(0, 0, 0),
+                                                             line_radii=0.08)),
+                (f"{base}/plan", rr.LineStrips2D.from_fields(colors=PLAN_COLOUR, radii=0.15)),
+                (f"{base}/belief", rr.Points2D.from_fields(radii=0.25, colors=BELIEF_COLOUR)),
+            ]  # fmt: skip
+        styles += [
+            ("uav", rr.Points2D.from_fields(radii=0.9, colors=UAV_COLOUR)),
+            ("uav/trail", rr.LineStrips2D.from_fields(colors=UAV_COLOUR, radii=0.2)),
+            ("uav/particles", rr.Points2D.from_fields(radii=0.3, colors=PARTICLE_COLOUR)),
+            ("comms/links", rr.LineStrips2D.from_fields(colors=LINK_COLOUR, radii=0.1)),
+        ]
+        if self.fov:
+            half = [[self.fov / 2, self.fov / 2]]
+            styles.append(("uav/fov", rr.Boxes2D.from_fields(half_sizes=half, colors=UAV_COLOUR)))
+        return styles
+
     def _log_static(self) -> None:
         """The map, and every entity's styling once: per tick only positions change (logging
         colours and radii every tick cost most of the recorder's time)."""
-        rec = self.rec
         occ = np.where(self.occupancy, 255, 0).astype(np.uint8)
-        rec.log("world/occupancy", rr.Image(occ, draw_order=-2.0), static=True)
-        for name, label in (
-            ("avg_latency", "average latency"),
-            ("belief_error", "UGVs' position belief error (cells)"),
-            ("uav_belief_error", "UAV's position belief error (cells)"),
-            ("dropped", "messages dropped out of range (total)"),
-            ("planning_ms", "planning time, ms (max over agents)"),
-        ):
-            rec.log(f"metrics/{name}", rr.SeriesLines(names=label), static=True)
-        for name in self.names:
-            if not name.startswith("ugv-"):
-                continue
-            base = f"ugv/{name[4:]}"
-            rec.log(
-                base,
-                rr.Points2D.from_fields(radii=0.6, colors=UGV_COLOUR, labels=[name[4:]]),
-                static=True,
-            )
-            rec.log(
-                f"{base}/trail",
-                rr.LineStrips2D.from_fields(colors=UGV_COLOUR, radii=0.12),
-                static=True,
-            )
-            rec.log(
-                f"{base}/vision",
-                rr.Ellipses2D.from_fields(
-                    half_sizes=[[self.vis_range, self.vis_range]], colors=(0, 0, 0), line_radii=0.08
-                ),
-                static=True,
-            )
-            rec.log(
-                f"{base}/plan",
-                rr.LineStrips2D.from_fields(colors=(160, 60, 200), radii=0.15),
-                static=True,
-            )
-            rec.log(
-                f"{base}/belief",
-                rr.Points2D.from_fields(radii=0.25, colors=(255, 0, 255)),
-                static=True,
-            )
-        rec.log("uav", rr.Points2D.from_fields(radii=0.9, colors=UAV_COLOUR), static=True)
-        rec.log("uav/trail", rr.LineStrips2D.from_fields(colors=UAV_COLOUR, radii=0.2), static=True)
-        if self.fov:
-            rec.log(
-                "uav/fov",
-                rr.Boxes2D.from_fields(
-                    half_sizes=[[self.fov / 2, self.fov / 2]], colors=UAV_COLOUR
-                ),
-                static=True,
-            )
-        rec.log(
-            "uav/particles", rr.Points2D.from_fields(radii=0.3, colors=(255, 140, 0)), static=True
-        )
-        rec.log(
-            "comms/links",
-            rr.LineStrips2D.from_fields(colors=(255, 255, 255), radii=0.1),
-            static=True,
-        )
+        self.rec.log("world/occupancy", rr.Image(occ, draw_order=-2.0), static=True)
+        for entity, archetype in self._styles():
+            self.rec.log(entity, archetype, static=True)
 
     def log_tick(self, report: TickReport, telemetry: Sequence[Telemetry] = ()) -> None:
         rec = self.rec
@@ -224,8 +209,8 @@ class Recorder:
         if plan:
             rec.log("metrics/planning_ms", rr.Scalars(1e3 * max(plan)))
         for key, group in (
-            ("belief_error", [t for t in telemetry if t.agent.startswith("ugv-")]),
-            ("uav_belief_error", [t for t in telemetry if t.agent == "uav"]),
+            ("belief_error", [t for t in telemetry if ugv_index(t.agent) is not None]),
+            ("uav_belief_error", [t for t in telemetry if t.agent == UAV_NAME]),
         ):
             errors = [e for e in (belief_error(t, report.ugv_positions) for t in group) if e >= 0]
             if errors:
@@ -279,8 +264,9 @@ class Recorder:
             )
 
     def _log_telemetry(self, t: Telemetry) -> None:
-        if t.agent.startswith("ugv-"):
-            base = f"ugv/{t.agent[4:]}"
+        index = ugv_index(t.agent)
+        if index is not None:
+            base = f"ugv/{index}"
             if len(t.path) and self._changed(f"{base}/plan", t.path):
                 self.rec.log(f"{base}/plan", rr.LineStrips2D.from_fields(strips=[_centre(t.path)]))
             if t.particles.size and self._changed(f"{base}/belief", t.particles):

@@ -70,7 +70,7 @@ SEGMENT_TICKS = 250
 SEGMENT_S = 10.0
 WORLD_GONE_S = 300.0  # how long a world gone mid-run is waited for (a restart, a partition)
 TELEMETRY_WAIT_S = 0.2  # how long a report waits for the telemetry of its step
-log = logging.getLogger("vpm.coordinator")
+log = logging.getLogger(__name__)
 
 
 class Inbox(Receiver):
@@ -156,6 +156,7 @@ class Coordinator:
                 occupancy,
                 self.names,
             )
+        self._keys = keys
         self._metrics = Inbox(session, keys.metrics, TickReport)
         self._telemetry = Inbox(session, keys.all_telemetry, Telemetry)
         self._ack = Sender(session, keys.ack, express=False)
@@ -182,16 +183,18 @@ class Coordinator:
         """Seal the segment being written (its ticks are then recorded for good), tell the world
         and the agents, and go on in a new one unless the run is recorded whole (or `final`)."""
         path = self.recorder.path
-        self.recorder.close()
+        last_one = self.logged == self.sc.ticks or final
+        if last_one:
+            self.recorder.close()
+        else:  # the same stream goes on in the next segment's file; this one is then complete
+            self.recorder.rotate(segment_path(self.segments_dir, self.logged + 1))
         first = self._segment_first
         seal(path, first, self.logged, list(self.per_tick[first - 1 :]), self._counters())
         self.segments.append(path)
         self._ack.send(Ack(self.logged))
         self._segment_first = self.logged + 1
         self._segment_at = time.monotonic()
-        if self.logged < self.sc.ticks and not final:
-            self.recorder.rotate(segment_path(self.segments_dir, self._segment_first))
-        else:
+        if last_one:
             self.recorder = None
 
     def _seen(self, tick: int) -> bool:
@@ -240,7 +243,7 @@ class Coordinator:
         horizon = self.logged + PENDING
         while (got := self._telemetry.next()) is not None:
             key, tel = got
-            name = key.rsplit("/", 1)[-1]
+            name = self._keys.last_chunk(key)
             if tel.agent != name or name not in self.names or not 0 <= tel.tick < self.sc.ticks:
                 self._telemetry.reject(key, f"telemetry of {tel.agent} at tick {tel.tick}")
                 continue
@@ -298,7 +301,7 @@ class Coordinator:
             if full or now - self._segment_at > SEGMENT_S or tick == self.sc.ticks:
                 self._seal()
             elif now - self._rrd_flushed > RRD_FLUSH_S:
-                self.recorder.rec.flush()  # Recorder has no flush of its own but close()
+                self.recorder.flush()
                 self._rrd_flushed = now
         return done
 

@@ -27,14 +27,17 @@ def _record(directory: Path, stretches: list[tuple[int, int]], sealed: int) -> R
     rec = Recorder(segment_path(directory, stretches[0][0]), "run-x", occupancy, ["ugv-0"], 2.0,
                    None)  # fmt: skip
     for k, (first, last) in enumerate(stretches):
-        if k:
-            rec.rotate(segment_path(directory, first))
+        path = rec.path
         for tick in range(first, last + 1):
             rec.log_tick(_report(tick))
-        rec.close()
+        if k + 1 < len(stretches):
+            rec.rotate(segment_path(directory, last + 1))
+        else:
+            rec.close()
+        assert path.stat().st_size > 0
         if k < sealed:
             per_tick = [t / 100 for t in range(first, last + 1)]
-            seal(rec.path, first, last, per_tick, {"received": last})
+            seal(path, first, last, per_tick, {"received": last})
     return rec
 
 

@@ -149,6 +149,7 @@ class _Recorder:
         self.ticks.append(report.tick)
 
     def rotate(self, path) -> None:
+        self.close()  # the old file is complete
         self.path = path
 
     def flush(self) -> None:
