@@ -22,6 +22,7 @@ them again to a coordinator that lost them.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import io
 import logging
 import pickle
@@ -30,6 +31,8 @@ import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from numba.core.registry import CPUDispatcher as Dispatcher
 
 from comms.messages import BadMessage, Command, TickReport, decode, encode
 
@@ -71,13 +74,34 @@ def world_references(team: Any, lock: Any) -> tuple:
     return (team.table, team.occupancy, team.table.occupancy, world.occupancy, world.latency.sight)
 
 
+def _kernel_name(obj: Any) -> str | None:
+    """`module:qualname` of a numba-compiled function an agent holds (a kernel it picked), which
+    pickle would otherwise copy by value with its closure, at most of a checkpoint's cost."""
+    if type(obj) is Dispatcher:  # exactly: an isinstance check on every object pickled costs
+        func = obj.py_func
+        if "<locals>" not in func.__qualname__:
+            return f"{func.__module__}:{func.__qualname__}"
+    return None
+
+
+def _kernel(name: str) -> Any:
+    module, _, qualname = name.partition(":")
+    obj: Any = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
 class _Pickler(pickle.Pickler):
     def __init__(self, file: io.BytesIO, refs: dict[int, str]) -> None:
         super().__init__(file, protocol=5)
         self._refs = refs
 
     def persistent_id(self, obj: Any) -> str | None:
-        return self._refs.get(id(obj))
+        ref = self._refs.get(id(obj))
+        if ref is None and (kernel := _kernel_name(obj)) is not None:
+            ref = self._refs[id(obj)] = f"kernel.{kernel}"  # a module-level object: id is stable
+        return ref
 
 
 class _Unpickler(pickle.Unpickler):
@@ -88,6 +112,8 @@ class _Unpickler(pickle.Unpickler):
 
     def persistent_load(self, ref: str) -> Any:
         kind, _, rest = ref.partition(".")
+        if kind == "kernel":
+            return _kernel(rest)
         obj = self._team[int(rest)] if kind == "team" else _resolve(self._fresh, rest)
         if obj is None:
             raise pickle.UnpicklingError(f"checkpoint refers to {ref}, which a fresh agent lacks")
