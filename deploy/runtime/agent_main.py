@@ -22,7 +22,7 @@ from deploy.runtime.child import (
 )
 from deploy.scenario.team import build_team, make_agent
 
-log = logging.getLogger("vpm.agent")
+log = logging.getLogger(__name__)
 # After the run, how long telemetry is kept for a coordinator that has not recorded it all yet
 # (one being restarted, say).
 SETTLE_S = 120.0

@@ -32,7 +32,7 @@ from deploy.runtime.spec import build_spec
 from deploy.scenario.team import build_team, make_lockstep
 from world.server import ServerError, ServerParams, WorldServer
 
-log = logging.getLogger("vpm.world")
+log = logging.getLogger(__name__)
 
 
 def main(argv: list[str] | None = None) -> int:
