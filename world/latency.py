@@ -214,6 +214,21 @@ class LatencyField:
         self._sum = float(self.n_free * params.initial)
         self._values: np.ndarray | None = None
 
+    def __getstate__(self) -> dict:
+        """A checkpoint's copy: without the materialised map (a cache) and with only the live
+        buckets of `cnt`, so its size does not grow with the tick. Every bucket up to
+        `tick_no - life` has been folded into `totals` (and zeroed), none past `tick_no` is used."""
+        state = dict(self.__dict__, _values=None)
+        start = max(0, self.tick_no - self.life + 1)
+        state["cnt"] = (len(self.cnt), start, self.cnt[start : self.tick_no + 1].copy())
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        size, start, live = state["cnt"]
+        cnt = np.zeros(size, dtype=np.int64)
+        cnt[start : start + len(live)] = live
+        self.__dict__.update(state, cnt=cnt)
+
     def observe(self, positions: np.ndarray) -> None:
         """Tick 0: the cells visible from the starting `positions` are 0; nothing grows."""
         rows = self.table.free_index[self.table.linear(positions)]

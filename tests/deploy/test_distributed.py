@@ -163,6 +163,20 @@ def _rrd(*args: str) -> subprocess.CompletedProcess:
     )
 
 
+def _metric_rows(rrd: Path, entity: str = "/metrics/avg_latency") -> int:
+    """How many values of `entity` the recording holds over all ticks (its chunks' rows)."""
+    listing = _rrd("print", "-v", str(rrd)).stdout.splitlines()
+    column = f"- {entity} - data columns: [{entity}@Scalars"
+    return sum(int(line.split(" with ")[1].split()[0]) for line in listing if column in line)
+
+
+def _recorded_whole(out: Path, ticks: int) -> None:
+    """run.rrd verifies, holds every tick's metrics exactly once, and no segment is left."""
+    assert _rrd("verify", str(out / "run.rrd")).returncode == 0
+    assert _metric_rows(out / "run.rrd") == ticks
+    assert not (out / "segments").exists()
+
+
 @pytest.mark.timeout(240)
 def test_distributed_equals_inprocess_and_records(launch, tmp_path):
     from deploy.cli import main
@@ -309,6 +323,7 @@ def test_kill_9_of_agents_leaves_the_result_bit_identical(launch):
     assert summary["restarts_by_agent"] == {"ugv-1": 2, "uav": 1}
     assert summary["deadline_misses"] == 0 and summary["complete"]
     assert "resumed ugv-1 from its checkpoint" in (out / "logs" / "ugv-1.log").read_text()
+    _recorded_whole(out, ticks)
 
 
 @pytest.mark.timeout(300)
@@ -328,21 +343,7 @@ def test_kill_9_of_the_world_leaves_the_result_bit_identical(launch):
     assert summary["restarts_by_agent"] == {"world": 1} and summary["deadline_misses"] == 0
     assert summary["complete"] and summary["messages"]["rejected_bad"] == 0
     assert "resumed the world from its checkpoint" in (out / "logs" / "world.log").read_text()
-    assert _rrd("verify", str(out / "run.rrd")).returncode == 0
-
-
-def _metric_rows(rrd: Path, entity: str = "/metrics/avg_latency") -> int:
-    """How many values of `entity` the recording holds over all ticks (its chunks' rows)."""
-    listing = _rrd("print", "-v", str(rrd)).stdout.splitlines()
-    column = f"- {entity} - data columns: [{entity}@Scalars"
-    return sum(int(line.split(" with ")[1].split()[0]) for line in listing if column in line)
-
-
-def _recorded_whole(out: Path, ticks: int) -> None:
-    """run.rrd verifies, holds every tick's metrics exactly once, and no segment is left."""
-    assert _rrd("verify", str(out / "run.rrd")).returncode == 0
-    assert _metric_rows(out / "run.rrd") == ticks
-    assert not (out / "segments").exists()
+    _recorded_whole(out, ticks)
 
 
 @pytest.mark.timeout(300)

@@ -99,3 +99,32 @@ def test_random_walks_over_many_ticks(seed, rate, initial):
         ref = step_latency(ref, table.union(np.array(pos)), occ, params)
         np.testing.assert_array_equal(field.values, ref)
         assert field.average() == pytest.approx(average_latency(ref, occ), rel=1e-12, abs=1e-15)
+
+
+def test_a_pickled_field_goes_on_identically_and_stays_small():
+    """What a world checkpoint holds: the copy continues bit for bit, past the point where the
+    bucket counts grow, and its size does not grow with the tick."""
+    import pickle
+
+    from world.grid import apply_move
+
+    rng = np.random.default_rng(3)
+    occ = random_map(24, 24, 4, (2, 6), rng)
+    table = VisibilityTable.build(occ, 3.5)
+    field = LatencyField(table, LatencyParams(l_max=1.0, initial=0.5, rate=0.05))
+    free = np.argwhere(~occ)
+    pos = [tuple(p) for p in free[rng.integers(0, len(free), 3)]]
+    sizes = []
+    for tick in range(1, 1300):
+        pos = [apply_move(occ, p, int(rng.integers(0, 5))) for p in pos]
+        field.tick(np.array(pos))
+        if tick in (100, 1299):
+            sizes.append(len(pickle.dumps(field)))
+    copy = pickle.loads(pickle.dumps(field))
+    for _ in range(40):
+        pos = [apply_move(occ, p, int(rng.integers(0, 5))) for p in pos]
+        field.tick(np.array(pos))
+        copy.tick(np.array(pos))
+        assert copy.average() == field.average()
+        np.testing.assert_array_equal(copy.values, field.values)
+    assert len(field.cnt) > 1024 and sizes[1] <= sizes[0] + 64
