@@ -3,7 +3,8 @@
 The coordinator records the run from inside the world's host and cannot see other hosts'
 interfaces, so the emulator writes the bytes each host sent and received per tick to a second
 `.rrd` with the run's recording id, and merges it into `run.rrd` when the run is over (Rerun opens
-files with one recording id as one recording, and `rerun rrd merge` joins them).
+files with one recording id as one recording, and `rerun rrd merge` joins them). It also sends
+the default layout again, with a network plot added, so the merged recording opens with it.
 """
 
 from __future__ import annotations
@@ -25,16 +26,19 @@ def rerun_binary() -> str | None:
 class NetRecording:
     """`metrics/net/<host>/bytes_sent` and `.../bytes_received`: bytes in each tick."""
 
-    def __init__(self, path: str | Path, run_id: str, hosts: list[str]) -> None:
+    def __init__(self, path: str | Path, run_id: str, hosts: list[str], l_max: float = 1.0) -> None:
+        from deploy.output.recorder import blueprint
+
         self.path = Path(path)
         self.rec = rr.RecordingStream("vpm", recording_id=run_id)
         self.rec.save(str(self.path))
+        self.rec.send_blueprint(blueprint(l_max, hosts))
         self._last: dict[str, tuple[int, int]] = {}
         for host in hosts:
             for what in ("bytes_sent", "bytes_received"):
                 self.rec.log(
                     f"metrics/net/{host}/{what}",
-                    rr.SeriesLines(names=f"{host} {what.replace('_', ' ')} per tick (bytes)"),
+                    rr.SeriesLines(names=f"{host} {what.replace('_', ' ')} (bytes per tick)"),
                     static=True,
                 )
 

@@ -24,13 +24,58 @@ PLAN_COLOUR = (160, 60, 200)
 BELIEF_COLOUR = (255, 0, 255)
 PARTICLE_COLOUR = (255, 140, 0)
 LINK_COLOUR = (255, 255, 255)
+# Every series (under metrics/) and its legend, with its unit. Radio counts are per tick (the
+# report's totals since the start, differenced), so one busy tick cannot flatten the others.
+RADIO = ("sent", "delivered", "dropped_range", "dropped_other")
 METRIC_LABELS = (
-    ("avg_latency", "average latency"),
+    ("avg_latency", "average latency (0 to l_max)"),
     ("belief_error", "UGVs' position belief error (cells)"),
     ("uav_belief_error", "UAV's position belief error (cells)"),
-    ("dropped", "messages dropped out of range (total)"),
-    ("planning_ms", "planning time, ms (max over agents)"),
+    ("radio/sent", "radio messages sent (per tick)"),
+    ("radio/delivered", "radio messages delivered (per tick)"),
+    ("radio/dropped_range", "radio messages dropped, out of range (per tick)"),
+    ("radio/dropped_other", "radio messages dropped, other (per tick)"),
+    ("planning/max_ms", "planning time, max over agents (ms)"),
+    ("planning/mean_ms", "planning time, mean over agents (ms)"),
 )
+
+
+def blueprint(l_max: float = 1.0, hosts: Sequence[str] = ()) -> rrb.Blueprint:
+    """The default layout: the map big on the left; beside it the headline, average latency on a
+    fixed 0..l_max axis, above tabs of one plot per quantity (and per-host network bytes, for an
+    emulated run on `hosts`)."""
+    tabs = [
+        rrb.TimeSeriesView(
+            name="belief error (cells)",
+            origin="/metrics",
+            contents=["/metrics/belief_error", "/metrics/uav_belief_error"],
+        ),
+        rrb.TimeSeriesView(name="radio (messages per tick)", origin="/metrics/radio"),
+        rrb.TimeSeriesView(name="planning time (ms)", origin="/metrics/planning"),
+    ]
+    if hosts:
+        tabs.append(rrb.TimeSeriesView(name="network (bytes per tick)", origin="/metrics/net"))
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(
+                name="map",
+                origin="/",
+                contents=["/world/**", "/ugv/**", "/uav/**", "/comms/**"],
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(
+                    name="average latency",
+                    origin="/metrics/avg_latency",
+                    axis_y=rrb.ScalarAxis(range=(0.0, l_max), zoom_lock=True),
+                ),
+                rrb.Tabs(*tabs, name="per quantity"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
 TRAIL_TICKS = 50
 
 
@@ -87,8 +132,13 @@ class Recorder:
         vis_range: float,
         fov: int | None,
         heatmap_cell: int = 10,
+        l_max: float = 1.0,
+        trail_ticks: int = TRAIL_TICKS,
     ) -> None:
+        """`l_max` fixes the latency plot's axis; `trail_ticks` is how many of its last cells
+        a robot's trail shows (0: no trails)."""
         self.path = Path(path)
+        self.trail_ticks = trail_ticks
         self.occupancy = occupancy
         self.names = list(names)
         self.vis_range = vis_range
@@ -97,9 +147,10 @@ class Recorder:
         self.run_id = run_id
         self._trails: dict[int | str, list[np.ndarray]] = {}
         self._last: dict[str, bytes] = {}  # what each entity showed when last logged
+        self._radio: list[int] | None = None  # the radio totals of the last report logged
         self.rec = rr.RecordingStream("vpm", recording_id=run_id)
         self.rec.save(str(self.path))
-        self.rec.send_blueprint(self._blueprint())
+        self.rec.send_blueprint(blueprint(l_max))
         self._log_static()
 
     def rotate(self, path: str | Path) -> None:
@@ -113,6 +164,12 @@ class Recorder:
         self.path = Path(path)
         self.rec.save(str(self.path))
         self._log_static()
+
+    def follow(self, report: TickReport | None) -> None:
+        """Go on after `report`, recorded before (by a coordinator that was restarted): the
+        per-tick radio counts are differences from its totals."""
+        if report is not None:
+            self._radio = [getattr(report, what) for what in RADIO]
 
     def flush(self) -> None:
         """Wait until everything logged is in the file."""
@@ -130,20 +187,7 @@ class Recorder:
             sc.ugv.vis_range,
             uav.fov if uav else None,
             uav.heatmap_cell if uav else 10,
-        )
-
-    def _blueprint(self) -> rrb.Blueprint:
-        return rrb.Blueprint(
-            rrb.Horizontal(
-                rrb.Spatial2DView(
-                    name="map",
-                    origin="/",
-                    contents=["/world/**", "/ugv/**", "/uav/**", "/comms/**"],
-                ),
-                rrb.TimeSeriesView(name="metrics", origin="/metrics"),
-                column_shares=[3, 2],
-            ),
-            collapse_panels=True,
+            l_max=sc.latency.l_max,
         )
 
     def _styles(self) -> list[tuple[str, object]]:
@@ -204,10 +248,15 @@ class Recorder:
         elif self._changed("comms/links", np.zeros(0)):
             rec.log("comms/links", rr.Clear(recursive=False))
         rec.log("metrics/avg_latency", rr.Scalars(report.avg_latency))
-        rec.log("metrics/dropped", rr.Scalars(report.dropped_range))
+        totals = [getattr(report, what) for what in RADIO]
+        before = self._radio if self._radio is not None else [0] * len(RADIO)
+        for what, now, then in zip(RADIO, totals, before, strict=True):
+            rec.log(f"metrics/radio/{what}", rr.Scalars(now - then))
+        self._radio = totals
         plan = [t.plan_s for t in telemetry]
         if plan:
-            rec.log("metrics/planning_ms", rr.Scalars(1e3 * max(plan)))
+            rec.log("metrics/planning/max_ms", rr.Scalars(1e3 * max(plan)))
+            rec.log("metrics/planning/mean_ms", rr.Scalars(1e3 * sum(plan) / len(plan)))
         for key, group in (
             ("belief_error", [t for t in telemetry if ugv_index(t.agent) is not None]),
             ("uav_belief_error", [t for t in telemetry if t.agent == UAV_NAME]),
@@ -235,9 +284,11 @@ class Recorder:
         return out
 
     def _log_trail(self, entity: str, centre: np.ndarray) -> None:
-        trail = self._trails.setdefault(entity, [])  # the last TRAIL_TICKS cells it stood on
+        if not self.trail_ticks:
+            return
+        trail = self._trails.setdefault(entity, [])  # the last trail_ticks cells it stood on
         trail.append(centre[0])
-        del trail[:-TRAIL_TICKS]
+        del trail[: -self.trail_ticks]
         self.rec.log(f"{entity}/trail", rr.LineStrips2D.from_fields(strips=[np.array(trail)]))
 
     def _log_ugv(self, i: int, pos: np.ndarray) -> None:

@@ -156,6 +156,7 @@ class Coordinator:
                 occupancy,
                 self.names,
             )
+            self.recorder.follow(self._recorded)
         self._keys = keys
         self._metrics = Inbox(session, keys.metrics, TickReport)
         self._telemetry = Inbox(session, keys.all_telemetry, Telemetry)

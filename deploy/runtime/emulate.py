@@ -237,7 +237,9 @@ class Emulation:
                 self._start_watcher()
                 for name in self.hosts:
                     self._start_host(name)
-                recording = NetRecording(self.out / "net.rrd", self.run_id, self.names)
+                recording = NetRecording(
+                    self.out / "net.rrd", self.run_id, self.names, self.sc.latency.l_max
+                )
                 try:
                     self._follow(recording)
                 finally:

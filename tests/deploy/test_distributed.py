@@ -201,7 +201,7 @@ def test_distributed_equals_inprocess_and_records(launch, tmp_path):
     assert _rrd("verify", str(out / "run.rrd")).returncode == 0
     stats = _rrd("stats", str(out / "run.rrd")).stdout
     for path in ("world/occupancy", "world/latency", "ugv/0", "ugv/4/trail", "uav/fov",
-                 "uav/particles", "metrics/avg_latency", "metrics/dropped"):  # fmt: skip
+                 "uav/particles", "metrics/avg_latency", "metrics/radio/dropped_range"):  # fmt: skip
         assert path in stats, path
 
 

@@ -76,3 +76,88 @@ def test_a_recording_holds_every_entity_once_a_tick(tmp_path):
     assert rows("/uav/particles", "Points2D:positions") == 1
     for static in ("/world/occupancy", "/ugv/1/vision", "/uav/fov", "/comms/links"):
         assert static in listing, static
+
+
+# --- the default layout, and what the per-tick series add up to ----------------------------------
+
+
+def _views(container) -> list:
+    """Every view under a blueprint container, depth first."""
+    out = []
+    for item in container.contents:
+        out += _views(item) if hasattr(item, "contents") and hasattr(item, "kind") else [item]
+    return out
+
+
+def test_default_blueprint_has_one_plot_per_quantity():
+    from deploy.output.recorder import blueprint
+
+    root = blueprint(l_max=2.0).root_container
+    views = {v.name: v for v in _views(root)}
+    assert list(views) == ["map", "average latency", "belief error (cells)",
+                           "radio (messages per tick)", "planning time (ms)"]  # fmt: skip
+    assert str(views["map"].origin) == "/" and "/world/**" in str(views["map"].contents)
+    assert str(views["average latency"].origin) == "/metrics/avg_latency"
+    assert str(views["radio (messages per tick)"].origin) == "/metrics/radio"
+    assert str(views["planning time (ms)"].origin) == "/metrics/planning"
+    belief = str(views["belief error (cells)"].contents)
+    assert "/metrics/belief_error" in belief and "/metrics/uav_belief_error" in belief
+    assert root.column_shares is not None  # the map gets the larger share
+    emulated = {v.name for v in _views(blueprint(1.0, ["h1", "h2"]).root_container)}
+    assert "network (bytes per tick)" in emulated
+
+
+def _series(listing: str, entity: str) -> dict[int, float]:
+    """tick -> value of the Scalars of `entity` in `rerun rrd print -vvv` output."""
+    out, current = {}, None
+    for line in listing.splitlines():
+        if "* entity_path:" in line:
+            current = line.split("* entity_path:")[1].strip(" │")
+        elif current == entity and line.startswith("│ │ row_"):
+            cells = [c.strip(" │") for c in line.split("┆")]  # row id, [log time,] tick, value
+            if len(cells) >= 3 and cells[-2].isdigit():
+                out[int(cells[-2])] = float(cells[-1].strip("[]"))
+    return out
+
+
+def test_per_tick_radio_series_sum_to_the_summary_totals(tmp_path):
+    from deploy.runtime.local import run_inprocess
+    from deploy.scenario.config import load_scenario
+
+    sc = load_scenario("paper-ugv", ["ticks=40", 'ugv.planner="random"', 'uav.policy="greedy"'])
+    summary = run_inprocess(sc, tmp_path, progress=False)
+    listing = _rrd("print", "-vvv", tmp_path / "run.rrd")
+    for what in ("sent", "delivered", "dropped_range", "dropped_other"):
+        per_tick = _series(listing, f"/metrics/radio/{what}")
+        assert sorted(per_tick) == list(range(1, 41)), what
+        assert sum(per_tick.values()) == summary["messages"][what], what
+    assert summary["messages"]["dropped_range"] > 0
+    latency = _series(listing, "/metrics/avg_latency")
+    assert [latency[t] for t in range(1, 41)] == summary["latency_per_tick"]
+
+
+def test_replay_compares_two_runs(tmp_path):
+    from deploy.cli import main
+
+    for name, planner in (("a", "random"), ("b", "vpm")):
+        out = tmp_path / name
+        assert main(["run", "--inprocess", "--no-progress", "--ticks", "20", "--out", str(out),
+                     "--set", f'ugv.planner="{planner}"']) == 0  # fmt: skip
+    target = tmp_path / "compare.rrd"
+    rrds = [str(tmp_path / n / "run.rrd") for n in ("a", "b")]
+    assert main(["replay", *rrds, "--save", str(target)]) == 0
+    _rrd("verify", target)
+    listing = _rrd("print", "-vvv", target)
+    a = _series(listing, "/compare/avg_latency/run0")
+    mean_b = _series(listing, "/compare/mean_latency/run1")
+    assert sorted(a) == list(range(1, 21)) and sorted(mean_b) == list(range(1, 21))
+    import json
+
+    lat_a = json.loads((tmp_path / "a" / "summary.json").read_text())["latency_per_tick"]
+    lat_b = json.loads((tmp_path / "b" / "summary.json").read_text())["latency_per_tick"]
+    assert [a[t] for t in range(1, 21)] == lat_a
+    assert mean_b[20] == pytest.approx(sum(lat_b) / 20)
+    # Nothing to compare with, or no summary beside a recording: one clear line, exit code 2.
+    assert main(["replay", rrds[0], "--save", str(target)]) == 2
+    (tmp_path / "b" / "summary.json").unlink()
+    assert main(["replay", *rrds, "--save", str(target)]) == 2
