@@ -7,6 +7,7 @@ import importlib
 import inspect
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -636,25 +637,56 @@ def _emulate(args: argparse.Namespace) -> int:
 
 
 def _replay_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("recording", metavar="RUN.rrd", help="a recording written by vpm run")
+    parser.add_argument(
+        "recordings",
+        nargs="+",
+        metavar="RUN.rrd",
+        help="a recording written by vpm run; with two or more, they open beside a comparison "
+        "of their average latency per tick (from the summary.json beside each)",
+    )
     parser.add_argument("--web", action="store_true", help="open the viewer in a browser")
+    parser.add_argument(
+        "--save",
+        metavar="FILE.rrd",
+        type=Path,
+        help="with two or more runs: write the comparison here and open nothing",
+    )
 
 
 def _replay(args: argparse.Namespace) -> int:
     from deploy.output.net import rerun_binary
 
-    path = Path(args.recording)
-    if not path.is_file():
-        print(f"vpm: error: {path}: no such recording", file=sys.stderr)
+    paths = [Path(p) for p in args.recordings]
+    for path in paths:
+        if not path.is_file():
+            print(f"vpm: error: {path}: no such recording", file=sys.stderr)
+            return 2
+    if args.save and len(paths) < 2:
+        print("vpm: error: --save writes a comparison: give two or more runs", file=sys.stderr)
         return 2
     viewer = rerun_binary()
-    if viewer is None:
+    if viewer is None and not args.save:
         print(
             "vpm: error: the rerun viewer is not installed (pip install rerun-sdk)", file=sys.stderr
         )
         return 2
-    command = [viewer, *(["--web-viewer"] if args.web else []), str(path)]
-    return subprocess.call(command)
+    with tempfile.TemporaryDirectory(prefix="vpm-compare-") as tmp:
+        opened = [str(p) for p in paths]
+        if len(paths) > 1:
+            from deploy.output.compare import CompareError, write_comparison
+
+            target = args.save or Path(tmp) / "compare.rrd"
+            try:
+                labels = write_comparison(paths, target)
+            except CompareError as e:
+                print(f"vpm: error: {e}", file=sys.stderr)
+                return 2
+            print(f"vpm: comparing {'; '.join(labels)}", flush=True)
+            if args.save:
+                print(f"vpm: wrote {target}")
+                return 0
+            opened.append(str(target))
+        return subprocess.call([viewer, *(["--web-viewer"] if args.web else []), *opened])
 
 
 # --- experiment, train-uav: modules written elsewhere, imported only when asked for ---------------
