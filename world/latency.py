@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from world.errors import ParamError
 from world.sight import Sight, step_direction
 from world.visibility import VisibilityTable
 
@@ -25,11 +26,11 @@ class LatencyParams:
 
     def __post_init__(self) -> None:
         if not self.l_max > 0:
-            raise ValueError(f"l_max must be > 0, got {self.l_max}")
+            raise ParamError(f"l_max must be > 0, got {self.l_max}")
         if not 0 <= self.initial <= self.l_max:
-            raise ValueError(f"initial must be in [0, l_max={self.l_max}], got {self.initial}")
+            raise ParamError(f"initial must be in [0, l_max={self.l_max}], got {self.initial}")
         if not self.rate >= 0:
-            raise ValueError(f"rate must be >= 0, got {self.rate}")
+            raise ParamError(f"rate must be >= 0, got {self.rate}")
 
 
 def initial_latency(occupancy: np.ndarray, params: LatencyParams) -> np.ndarray:

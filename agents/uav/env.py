@@ -23,6 +23,7 @@ from numba import njit
 
 from agents.uav.lpf import N_MOVES, LPFConfig, motion_kernel, resample_kernel, update_latency_kernel
 from agents.uav.observation import N_CHANNELS, UAVState, egocentric_kernel, heat_norm
+from world.errors import ParamError
 from world.grid import DELTAS, free_cells
 from world.maps import random_free_cells, random_map
 
@@ -64,11 +65,11 @@ class UAVSearchConfig:
         object.__setattr__(self, "obstacle_side", tuple(self.obstacle_side))
         for name in ("rows", "cols", "ugv_speed", "fov", "speed", "particles", "heatmap_cell"):
             if getattr(self, name) < 1:
-                raise ValueError(f"UAVSearchConfig.{name} must be >= 1, got {getattr(self, name)}")
+                raise ParamError(f"UAVSearchConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.scatter <= 1.0:
-            raise ValueError(f"UAVSearchConfig.scatter must be in [0, 1], got {self.scatter}")
+            raise ParamError(f"UAVSearchConfig.scatter must be in [0, 1], got {self.scatter}")
         if self.n_ugvs < 1 or self.obstacles < 0 or self.episode_ticks < 1:
-            raise ValueError(f"bad UAVSearchConfig counts: {self}")
+            raise ParamError(f"bad UAVSearchConfig counts: {self}")
 
     def lpf(self) -> LPFConfig:
         return LPFConfig(
@@ -362,7 +363,7 @@ class UAVSearchVecEnv(VectorEnv):
         self, num_envs: int, config: UAVSearchConfig | None = None, seed: int | None = None, **kw
     ) -> None:
         if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+            raise ParamError(f"num_envs must be >= 1, got {num_envs}")
         self.config = make_config(config, **kw)
         self.num_envs = num_envs
         self.single_observation_space, self.single_action_space = _spaces(self.config)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from world.errors import ParamError
 from world.fov import fov_bounds
 from world.grid import DELTAS, free_cells
 
@@ -50,11 +51,11 @@ class LPFConfig:
     def __post_init__(self) -> None:
         for name in ("particles", "ugv_speed", "fov", "heatmap_cell", "exit_tries"):
             if getattr(self, name) < 1:
-                raise ValueError(f"LPFConfig.{name} must be >= 1, got {getattr(self, name)}")
+                raise ParamError(f"LPFConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.scatter <= 1.0:
-            raise ValueError(f"LPFConfig.scatter must be in [0, 1], got {self.scatter}")
+            raise ParamError(f"LPFConfig.scatter must be in [0, 1], got {self.scatter}")
         if self.weight_gain < 0:
-            raise ValueError(f"LPFConfig.weight_gain must be >= 0, got {self.weight_gain}")
+            raise ParamError(f"LPFConfig.weight_gain must be >= 0, got {self.weight_gain}")
 
 
 def heatmap_shape(shape: tuple[int, int], cell: int) -> tuple[int, int]:
@@ -241,9 +242,9 @@ class LatencyParticleFilter:
                 f"occupancy must be a 2D bool array, got {occupancy.dtype} {occupancy.shape}"
             )
         if n_ugvs < 0:
-            raise ValueError(f"n_ugvs must be >= 0, got {n_ugvs}")
+            raise ParamError(f"n_ugvs must be >= 0, got {n_ugvs}")
         if backend not in _BACKENDS:
-            raise ValueError(f"backend must be one of {sorted(_BACKENDS)}, got {backend!r}")
+            raise ParamError(f"backend must be one of {sorted(_BACKENDS)}, got {backend!r}")
         self.config = config or LPFConfig()
         self.occupancy = np.ascontiguousarray(occupancy)
         self.free = free_cells(self.occupancy)

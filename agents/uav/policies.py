@@ -13,6 +13,7 @@ import numpy as np
 
 from agents.uav.lpf import UAV_CELL_VALUE, heatmap_kernel, heatmap_shape
 from agents.uav.observation import UAVState, egocentric_observation
+from world.errors import ParamError
 from world.grid import EAST, NORTH, SOUTH, WEST
 
 POLICIES = ("random", "lawnmower", "greedy", "ppo")
@@ -219,4 +220,4 @@ def make_policy(
         return GreedyPolicy(fov, heatmap_cell, rng)
     if name == "ppo":
         return PPOPolicy(checkpoint, rng)
-    raise ValueError(f"unknown UAV policy {name!r}; expected one of {POLICIES}")
+    raise ParamError(f"unknown UAV policy {name!r}; expected one of {POLICIES}")

@@ -41,6 +41,7 @@ from comms.messages import (
     Observation,
     Telemetry,
 )
+from world.errors import ParamError
 from world.grid import DELTAS
 from world.visibility import VisibilityTable
 
@@ -57,9 +58,9 @@ class UGVParams:
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
-            raise ValueError(f"planner must be one of {PLANNERS}, got {self.planner!r}")
+            raise ParamError(f"planner must be one of {PLANNERS}, got {self.planner!r}")
         if self.speed != 1:
-            raise ValueError("the VPM planners move one cell a tick (ugv.speed = 1)")
+            raise ParamError("the VPM planners move one cell a tick (ugv.speed = 1)")
 
 
 def ugv_params(sc_ugv, latency) -> UGVParams:

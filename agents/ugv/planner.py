@@ -34,6 +34,7 @@ from agents.ugv.rrt import (
     with_chain,
 )
 from agents.ugv.tree import tree_gains
+from world.errors import ParamError
 from world.visibility import VisibilityTable, disk_offsets
 
 
@@ -50,9 +51,9 @@ class PlannerParams:
 
     def __post_init__(self) -> None:
         if not 1 <= self.tp <= self.tq <= MAX_TQ:
-            raise ValueError(f"need 1 <= tp <= tq <= {MAX_TQ}, got tp={self.tp}, tq={self.tq}")
+            raise ParamError(f"need 1 <= tp <= tq <= {MAX_TQ}, got tp={self.tp}, tq={self.tq}")
         if self.simulations < 1 or self.rrt_nodes < 1 or not self.rrt_edge >= 1:
-            raise ValueError("simulations and rrt_nodes must be >= 1 and rrt_edge >= 1")
+            raise ParamError("simulations and rrt_nodes must be >= 1 and rrt_edge >= 1")
 
 
 class RRTMap(NamedTuple):

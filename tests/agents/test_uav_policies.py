@@ -14,6 +14,7 @@ from agents.uav.policies import (
     heatmap,
     make_policy,
 )
+from world.errors import ParamError
 from world.fov import uav_step
 from world.grid import EAST, NORTH, SOUTH, WEST
 
@@ -108,5 +109,5 @@ def test_shipped_ppo_policy_acts_on_other_map_sizes():
 
 
 def test_unknown_policy():
-    with pytest.raises(ValueError, match="unknown UAV policy"):
+    with pytest.raises(ParamError, match="unknown UAV policy"):
         make_policy("teleport", (10, 10), np.random.default_rng(0))

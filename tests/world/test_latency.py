@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from world.errors import ParamError
 from world.latency import (
     LatencyField,
     LatencyParams,
@@ -72,7 +73,7 @@ def test_saturation_at_l_max():
     "kwargs", [{"l_max": 0}, {"initial": 2.0}, {"initial": -0.1}, {"rate": -1}]
 )
 def test_bad_params(kwargs):
-    with pytest.raises(ValueError):
+    with pytest.raises(ParamError):
         LatencyParams(**kwargs)
 
 
