@@ -48,12 +48,16 @@ def free_port(host: str = LOOPBACK) -> int:
         return int(s.getsockname()[1])
 
 
+class EndpointError(ValueError):
+    """An endpoint that is not tcp/HOST:PORT or tls/HOST:PORT (a --listen or --connect value)."""
+
+
 def endpoint_address(endpoint: str) -> tuple[str, int]:
-    """("127.0.0.1", 7447) from "tcp/127.0.0.1:7447" (or tls/); ValueError for anything else."""
+    """("127.0.0.1", 7447) from "tcp/127.0.0.1:7447" (or tls/); EndpointError for anything else."""
     proto, sep, rest = endpoint.partition("/")
     host, colon, port = rest.rpartition(":")
     if proto not in ("tcp", "tls") or not sep or not colon or not host or not port.isdigit():
-        raise ValueError(f"expected an endpoint like tcp/127.0.0.1:7447, got {endpoint!r}")
+        raise EndpointError(f"expected an endpoint like tcp/127.0.0.1:7447, got {endpoint!r}")
     return host.strip("[]"), int(port)
 
 

@@ -282,6 +282,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def _distributed(sc, out, endpoint, args, progress, local_agents, start_timeout_s=180.0):
     """run_distributed with the CLI's error handling: (summary, 0), or (None, exit code)."""
+    from comms.session import EndpointError
     from deploy.runtime.certs import CertError
     from deploy.runtime.distributed import SupervisorError, run_distributed
 
@@ -303,8 +304,11 @@ def _distributed(sc, out, endpoint, args, progress, local_agents, start_timeout_
     except CertError as e:
         print(f"vpm: error: --secure: {e}", file=sys.stderr)
         return None, 2
-    except ValueError as e:
+    except EndpointError as e:
         print(f"vpm: error: --listen: {e}", file=sys.stderr)
+        return None, 2
+    except ValueError as e:  # a bad value no option names (e.g. a ParamError): say what it is
+        print(f"vpm: error: {type(e).__name__}: {e}", file=sys.stderr)
         return None, 2
     except SupervisorError as e:
         print(f"vpm: error: {e}", file=sys.stderr)

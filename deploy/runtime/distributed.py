@@ -64,12 +64,13 @@ def run_distributed(
     `listen` is the world server's endpoint (default: loopback, a free port); `rate` caps ticks a
     second; `local_agents` are the agents to run here (default all; the others must join from
     hosts within `start_timeout_s`); `secure` is the run's certificates folder (mutual TLS and
-    access control on every link); `on_fault` is the world's fault policy. Writes DIR/run.rrd, DIR/summary.json, DIR/processes.json and
-    DIR/logs/. Raises SupervisorError when the run cannot be carried out, CertError (before
-    anything starts) for credentials that cannot work.
+    access control on every link); `on_fault` is the world's fault policy. Writes DIR/run.rrd,
+    DIR/summary.json, DIR/processes.json and DIR/logs/. Raises SupervisorError when the run cannot
+    be carried out; before anything starts, EndpointError for a `listen` that is no endpoint and
+    CertError for credentials that cannot work.
     """
     endpoint = listen or default_endpoint()
-    endpoint_address(endpoint)  # a clear ValueError before anything starts
+    endpoint_address(endpoint)  # a clear EndpointError before anything starts
     if secure is not None:
         names = [WORLD, COORDINATOR, *(agent_names(sc) if local_agents is None else local_agents)]
         check_team(secure, names, agent_names(sc))

@@ -76,7 +76,7 @@ def run_host(
 ) -> dict:
     """Join the run behind `connect` with `agents` (None: all); returns what host.json records.
 
-    Raises HostError or SupervisorError (the message says why), ValueError for a bad endpoint."""
+    Raises HostError or SupervisorError (the message says why), EndpointError for a bad endpoint."""
     endpoint_address(connect)
     listen = listen or loopback_endpoint(free_port())
     secure = None

@@ -8,6 +8,7 @@ import time
 import pytest
 
 from comms.session import (
+    EndpointError,
     endpoint_address,
     free_port,
     loopback_endpoint,
@@ -40,10 +41,10 @@ def test_multicast_is_off_in_every_mode(mode):
 def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="mode"):
         make_config("broker")
-    with pytest.raises(ValueError, match="endpoint"):
+    with pytest.raises(EndpointError, match="endpoint"):
         make_config("peer", listen=["udp/1.2.3.4"])
     assert endpoint_address("tcp/127.0.0.1:7447") == ("127.0.0.1", 7447)
-    with pytest.raises(ValueError):
+    with pytest.raises(EndpointError):
         endpoint_address("tcp/127.0.0.1")
 
 

@@ -11,8 +11,10 @@ from pathlib import Path
 
 import pytest
 
+from comms.session import EndpointError
 from deploy import cli
 from deploy.cli import main
+from world.errors import ParamError
 
 QUICK = ["--set", 'ugv.planner="random"', "--ticks", "20"]
 
@@ -64,6 +66,26 @@ def test_run_bad_scenario_and_endpoint(capsys):
     assert "ugv.tq" in capsys.readouterr().err
     assert main(["run", *QUICK, "--listen", "udp/nowhere"]) == 2
     assert "--listen" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("error", "says"),
+    [
+        (EndpointError("expected an endpoint like tcp/127.0.0.1:7447"), "--listen: expected"),
+        (ParamError("need 1 <= tp <= tq"), "ParamError: need 1 <= tp <= tq"),
+    ],
+)
+def test_distributed_run_names_only_an_endpoint_error_as_listen(
+    tmp_path, monkeypatch, capsys, error, says
+):
+    def refuse(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr("deploy.runtime.distributed.run_distributed", refuse)
+    assert main(["run", *QUICK, "--no-progress", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert says in err
+    assert ("--listen" in err) == isinstance(error, EndpointError)
 
 
 def test_replay_missing_file(tmp_path, capsys):
