@@ -42,7 +42,9 @@ class Beacon:
     known: tuple[tuple[int, int, int, int], ...] = ()
 
 
-@dataclass(frozen=True)
+# Messages that hold arrays set eq=False: the generated == would compare arrays and raise. Compare
+# their fields with np.array_equal instead.
+@dataclass(frozen=True, eq=False)
 class LatencyShare:
     """A UGV's latency belief, for one partner: quantised values and the tick each was observed."""
 
@@ -102,7 +104,7 @@ class Command:
 # --- World and agents -> recorder ---------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class TickReport:
     """The world's account of one tick, for the recorder: truth a robot never receives."""
 
@@ -121,7 +123,7 @@ class TickReport:
     rejected_bad: int = 0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Telemetry:
     """An agent's account of its own state after a step: beliefs and plans, for the recorder."""
 

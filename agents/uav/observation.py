@@ -20,7 +20,7 @@ from numba import njit
 N_CHANNELS = 2
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class UAVState:
     """What the UAV knows at a tick: its cell, its L-PF (particles (R, P, 2), weights (R,)), the map."""
 

@@ -207,7 +207,7 @@ def _write_row(path: Path, row: dict) -> None:
         writer.writerow(row)
 
 
-@dataclass
+@dataclass(eq=False)
 class Rollout:
     """One rollout's samples, (T, N) per field: the observation at each step, what was done."""
 

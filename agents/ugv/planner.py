@@ -270,7 +270,7 @@ def find_best_path(
     return paths[best], float(gains[best])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RoundResult:
     path: np.ndarray  # (tq,) table rows, ticks 1..tq
     gain: float

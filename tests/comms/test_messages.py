@@ -73,6 +73,17 @@ def test_round_trip(message):
     assert _equal(decode(encode(message), type(message)), message)
 
 
+@pytest.mark.parametrize(
+    "message",
+    [m for m in examples() if isinstance(m, LatencyShare | TickReport | Telemetry)],
+    ids=lambda m: type(m).__name__,
+)
+def test_messages_with_arrays_compare_by_identity(message):
+    # eq=False: == never compares arrays (which raises); equal contents are checked field by field.
+    again = decode(encode(message), type(message))
+    assert message == message and message != again and _equal(message, again)
+
+
 def test_expected_kind_is_enforced():
     with pytest.raises(BadMessage, match="expected a Command"):
         decode(encode(examples()[0]), Command)
