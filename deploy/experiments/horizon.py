@@ -29,6 +29,7 @@ from deploy.experiments.executor import (
     parse_cluster,
     run_sweep,
 )
+from deploy.experiments.stats import mean_ci
 from deploy.runtime.spec import build_spec, install_spec
 from deploy.scenario.config import UGV_PLANNERS, Scenario, load_scenario, with_changes
 from deploy.scenario.plugins import is_plugin
@@ -41,41 +42,6 @@ PAPER = {
     "vpm-t": {10: 0.618, 15: 0.612, 20: 0.604, 25: 0.605, 30: 0.600},
     "vpm-o": {10: 0.675, 15: 0.670, 20: 0.652, 25: 0.640, 30: 0.625},
 }
-# Two-sided 95% Student t quantiles by degrees of freedom (normal beyond the table).
-_T95 = {
-    1: 12.706,
-    2: 4.303,
-    3: 3.182,
-    4: 2.776,
-    5: 2.571,
-    6: 2.447,
-    7: 2.365,
-    8: 2.306,
-    9: 2.262,
-    10: 2.228,
-    15: 2.131,
-    20: 2.086,
-    30: 2.042,
-}
-
-
-def t95(dof: int) -> float:
-    if dof <= 0:
-        return float("nan")
-    known = [d for d in _T95 if d <= dof]
-    return _T95[max(known)] if dof <= 30 else 1.96
-
-
-def mean_ci(values: list[float]) -> tuple[float, float]:
-    """Mean and half-width of its 95% confidence interval."""
-    n = len(values)
-    mean = sum(values) / n
-    if n < 2:
-        return mean, float("nan")
-    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
-    return mean, t95(n - 1) * sd / math.sqrt(n)
-
-
 _INSTALLED: dict[str, Scenario] = {}  # per process: the base scenario, by its spec's digest
 _FILES: list[tempfile.TemporaryDirectory] = []  # where those scenarios' files were unpacked
 

@@ -48,11 +48,9 @@ def _parse_env(pairs: list[str]) -> dict:
 
 def plot_learning_curve(progress_csv: Path, png: Path, baselines: dict[str, float] | None = None):
     """Episodic reward per update (raw and smoothed) against env steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     with progress_csv.open() as f:
         rows = [r for r in csv.DictReader(f) if r["episodic_reward"]]
@@ -62,7 +60,9 @@ def plot_learning_curve(progress_csv: Path, png: Path, baselines: dict[str, floa
     reward = np.array([float(r["episodic_reward"]) for r in rows])
     k = max(1, len(reward) // 20)
     smooth = np.convolve(reward, np.ones(k) / k, mode="valid")
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = Figure(figsize=(7, 4))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
     ax.plot(steps, reward, alpha=0.3, label="PPO (per update)")
     ax.plot(steps[k - 1 :], smooth, label=f"PPO (mean of {k})")
     for name, value in (baselines or {}).items():
@@ -73,7 +73,6 @@ def plot_learning_curve(progress_csv: Path, png: Path, baselines: dict[str, floa
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(png, dpi=120)
-    plt.close(fig)
 
 
 def main(args: argparse.Namespace) -> int:

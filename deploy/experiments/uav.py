@@ -31,6 +31,7 @@ from deploy.experiments.executor import (
     parse_cluster,
     run_sweep,
 )
+from deploy.experiments.stats import mean_ci
 
 OBSTACLES = (10, 20, 30, 40, 50)
 UGVS = (2, 4, 6, 8, 10)
@@ -167,21 +168,16 @@ def summarise(rows: list[dict]) -> dict[tuple[str, int, str], tuple[float, float
     for r in rows:
         x = int(r["obstacles"]) if r["figure"] == "fig8" else int(r["n_ugvs"])
         groups.setdefault((r["figure"], x, r["policy"]), []).append(float(r["episodic_reward"]))
-    out = {}
-    for key, values in groups.items():
-        v = np.asarray(values)
-        ci = 1.96 * v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0
-        out[key] = (float(v.mean()), float(ci), len(v))
-    return out
+    return {key: (*mean_ci(values), len(values)) for key, values in groups.items()}
 
 
 def plot(summary: dict, policies: tuple[str, ...], png: Path) -> None:
-    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2)
     titles = {"fig8": ("Fig. 8: 4 UGVs", "obstacles"), "fig9": ("Fig. 9: 40 obstacles", "UGVs")}
     for ax, figure in zip(axes, ("fig8", "fig9"), strict=True):
         for k, policy in enumerate(policies):
@@ -198,7 +194,6 @@ def plot(summary: dict, policies: tuple[str, ...], png: Path) -> None:
         ax.legend()
     fig.tight_layout()
     fig.savefig(png, dpi=120)
-    plt.close(fig)
 
 
 def markdown(summary: dict, policies: tuple[str, ...], seeds: int) -> str:
