@@ -36,6 +36,8 @@ from typing import Any
 
 from tqdm import tqdm
 
+from deploy.scenario.plugins import import_plugin_module
+
 # Where a `--cluster local` sweep's scheduler and workers listen: this machine only.
 LOCAL_HOST = "127.0.0.1"
 DEFAULT_CONNECT_TIMEOUT = 10.0
@@ -228,13 +230,10 @@ def _identity(value: Any) -> Any:
 def _worker_report(modules: Sequence[str]) -> dict[str, Any]:
     """Run on each Dask worker before a sweep: its host, code digest and the plug-in
     modules it cannot import (name -> error)."""
-    # As the plug-in loader does (deploy/scenario/plugins.py): the working directory first.
-    if os.getcwd() not in sys.path and "" not in sys.path:
-        sys.path.insert(0, os.getcwd())
     failed = {}
     for name in modules:
         try:
-            importlib.import_module(name)
+            import_plugin_module(name)  # as every episode will: the working directory first
         except Exception as e:  # an import runs arbitrary code: report whatever it raised
             failed[name] = _one_line(e)
     return {"host": socket.gethostname(), "code": code_digest(), "failed": failed}

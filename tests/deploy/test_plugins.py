@@ -14,6 +14,7 @@ import pytest
 from deploy.cli import main
 from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import ScenarioError, load_scenario
+from deploy.scenario.plugins import load_factory
 from deploy.scenario.team import build_team, make_agent
 
 EXAMPLE = "agents.ugv.examples:GreedyLatencyUGV"
@@ -132,6 +133,40 @@ def test_plugin_gets_copies_not_the_worlds_arrays():
     agent = _make_plugin(team, "ugv-0", 0, np.random.default_rng(0))
     assert agent.occupancy is not team.occupancy and not agent.occupancy.flags.writeable
     assert agent.table is not team.table and agent.table.masks is not team.table.masks
+
+
+@pytest.fixture
+def in_empty_dir(tmp_path, monkeypatch):
+    """The working directory is an empty folder; what a test imports from it is forgotten after."""
+    monkeypatch.chdir(tmp_path)
+    before = set(sys.modules)
+    yield tmp_path
+    for name in set(sys.modules) - before:
+        if name.split(".")[0] in ("cwd_planner", "cwd_pkg"):
+            del sys.modules[name]
+
+
+def test_plugin_from_the_working_directory_leaves_sys_path_alone(in_empty_dir):
+    (in_empty_dir / "cwd_planner.py").write_text(textwrap.dedent(USER_MODULE))
+    path = list(sys.path)
+    sc = load_scenario("paper-ugv", [*SMALL, 'ugv.planner="cwd_planner:Pendulum"'])
+    factory = load_factory(sc)
+    assert sys.path == path
+    assert factory.__module__ == "cwd_planner"
+    assert Path(sys.modules["cwd_planner"].__file__) == in_empty_dir / "cwd_planner.py"
+
+
+def test_plugin_package_in_the_working_directory_imports_its_own_modules(in_empty_dir):
+    package = in_empty_dir / "cwd_pkg"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "walk.py").write_text(textwrap.dedent(USER_MODULE))
+    (package / "planners.py").write_text("from .walk import Pendulum\n")
+    path = list(sys.path)
+    sc = load_scenario("paper-ugv", [*SMALL, 'ugv.planner="cwd_pkg.planners:Pendulum"'])
+    agent = make_agent(build_team(sc), "ugv-0")
+    assert sys.path == path
+    assert type(agent).__module__ == "cwd_pkg.walk"
 
 
 def _cli(cwd: Path, *args: str) -> subprocess.CompletedProcess:
