@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from comms.messages import Envelope, encode
+from comms.messages import DEFAULT_MAX_BYTES, Envelope, encode
 
 LineOfSight = Callable[[tuple[int, int], tuple[int, int]], bool]
 
@@ -34,7 +34,7 @@ class RadioParams:
     line_of_sight: bool = False
     loss: float = 0.0
     seed: int = 0
-    max_message_bytes: int = 1 << 18
+    max_message_bytes: int = DEFAULT_MAX_BYTES
 
 
 @dataclass

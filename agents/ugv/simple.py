@@ -7,6 +7,8 @@ import numpy as np
 from comms.messages import Beacon, Command, Envelope, Observation, Telemetry
 from world.grid import DELTAS, apply_move
 
+BASELINES = ("random", "stay")  # the planner names of RandomWalkUGV and StayUGV
+
 
 class StayUGV:
     """Never moves; still beacons, so the radio has something to carry."""

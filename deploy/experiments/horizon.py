@@ -19,6 +19,7 @@ from collections import defaultdict
 from collections.abc import Mapping
 from pathlib import Path
 
+from agents.ugv.agent import PLANNERS
 from comms.messages import RunSpec
 from deploy.experiments import executor
 from deploy.experiments.executor import (
@@ -34,7 +35,6 @@ from deploy.runtime.spec import build_spec, install_spec
 from deploy.scenario.config import UGV_PLANNERS, Scenario, load_scenario, with_changes
 from deploy.scenario.plugins import is_plugin
 
-PLANNERS = ("vpm", "vpm-t", "vpm-o")
 TQS = (10, 15, 20, 25, 30)
 # The paper's Fig. 6, read off the published plot (shown beside ours in docs/results.md).
 PAPER = {

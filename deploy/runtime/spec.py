@@ -17,13 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from comms.messages import RunFile, RunSpec
-from deploy.scenario.config import (
-    Scenario,
-    build_map,
-    resolve_path,
-    scenario_from_dict,
-    scenario_to_dict,
-)
+from deploy.scenario.config import Scenario, resolve_path, scenario_from_dict, scenario_to_dict
+from deploy.scenario.team import build_map
 
 FILES_DIR = "files"  # under a host's run folder
 

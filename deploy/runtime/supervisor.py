@@ -45,7 +45,8 @@ from deploy.runtime.child import (
     agent_names,
     write_scenario,
 )
-from deploy.scenario.config import Scenario, build_map, start_positions
+from deploy.scenario.config import Scenario
+from deploy.scenario.team import build_map, start_positions
 
 STOP_GRACE_S = 3.0  # SIGTERM, then SIGKILL after this long
 # A child whose heartbeat (deploy.runtime.child) is older than this is hung or stopped (SIGSTOP, a

@@ -14,14 +14,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from world.grid import in_bounds
-from world.maps import MapError, load_map, random_free_cells, random_map
+from agents.uav.policies import POLICIES
+from agents.ugv.agent import PLANNERS as VPM_PLANNERS
+from agents.ugv.objective import MAX_TQ
+from agents.ugv.simple import BASELINES
+from comms.messages import DEFAULT_MAX_BYTES
 
 SCENARIO_DIR = Path(__file__).parent.parent / "scenarios"
-UGV_PLANNERS = ("vpm", "vpm-t", "vpm-o", "random", "stay")
-UAV_POLICIES = ("random", "lawnmower", "greedy", "ppo")
+UGV_PLANNERS = VPM_PLANNERS + BASELINES
 RADIO_MODELS = ("disk", "los")
 # Keys holding a path: relative to the scenario file's folder, or to the working directory for --set.
 _PATH_KEYS = frozenset({"map.file", "uav.checkpoint"})
@@ -242,7 +242,7 @@ class UAVConfig:
     speed: int = _key(6, _integer(1))  # cells per tick
     fov: int = _key(30, _integer(1))  # side of the square field of view, in cells
     comm_range: float = _key(15.0, _number(0.0))
-    policy: str = _key("greedy", _one_of(UAV_POLICIES))
+    policy: str = _key("greedy", _one_of(POLICIES))
     particles: int = _key(10, _integer(1))  # per UGV
     weight_gain: float = _key(1.0, _number(0.0))  # the paper's D
     heatmap_cell: int = _key(10, _integer(1))  # side of a coarse heatmap cell, in cells
@@ -256,7 +256,7 @@ class RadioConfig:
 
     model: str = _key("disk", _one_of(RADIO_MODELS))
     loss: float = _key(0.0, _number(0.0, hi=1.0))
-    max_message_bytes: int = _key(262144, _integer(1024))
+    max_message_bytes: int = _key(DEFAULT_MAX_BYTES, _integer(1024))
 
 
 @dataclass(frozen=True)
@@ -293,8 +293,10 @@ def _check_latency(lat: LatencyConfig, table: Mapping[str, Any]) -> None:
 def _check_ugv(ugv: UGVConfig, table: Mapping[str, Any]) -> None:
     if ugv.tq < ugv.tp:
         raise _Bad(f"expected an integer >= tp ({ugv.tp}), got {ugv.tq}", "tq")
-    if ugv.tq > 63:
-        raise _Bad(f"expected an integer <= 63 (the planner's tick masks), got {ugv.tq}", "tq")
+    if ugv.tq > MAX_TQ:
+        raise _Bad(
+            f"expected an integer <= {MAX_TQ} (the planner's tick masks), got {ugv.tq}", "tq"
+        )
     if ugv.start != "random" and len(ugv.start) != ugv.count:
         detail = f"expected {ugv.count} cells (one per UGV, ugv.count), got {len(ugv.start)}"
         raise _Bad(detail, "start")
@@ -465,7 +467,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: Path | None = None) -> S
 
 def with_changes(sc: Scenario, changes: Mapping[str, Any]) -> Scenario:
     """A validated copy of `sc` with dotted keys changed, e.g. {"ugv.tq": 20, "seed": 3}."""
-    label = _label(sc)
+    label = scenario_label(sc)
     data = scenario_to_dict(sc)
     for key, value in changes.items():
         _set_dotted(data, key, value, label)
@@ -504,66 +506,17 @@ def resolve_path(sc: Scenario, path: str) -> Path:
     return base / path
 
 
-def _label(sc: Scenario) -> str:
+def scenario_label(sc: Scenario) -> str:
+    """How messages name the scenario: its file's name, or `scenario NAME` for one built in code."""
     return sc.source.name if sc.source is not None else f"scenario {sc.name}"
 
 
-def build_map(sc: Scenario) -> np.ndarray:
-    """The scenario's occupancy grid (True = blocked): its map file, or a random map of its seed."""
-    if sc.map.file is not None:
-        return load_map(resolve_path(sc, sc.map.file))
-    m = sc.map
-    rng = np.random.default_rng([sc.seed, 0])
-    try:
-        return random_map(m.rows, m.cols, m.obstacles, m.obstacle_side, rng)
-    except MapError as e:
-        raise MapError(f"{_label(sc)}: map: {e}") from None
+def __getattr__(name: str):
+    # build_map and start_positions moved to deploy/scenario/team.py, which imports this module
+    # (hence the lazy look-up, not an import). deploy/cli.py, deploy/runtime/coordinator.py and
+    # deploy/output/render.py still import them from here; drop this once they import from team.
+    if name in ("build_map", "start_positions"):
+        from deploy.scenario import team
 
-
-def start_positions(
-    sc: Scenario, occupancy: np.ndarray
-) -> tuple[np.ndarray, tuple[int, int] | None]:
-    """UGV starts as a (count, 2) int64 array, and the UAV's start (None when it is disabled).
-
-    Random starts come from one generator seeded [seed, 1]: distinct free cells for the UGVs, then
-    any cell for the UAV (it flies above obstacles). Given starts are checked against the map.
-    """
-    rng = np.random.default_rng([sc.seed, 1])
-    ugvs = _ugv_starts(sc, occupancy, rng)
-    uav = _uav_start_cell(sc, occupancy.shape, rng) if sc.uav.enabled else None
-    return ugvs, uav
-
-
-def _ugv_starts(sc: Scenario, occupancy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    rows, cols = occupancy.shape
-    if sc.ugv.start != "random":
-        for i, (r, c) in enumerate(sc.ugv.start):
-            inside = in_bounds(occupancy.shape, r, c)
-            if not inside or occupancy[r, c]:
-                why = "blocked" if inside else "outside the map"
-                raise ScenarioError(
-                    f"{_label(sc)}: ugv.start[{i}]: expected a free cell of the {rows}x{cols} map, "
-                    f"got [{r}, {c}] ({why})"
-                )
-        return np.array(sc.ugv.start, dtype=np.int64).reshape(-1, 2)
-    free = int(np.count_nonzero(~occupancy))
-    if sc.ugv.count > free:
-        raise ScenarioError(
-            f"{_label(sc)}: ugv.count: expected at most the map's {free} free cells, got {sc.ugv.count}"
-        )
-    if sc.ugv.count == 0:
-        return np.zeros((0, 2), dtype=np.int64)
-    return random_free_cells(occupancy, sc.ugv.count, rng).astype(np.int64)
-
-
-def _uav_start_cell(
-    sc: Scenario, shape: tuple[int, int], rng: np.random.Generator
-) -> tuple[int, int]:
-    if sc.uav.start == "random":
-        return int(rng.integers(shape[0])), int(rng.integers(shape[1]))
-    r, c = sc.uav.start
-    if not in_bounds(shape, r, c):
-        raise ScenarioError(
-            f"{_label(sc)}: uav.start: expected a cell of the {shape[0]}x{shape[1]} map, got [{r}, {c}]"
-        )
-    return r, c
+        return getattr(team, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -14,10 +14,12 @@ import numpy as np
 
 from agents.base import UAV_NAME, Agent, UGVContext, ugv_index, ugv_name
 from comms.radio import RadioParams
-from deploy.scenario.config import Scenario, ScenarioError, build_map, resolve_path, start_positions
+from deploy.scenario.config import Scenario, ScenarioError, resolve_path, scenario_label
 from deploy.scenario.plugins import is_plugin, load_factory, source_prefix
+from world.grid import in_bounds
 from world.latency import LatencyParams
 from world.lockstep import Lockstep
+from world.maps import MapError, load_map, random_free_cells, random_map
 from world.sim import World, WorldParams
 from world.visibility import VisibilityTable
 
@@ -46,6 +48,67 @@ def build_team(sc: Scenario) -> Team:
     ugv_starts, uav_start = start_positions(sc, occupancy)
     table = VisibilityTable.build(occupancy, sc.ugv.vis_range)
     return Team(sc, occupancy, table, ugv_starts, uav_start)
+
+
+def build_map(sc: Scenario) -> np.ndarray:
+    """The scenario's occupancy grid (True = blocked): its map file, or a random map of its seed."""
+    if sc.map.file is not None:
+        return load_map(resolve_path(sc, sc.map.file))
+    m = sc.map
+    rng = np.random.default_rng([sc.seed, 0])
+    try:
+        return random_map(m.rows, m.cols, m.obstacles, m.obstacle_side, rng)
+    except MapError as e:
+        raise MapError(f"{scenario_label(sc)}: map: {e}") from None
+
+
+def start_positions(
+    sc: Scenario, occupancy: np.ndarray
+) -> tuple[np.ndarray, tuple[int, int] | None]:
+    """UGV starts as a (count, 2) int64 array, and the UAV's start (None when it is disabled).
+
+    Random starts come from one generator seeded [seed, 1]: distinct free cells for the UGVs, then
+    any cell for the UAV (it flies above obstacles). Given starts are checked against the map.
+    """
+    rng = np.random.default_rng([sc.seed, 1])
+    ugvs = _ugv_starts(sc, occupancy, rng)
+    uav = _uav_start_cell(sc, occupancy.shape, rng) if sc.uav.enabled else None
+    return ugvs, uav
+
+
+def _ugv_starts(sc: Scenario, occupancy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    rows, cols = occupancy.shape
+    if sc.ugv.start != "random":
+        for i, (r, c) in enumerate(sc.ugv.start):
+            inside = in_bounds(occupancy.shape, r, c)
+            if not inside or occupancy[r, c]:
+                why = "blocked" if inside else "outside the map"
+                raise ScenarioError(
+                    f"{scenario_label(sc)}: ugv.start[{i}]: expected a free cell of the {rows}x{cols} map, "
+                    f"got [{r}, {c}] ({why})"
+                )
+        return np.array(sc.ugv.start, dtype=np.int64).reshape(-1, 2)
+    free = int(np.count_nonzero(~occupancy))
+    if sc.ugv.count > free:
+        raise ScenarioError(
+            f"{scenario_label(sc)}: ugv.count: expected at most the map's {free} free cells, got {sc.ugv.count}"
+        )
+    if sc.ugv.count == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    return random_free_cells(occupancy, sc.ugv.count, rng).astype(np.int64)
+
+
+def _uav_start_cell(
+    sc: Scenario, shape: tuple[int, int], rng: np.random.Generator
+) -> tuple[int, int]:
+    if sc.uav.start == "random":
+        return int(rng.integers(shape[0])), int(rng.integers(shape[1]))
+    r, c = sc.uav.start
+    if not in_bounds(shape, r, c):
+        raise ScenarioError(
+            f"{scenario_label(sc)}: uav.start: expected a cell of the {shape[0]}x{shape[1]} map, got [{r}, {c}]"
+        )
+    return r, c
 
 
 def latency_params(sc: Scenario) -> LatencyParams:

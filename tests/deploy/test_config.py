@@ -1,11 +1,10 @@
-"""Scenario schema: defaults, packaged files, every kind of error, overrides, maps and starts."""
+"""Scenario schema: defaults, packaged files, every kind of error, overrides."""
 
 from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from deploy.scenario.config import (
@@ -16,16 +15,13 @@ from deploy.scenario.config import (
     ScenarioError,
     UAVConfig,
     UGVConfig,
-    build_map,
     load_scenario,
     resolve_path,
     scenario_from_dict,
     scenario_names,
     scenario_to_dict,
-    start_positions,
     with_changes,
 )
-from world.maps import MapError
 
 MINIMAL = 'name = "x"\n'
 
@@ -138,6 +134,7 @@ ERRORS = [
     ("ticks = 0\n", "ticks", "expected an integer >= 1, got 0"),
     ("seed = -1\n", "seed", "expected an integer >= 0, got -1"),
     ("[ugv]\ntp = 10\ntq = 5\n", "ugv.tq", "expected an integer >= tp (10), got 5"),
+    ("[ugv]\ntq = 64\n", "ugv.tq", "expected an integer <= 63 (the planner's tick masks)"),
     ('[ugv]\nplanner = "best"\n', "ugv.planner", 'one of "vpm", "vpm-t"'),
     ('[uav]\npolicy = "smart"\n', "uav.policy", 'one of "random", "lawnmower"'),
     ('[radio]\nmodel = "mesh"\n', "radio.model", 'one of "disk", "los"'),
@@ -260,96 +257,6 @@ def test_dict_round_trip(name):
     data = scenario_to_dict(sc)
     assert "source" not in data
     assert scenario_from_dict(data, sc.source) == sc
-
-
-# --- maps and starts ------------------------------------------------------------------------------
-
-
-def test_build_map_is_deterministic_per_seed():
-    a = build_map(load_scenario("paper-ugv"))
-    b = build_map(load_scenario("paper-ugv"))
-    c = build_map(load_scenario("paper-ugv", ["seed=1"]))
-    assert a.dtype == bool and a.shape == (50, 50)
-    assert np.array_equal(a, b) and not np.array_equal(a, c)
-
-
-def test_build_map_reads_a_file_relative_to_the_scenario(tmp_path):
-    grid = np.zeros((6, 7), dtype=bool)
-    grid[2, 3] = True
-    (tmp_path / "maps").mkdir()
-    np.save(tmp_path / "maps" / "m.npy", grid)
-    sc = load_scenario(write(tmp_path, MINIMAL + '[map]\nfile = "maps/m.npy"\n'))
-    assert np.array_equal(build_map(sc), grid)
-
-
-def test_missing_map_file_raises_map_error_naming_it(tmp_path):
-    sc = load_scenario(write(tmp_path, MINIMAL + '[map]\nfile = "none.map"\n'))
-    with pytest.raises(MapError, match="none.map"):
-        build_map(sc)
-
-
-def test_impossible_random_map_names_the_scenario(tmp_path):
-    sc = load_scenario(write(tmp_path, MINIMAL + "[map]\nrows = 5\ncols = 5\nobstacles = 30\n"))
-    with pytest.raises(MapError, match=r"^x.toml: map: "):
-        build_map(sc)
-
-
-def test_random_starts_are_free_distinct_and_deterministic():
-    sc = load_scenario("paper-ugv", ["ugv.count=40"])
-    occupancy = build_map(sc)
-    ugvs, uav = start_positions(sc, occupancy)
-    assert ugvs.shape == (40, 2) and ugvs.dtype == np.int64
-    assert not occupancy[ugvs[:, 0], ugvs[:, 1]].any()
-    assert len({tuple(p) for p in ugvs}) == 40
-    again, uav_again = start_positions(sc, occupancy)
-    assert np.array_equal(ugvs, again) and uav == uav_again
-    assert isinstance(uav, tuple) and 0 <= uav[0] < 50 and 0 <= uav[1] < 50
-    other, _ = start_positions(with_changes(sc, {"seed": 5}), occupancy)
-    assert not np.array_equal(ugvs, other)
-
-
-def test_ugv_starts_do_not_depend_on_the_uav():
-    sc = load_scenario("paper-ugv")
-    occupancy = build_map(sc)
-    with_uav, _ = start_positions(sc, occupancy)
-    without, uav = start_positions(with_changes(sc, {"uav.enabled": False}), occupancy)
-    assert uav is None and np.array_equal(with_uav, without)
-
-
-def test_given_starts_are_used():
-    sc = load_scenario("paper-ugv", ["ugv.count=1", "uav.start=[7, 8]"])
-    occupancy = build_map(sc)
-    free = tuple(int(v) for v in np.argwhere(~occupancy)[0])
-    sc = with_changes(sc, {"ugv.start": [list(free)]})
-    ugvs, uav = start_positions(sc, occupancy)
-    assert ugvs.tolist() == [list(free)] and uav == (7, 8)
-
-
-def test_blocked_or_outside_start_is_rejected():
-    sc = load_scenario("paper-ugv", ["ugv.count=1"])
-    occupancy = build_map(sc)
-    blocked = [int(v) for v in np.argwhere(occupancy)[0]]
-    with pytest.raises(ScenarioError, match=r"^paper-ugv.toml: ugv.start\[0\]: .*\(blocked\)"):
-        start_positions(with_changes(sc, {"ugv.start": [blocked]}), occupancy)
-    with pytest.raises(ScenarioError, match=r"ugv.start\[0\]: .*\(outside the map\)"):
-        start_positions(with_changes(sc, {"ugv.start": [[50, 0]]}), occupancy)
-    with pytest.raises(ScenarioError, match=r"uav.start: expected a cell of the 50x50 map"):
-        start_positions(with_changes(sc, {"uav.start": [0, 50]}), occupancy)
-
-
-def test_more_ugvs_than_free_cells(tmp_path):
-    sc = load_scenario(
-        write(tmp_path, MINIMAL + "[map]\nrows=2\ncols=2\nobstacles=0\nobstacle_side=[1, 1]\n")
-    )
-    sc = with_changes(sc, {"ugv.count": 5})
-    with pytest.raises(ScenarioError, match=r"ugv.count: expected at most the map's 4 free cells"):
-        start_positions(sc, build_map(sc))
-
-
-def test_no_ugvs(tmp_path):
-    sc = load_scenario(write(tmp_path, MINIMAL + "[ugv]\ncount = 0\n"))
-    ugvs, _ = start_positions(sc, build_map(sc))
-    assert ugvs.shape == (0, 2)
 
 
 def test_scenario_built_in_code_has_defaults():

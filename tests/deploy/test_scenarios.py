@@ -10,7 +10,8 @@ import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-from deploy.scenario.config import SCENARIO_DIR, build_map, load_scenario, start_positions  # noqa: E402
+from deploy.scenario.config import SCENARIO_DIR, load_scenario  # noqa: E402
+from deploy.scenario.team import build_map, start_positions  # noqa: E402
 
 SCENARIO_FILES = sorted(SCENARIO_DIR.glob("*.toml"))
 SMALL_CELLS = 100 * 100  # render only maps up to this size, to keep the suite quick

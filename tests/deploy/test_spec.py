@@ -13,8 +13,8 @@ from comms.messages import RunFile, decode, encode
 from comms.session import free_port, loopback_endpoint, open_client, open_host_router, open_router
 from comms.transport import SPEC_MAX_BYTES, SpecError, SpecServer, fetch_spec
 from deploy.runtime.spec import SpecMismatch, build_spec, check_spec, install_spec
-from deploy.scenario.config import build_map, load_scenario
-from deploy.scenario.team import build_team
+from deploy.scenario.config import load_scenario
+from deploy.scenario.team import build_map, build_team
 
 
 def test_random_map_spec_rebuilds_the_same_team(tmp_path):
