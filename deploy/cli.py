@@ -15,14 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.scenario.config import (
-    Scenario,
-    ScenarioError,
-    build_map,
-    load_scenario,
-    resolve_path,
-    start_positions,
-)
+from deploy.scenario.config import Scenario, ScenarioError, load_scenario, resolve_path
 from deploy.scenario.plugins import is_plugin, load_factory
 from world.maps import MapError
 
@@ -69,6 +62,8 @@ def _check_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _check(args: argparse.Namespace) -> int:
+    from deploy.scenario.team import build_map, start_positions
+
     sc = _load(args)
     occupancy = build_map(sc)
     start_positions(sc, occupancy)  # validates given starts against the map
@@ -459,6 +454,7 @@ def _host_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _host(args: argparse.Namespace) -> int:
+    from comms.session import EndpointError
     from deploy.runtime.certs import CertError
     from deploy.runtime.host import HostError, HostParams, SupervisorError, parse_agents, run_host
 
@@ -477,8 +473,11 @@ def _host(args: argparse.Namespace) -> int:
     except CertError as e:
         print(f"vpm: error: --secure: {e}", file=sys.stderr)
         return 2
-    except ValueError as e:
+    except EndpointError as e:
         print(f"vpm: error: --connect: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:  # a bad value no option names: say what it is
+        print(f"vpm: error: {type(e).__name__}: {e}", file=sys.stderr)
         return 2
     except HostError as e:
         print(f"vpm: error: {e}", file=sys.stderr)

@@ -12,7 +12,8 @@ from matplotlib.colors import LinearSegmentedColormap
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
-from deploy.scenario.config import Scenario, build_map, start_positions
+from deploy.scenario.config import Scenario
+from deploy.scenario.team import build_map, start_positions
 from world.fov import fov_bounds
 from world.visibility import visible_mask
 

@@ -47,7 +47,8 @@ from deploy.runtime.child import (
     start_child,
 )
 from deploy.runtime.summary import make_summary, write_summary
-from deploy.scenario.config import Scenario, build_map
+from deploy.scenario.config import Scenario
+from deploy.scenario.team import build_map
 
 RECORDER_NICENESS = 10
 # What the world and the agents send is taken out of Zenoh's queues at every look (at most

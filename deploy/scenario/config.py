@@ -510,13 +510,3 @@ def scenario_label(sc: Scenario) -> str:
     """How messages name the scenario: its file's name, or `scenario NAME` for one built in code."""
     return sc.source.name if sc.source is not None else f"scenario {sc.name}"
 
-
-def __getattr__(name: str):
-    # build_map and start_positions moved to deploy/scenario/team.py, which imports this module
-    # (hence the lazy look-up, not an import). deploy/cli.py, deploy/runtime/coordinator.py and
-    # deploy/output/render.py still import them from here; drop this once they import from team.
-    if name in ("build_map", "start_positions"):
-        from deploy.scenario import team
-
-        return getattr(team, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -105,13 +105,3 @@ def test_no_ugvs(tmp_path):
     sc = load_scenario(write(tmp_path, MINIMAL + "[ugv]\ncount = 0\n"))
     ugvs, _ = start_positions(sc, build_map(sc))
     assert ugvs.shape == (0, 2)
-
-
-def test_config_still_lends_them_to_the_modules_not_yet_moved():
-    # deploy/cli.py, deploy/runtime/coordinator.py and deploy/output/render.py import them from
-    # deploy.scenario.config until they import from team; both names are the same functions.
-    from deploy.scenario import config, team
-
-    assert config.build_map is team.build_map and config.start_positions is team.start_positions
-    with pytest.raises(AttributeError):
-        config.no_such_name  # noqa: B018
