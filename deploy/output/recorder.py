@@ -27,16 +27,16 @@ LINK_COLOUR = (255, 255, 255)
 # Every series (under metrics/) and its legend, with its unit. Radio counts are per tick (the
 # report's totals since the start, differenced), so one busy tick cannot flatten the others.
 RADIO = ("sent", "delivered", "dropped_range", "dropped_other")
-METRIC_LABELS = (
-    ("avg_latency", "average latency (0 to l_max)"),
-    ("belief_error", "UGVs' position belief error (cells)"),
-    ("uav_belief_error", "UAV's position belief error (cells)"),
-    ("radio/sent", "radio messages sent (per tick)"),
-    ("radio/delivered", "radio messages delivered (per tick)"),
-    ("radio/dropped_range", "radio messages dropped, out of range (per tick)"),
-    ("radio/dropped_other", "radio messages dropped, other (per tick)"),
-    ("planning/max_ms", "planning time, max over agents (ms)"),
-    ("planning/mean_ms", "planning time, mean over agents (ms)"),
+METRIC_LABELS = (  # (series, legend, colour): plots that share a view get distinct colours
+    ("avg_latency", "average latency (0 to l_max)", (30, 160, 60)),
+    ("belief_error", "UGVs' position belief error (cells)", UGV_COLOUR),
+    ("uav_belief_error", "UAV's position belief error (cells)", UAV_COLOUR),
+    ("radio/sent", "radio messages sent (per tick)", (120, 120, 120)),
+    ("radio/delivered", "radio messages delivered (per tick)", (30, 160, 60)),
+    ("radio/dropped_range", "radio messages dropped, out of range (per tick)", (220, 50, 50)),
+    ("radio/dropped_other", "radio messages dropped, other (per tick)", (160, 60, 200)),
+    ("planning/max_ms", "planning time, max over agents (ms)", (220, 50, 50)),
+    ("planning/mean_ms", "planning time, mean over agents (ms)", (40, 90, 255)),
 )
 
 
@@ -188,12 +188,14 @@ class Recorder:
             uav.fov if uav else None,
             uav.heatmap_cell if uav else 10,
             l_max=sc.latency.l_max,
+            trail_ticks=sc.record.trail_ticks,
         )
 
     def _styles(self) -> list[tuple[str, object]]:
         """(entity, archetype with its styling only) of every entity a tick may show."""
         styles: list[tuple[str, object]] = [
-            (f"metrics/{name}", rr.SeriesLines(names=label)) for name, label in METRIC_LABELS
+            (f"metrics/{name}", rr.SeriesLines(names=label, colors=colour))
+            for name, label, colour in METRIC_LABELS
         ]
         for index in (i for i in map(ugv_index, self.names) if i is not None):
             base = f"ugv/{index}"

@@ -260,6 +260,13 @@ class RadioConfig:
 
 
 @dataclass(frozen=True)
+class RecordConfig:
+    """[record]: what the recording shows (not what the run does)."""
+
+    trail_ticks: int = _key(50, _integer(0))  # cells of each robot's trail; 0: no trails
+
+
+@dataclass(frozen=True)
 class Scenario:
     """One experiment setup: a map, a team, their planners and the radio, for `ticks` ticks."""
 
@@ -271,6 +278,7 @@ class Scenario:
     ugv: UGVConfig = _section(UGVConfig)
     uav: UAVConfig = _section(UAVConfig)
     radio: RadioConfig = _section(RadioConfig)
+    record: RecordConfig = _section(RecordConfig)
     source: Path | None = None  # the file it came from; not a TOML key
 
 

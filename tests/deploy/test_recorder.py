@@ -161,3 +161,26 @@ def test_replay_compares_two_runs(tmp_path):
     assert main(["replay", rrds[0], "--save", str(target)]) == 2
     (tmp_path / "b" / "summary.json").unlink()
     assert main(["replay", *rrds, "--save", str(target)]) == 2
+
+
+def test_trail_length_is_a_setting(tmp_path):
+    from deploy.scenario.config import load_scenario
+
+    assert load_scenario("paper-ugv", ["record.trail_ticks=7"]).record.trail_ticks == 7
+    occupancy = np.zeros((6, 6), bool)
+    counts = {}
+    for trail in (0, 2):
+        rec = Recorder(tmp_path / f"t{trail}.rrd", "r", occupancy, ["ugv-0"], 2.0, None,
+                       trail_ticks=trail)  # fmt: skip
+        for tick in range(1, 5):
+            rec.log_tick(_report(tick, [[0, tick], [5, 5]]))
+        assert all(len(t) <= trail for t in rec._trails.values())
+        rec.close()
+        listing = _rrd("print", "-v", tmp_path / f"t{trail}.rrd")
+        column = "- /ugv/0/trail - data columns: [/ugv/0/trail@LineStrips2D:strips"
+        counts[trail] = sum(
+            int(line.split(" with ")[1].split()[0])
+            for line in listing.splitlines()
+            if column in line
+        )
+    assert counts == {0: 0, 2: 4}
