@@ -111,6 +111,13 @@ class ProcessGroup:
         self.instance = ""  # this start of the run; agents' checkpoints carry it
         self.resumes = 0  # how many times the run was resumed (vpm run --resume)
 
+    def numba_threads(self) -> int:
+        """Threads for each child's numba `prange` loops: the host's cores shared among the
+        processes it runs, at least one. Every child with a thread per core oversubscribed the
+        cores many times over (results do not depend on the thread count)."""
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        return max(1, (cores or 1) // max(1, len(self.children)))
+
     def _heartbeat(self, child: Child) -> Path:
         return self.logs / f"{child.name}.heartbeat"
 
@@ -122,6 +129,7 @@ class ProcessGroup:
         child.started_at = time.monotonic()
         # Eight processes import the same modules: let the first compile them for the others.
         env.pop("PYTHONDONTWRITEBYTECODE", None)
+        env.setdefault("NUMBA_NUM_THREADS", str(self.numba_threads()))
         out = open(child.log_path, "ab") if child.log_path else None  # noqa: SIM115
         try:
             child.proc = subprocess.Popen(
