@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import inspect
+import os
 import subprocess
 import sys
 import tempfile
@@ -184,6 +185,19 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         help="the world server's endpoint (default tcp/127.0.0.1:<a free port>)",
     )
+    live = parser.add_mutually_exclusive_group()
+    live.add_argument(
+        "--view",
+        action="store_true",
+        help="watch the run live: open a Rerun viewer and stream the recording to it (run.rrd "
+        "is written as well)",
+    )
+    live.add_argument(
+        "--connect",
+        metavar="URL",
+        help="stream the recording live to a Rerun viewer already open at this gRPC URL, e.g. "
+        "rerun+http://127.0.0.1:9876/proxy",
+    )
     parser.add_argument(
         "--resume",
         metavar="DIR",
@@ -223,6 +237,7 @@ def _resume(args: argparse.Namespace) -> int:
         ("SCENARIO", args.scenario != DEFAULT_SCENARIO), ("--set", args.set), ("--ticks", args.ticks),
         ("--seed", args.seed), ("--inprocess", args.inprocess), ("--listen", args.listen),
         ("--rate", args.rate), ("--secure", args.secure), ("--out", args.out),
+        ("--view", args.view), ("--connect", args.connect),
     ) if on]  # fmt: skip
     if given:
         print(f"vpm: error: --resume goes on with the run's own settings; drop {', '.join(given)}",
@@ -244,17 +259,56 @@ def _resume(args: argparse.Namespace) -> int:
     return 0
 
 
+def _live_url(args: argparse.Namespace) -> str | None:
+    """The gRPC URL of the viewer to stream to: --connect's, or a viewer --view opens now.
+    Raises SystemExit(2) with one line when no viewer can be opened."""
+    if args.connect:
+        return args.connect
+    if not args.view:
+        return None
+    from comms.session import free_port
+    from deploy.output.net import rerun_binary
+
+    viewer = rerun_binary()
+    if viewer is None:
+        print("vpm: error: --view: the rerun viewer is not installed", file=sys.stderr)
+        raise SystemExit(2)
+    if sys.platform.startswith("linux") and not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    ):
+        print(
+            "vpm: error: --view: no display here; open a viewer elsewhere and pass --connect "
+            "URL, or `vpm replay --web` the run afterwards",
+            file=sys.stderr,
+        )
+        raise SystemExit(2)
+    port = free_port()
+    # Detached: the viewer stays open after the run, for the user to look around.
+    subprocess.Popen(
+        [viewer, "--port", str(port)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+        env={**os.environ, "RERUN_ANALYTICS": "0"},
+    )
+    return f"rerun+http://127.0.0.1:{port}/proxy"
+
+
 def _run(args: argparse.Namespace) -> int:
     if args.resume is not None:
         return _resume(args)
     sc = _run_scenario(args)
     out = _out_dir(args, sc)
     progress = not args.no_progress
+    live = _live_url(args)
+    if live:
+        print(f"vpm: streaming the recording to {live}", flush=True)
     if args.inprocess:
         from deploy.runtime.local import run_inprocess
 
         print(f"vpm: running {sc.name} (seed {sc.seed}, {sc.ticks} ticks) in-process", flush=True)
-        summary = run_inprocess(sc, out, progress=progress)
+        summary = run_inprocess(sc, out, progress=progress, live=live)
     else:
         from deploy.runtime.distributed import default_endpoint
 
@@ -268,14 +322,16 @@ def _run(args: argparse.Namespace) -> int:
             f"world server listening on {endpoint}",
             flush=True,
         )
-        summary, code = _distributed(sc, out, endpoint, args, progress, local_agents=None)
+        summary, code = _distributed(
+            sc, out, endpoint, args, progress, local_agents=None, live=live
+        )
         if summary is None:
             return code
     _report(summary, out)
     return 0
 
 
-def _distributed(sc, out, endpoint, args, progress, local_agents, start_timeout_s=180.0):
+def _distributed(sc, out, endpoint, args, progress, local_agents, start_timeout_s=180.0, live=None):
     """run_distributed with the CLI's error handling: (summary, 0), or (None, exit code)."""
     from comms.session import EndpointError
     from deploy.runtime.certs import CertError
@@ -293,6 +349,7 @@ def _distributed(sc, out, endpoint, args, progress, local_agents, start_timeout_
             start_timeout_s=start_timeout_s,
             secure=args.secure,
             on_fault=args.on_fault,
+            live=live,
         )
     except (ScenarioError, MapError):
         raise  # one line and exit code 2, from main()

@@ -134,10 +134,13 @@ class Recorder:
         heatmap_cell: int = 10,
         l_max: float = 1.0,
         trail_ticks: int = TRAIL_TICKS,
+        live: str | None = None,
     ) -> None:
         """`l_max` fixes the latency plot's axis; `trail_ticks` is how many of its last cells
-        a robot's trail shows (0: no trails)."""
+        a robot's trail shows (0: no trails); `live` is a viewer's gRPC URL
+        (`rerun+http://HOST:PORT/proxy`) that gets everything the file gets, as it is logged."""
         self.path = Path(path)
+        self.live = live
         self.trail_ticks = trail_ticks
         self.occupancy = occupancy
         self.names = list(names)
@@ -149,7 +152,7 @@ class Recorder:
         self._last: dict[str, bytes] = {}  # what each entity showed when last logged
         self._radio: list[int] | None = None  # the radio totals of the last report logged
         self.rec = rr.RecordingStream("vpm", recording_id=run_id)
-        self.rec.save(str(self.path))
+        self._sink(self.path)
         self.rec.send_blueprint(blueprint(l_max))
         self._log_static()
 
@@ -162,8 +165,15 @@ class Recorder:
         a new RecordingStream per segment kept about 3 MB of the last one alive, each time."""
         self.rec.flush()
         self.path = Path(path)
-        self.rec.save(str(self.path))
+        self._sink(self.path)
         self._log_static()
+
+    def _sink(self, path: Path) -> None:
+        """Write to the file at `path` (and stream to the live viewer, if any)."""
+        if self.live is None:
+            self.rec.save(str(path))
+        else:
+            self.rec.set_sinks(rr.FileSink(str(path)), rr.GrpcSink(self.live))
 
     def follow(self, report: TickReport | None) -> None:
         """Go on after `report`, recorded before (by a coordinator that was restarted): the
@@ -176,7 +186,9 @@ class Recorder:
         self.rec.flush()
 
     @classmethod
-    def for_scenario(cls, path: str | Path, run_id: str, sc, occupancy: np.ndarray, names):
+    def for_scenario(
+        cls, path: str | Path, run_id: str, sc, occupancy: np.ndarray, names, live=None
+    ):
         """The recorder of a run of scenario `sc` (both runners build it the same way)."""
         uav = sc.uav if sc.uav.enabled else None
         return cls(
@@ -189,6 +201,7 @@ class Recorder:
             uav.heatmap_cell if uav else 10,
             l_max=sc.latency.l_max,
             trail_ticks=sc.record.trail_ticks,
+            live=live,
         )
 
     def _styles(self) -> list[tuple[str, object]]:

@@ -120,7 +120,9 @@ class Coordinator:
     the coordinator's memory does not grow with the length of the run. Started again after a
     crash, it goes on from its sealed segments."""
 
-    def __init__(self, sc: Scenario, session, keys: Keys, out_dir: Path, run_id: str) -> None:
+    def __init__(
+        self, sc: Scenario, session, keys: Keys, out_dir: Path, run_id: str, live: str | None = None
+    ) -> None:
         occupancy = build_map(sc)  # the recorder needs the map only, not the visibility table
         self.sc = sc
         self.names = agent_names(sc)
@@ -156,6 +158,7 @@ class Coordinator:
                 sc,
                 occupancy,
                 self.names,
+                live,
             )
             self.recorder.follow(self._recorded)
         self._keys = keys
@@ -392,6 +395,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--t0", type=float, default=None, help="time.time() the run started")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--live", metavar="URL", help="also stream to the viewer at this gRPC URL")
     args = parser.parse_args(argv)
     start_child("coordinator")
     # Recording is off the lockstep's critical path: let the world and the agents go first, and
@@ -401,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
     sc = read_scenario(args.scenario)
     secure = credentials(args, COORDINATOR)
     with open_client(args.endpoint, CONNECT_TIMEOUT_MS, secure) as session:
-        coord = Coordinator(sc, session, Keys(args.run), args.out, args.run)
+        coord = Coordinator(sc, session, Keys(args.run), args.out, args.run, args.live)
         log.info("up: recording to %s", args.out / "run.rrd")
         bar = tqdm(
             total=sc.ticks,

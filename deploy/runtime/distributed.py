@@ -58,13 +58,15 @@ def run_distributed(
     start_timeout_s: float = 180.0,
     secure: Path | None = None,
     on_fault: str = "wait",
+    live: str | None = None,
 ) -> dict:
     """Run `sc` as one process per agent plus world server and coordinator; returns the summary.
 
     `listen` is the world server's endpoint (default: loopback, a free port); `rate` caps ticks a
     second; `local_agents` are the agents to run here (default all; the others must join from
     hosts within `start_timeout_s`); `secure` is the run's certificates folder (mutual TLS and
-    access control on every link); `on_fault` is the world's fault policy. Writes DIR/run.rrd,
+    access control on every link); `on_fault` is the world's fault policy; `live` is
+    a viewer's gRPC URL the recording is streamed to as well. Writes DIR/run.rrd,
     DIR/summary.json, DIR/processes.json and DIR/logs/. Raises SupervisorError when the run cannot
     be carried out; before anything starts, EndpointError for a `listen` that is no endpoint and
     CertError for credentials that cannot work.
@@ -82,6 +84,7 @@ def run_distributed(
         start_timeout_s=start_timeout_s,
         secure=secure,
         on_fault=on_fault,
+        live=live,
     )
     supervisor = Supervisor(
         sc, Path(out_dir), endpoint, run_id(sc, "distributed"), params, local_agents

@@ -23,9 +23,14 @@ def run_id(sc: Scenario, mode: str) -> str:
 
 
 def run_inprocess(
-    sc: Scenario, out_dir: str | Path | None = None, progress: bool = True, record: bool = True
+    sc: Scenario,
+    out_dir: str | Path | None = None,
+    progress: bool = True,
+    record: bool = True,
+    live: str | None = None,
 ) -> dict:
-    """Run a scenario to the end in this process; write run.rrd and summary.json to `out_dir`."""
+    """Run a scenario to the end in this process; write run.rrd and summary.json to `out_dir`
+    (and stream the recording to the viewer at gRPC URL `live`, if given)."""
     t0 = time.perf_counter()
     team = build_team(sc)
     lock = make_lockstep(team)
@@ -41,6 +46,7 @@ def run_inprocess(
                 sc,
                 team.occupancy,
                 lock.names,
+                live,
             )
     per_tick: list[float] = []
     report = None

@@ -72,6 +72,7 @@ class SupervisorParams:
     progress: bool = True
     secure: Path | None = None  # the run's certificates: every session uses mutual TLS
     on_fault: str = "wait"  # the world's fault policy: "wait" (pause the clock) or "skip"
+    live: str | None = None  # a viewer's gRPC URL the coordinator streams the recording to
 
 
 @dataclass
@@ -285,6 +286,8 @@ class Supervisor(ProcessGroup):
         coord_args = ["--out", str(self.out), "--t0", repr(t0)]
         if not p.progress:
             coord_args.append("--no-progress")
+        if p.live:
+            coord_args += ["--live", p.live]
         # With a progress bar the coordinator writes to this terminal; else to its log.
         coord_log = None if p.progress else self.logs / "coordinator.log"
         self.children["coordinator"] = Child(
