@@ -20,6 +20,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "uav": ("deploy.bench.uav", "bench_uav"),
     "transport": ("deploy.bench.transport", "bench_transport"),
     "soak": ("deploy.bench.soak", "bench_soak"),
+    "scale": ("deploy.bench.scale", "bench_scale"),
 }
 
 
