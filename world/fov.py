@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from world.grid import DELTAS
 
@@ -15,9 +16,24 @@ def fov_bounds(
     The square has side `fov` cells and starts `fov // 2` cells before the UAV's cell, so for an
     odd side it is centred on the UAV and for an even side the UAV is just below and right of centre.
     """
+    box = np.empty(4, dtype=np.int64)
+    fov_box(center[0], center[1], fov, shape[0], shape[1], box)
+    return int(box[0]), int(box[1]), int(box[2]), int(box[3])
+
+
+@njit(cache=True)
+def fov_box(row, col, fov, rows, cols, box):
+    """`fov_bounds` for kernels: writes (row0, row1, col0, col1) into `box`."""
     half = fov // 2
-    r0, c0 = center[0] - half, center[1] - half
-    return max(r0, 0), min(r0 + fov, shape[0]), max(c0, 0), min(c0 + fov, shape[1])
+    box[0], box[1] = max(row - half, 0), min(row - half + fov, rows)
+    box[2], box[3] = max(col - half, 0), min(col - half + fov, cols)
+
+
+@njit(cache=True)
+def uav_step_kernel(position, move, speed, deltas, rows, cols):
+    """`uav_step` for kernels, in place on a (2,) position array."""
+    position[0] = min(max(position[0] + deltas[move, 0] * speed, 0), rows - 1)
+    position[1] = min(max(position[1] + deltas[move, 1] * speed, 0), cols - 1)
 
 
 def in_fov(points: np.ndarray, center: tuple[int, int], fov: int) -> np.ndarray:
@@ -32,7 +48,6 @@ def uav_step(
     position: tuple[int, int], move: int, speed: int, shape: tuple[int, int]
 ) -> tuple[int, int]:
     """The UAV flies `speed` cells in a direction over obstacles, stopping at the map edge."""
-    dr, dc = DELTAS[move]
-    row = min(max(position[0] + int(dr) * speed, 0), shape[0] - 1)
-    col = min(max(position[1] + int(dc) * speed, 0), shape[1] - 1)
-    return row, col
+    at = np.array(position, dtype=np.int64)
+    uav_step_kernel(at, move, speed, DELTAS, shape[0], shape[1])
+    return int(at[0]), int(at[1])

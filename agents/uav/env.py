@@ -24,6 +24,7 @@ from numba import njit
 from agents.uav.lpf import N_MOVES, LPFConfig, motion_kernel, resample_kernel, update_latency_kernel
 from agents.uav.observation import N_CHANNELS, UAVState, egocentric_kernel, heat_norm
 from world.errors import ParamError
+from world.fov import fov_box, uav_step_kernel
 from world.grid import DELTAS, free_cells
 from world.maps import random_free_cells, random_map
 
@@ -103,16 +104,9 @@ def make_config(config: UAVSearchConfig | None = None, **overrides) -> UAVSearch
 
 
 @njit(cache=True)
-def _fov_box(uav, fov, rows, cols, box):
-    half = fov // 2
-    box[0], box[1] = max(uav[0] - half, 0), min(uav[0] - half + fov, rows)
-    box[2], box[3] = max(uav[1] - half, 0), min(uav[1] - half + fov, cols)
-
-
-@njit(cache=True)
 def _measure(uav, ugv, particles, free, fov, rows, cols, pick, exits, scatter, detected, box):
     """measurement + resample for one world: which UGVs the FOV holds; negative information."""
-    _fov_box(uav, fov, rows, cols, box)
+    fov_box(uav[0], uav[1], fov, rows, cols, box)
     for r in range(ugv.shape[0]):
         detected[r] = box[0] <= ugv[r, 0] < box[1] and box[2] <= ugv[r, 1] < box[3]
     resample_kernel(particles, detected, ugv, box, pick, exits, free, scatter)
@@ -146,8 +140,7 @@ def _step_batch(
     n_points = particles.shape[1] * particles.shape[2]
     for i in range(occ.shape[0]):
         m = actions[i] + 1
-        uav[i, 0] = min(max(uav[i, 0] + deltas[m, 0] * speed, 0), rows - 1)
-        uav[i, 1] = min(max(uav[i, 1] + deltas[m, 1] * speed, 0), cols - 1)
+        uav_step_kernel(uav[i], m, speed, deltas, rows, cols)
         motion_kernel(occ[i], ugv[i], ugv_moves[i], deltas)
         motion_kernel(
             occ[i], particles[i].reshape(n_points, 2), moves[i].reshape(n_points, -1), deltas
