@@ -16,6 +16,8 @@ from pathlib import Path
 
 import rerun as rr
 
+from deploy.output.layout import blueprint
+
 
 def rerun_binary() -> str | None:
     """The `rerun` viewer that came with the rerun-sdk package (next to this Python), or on PATH."""
@@ -27,8 +29,6 @@ class NetRecording:
     """`metrics/net/<host>/bytes_sent` and `.../bytes_received`: bytes in each tick."""
 
     def __init__(self, path: str | Path, run_id: str, hosts: list[str], l_max: float = 1.0) -> None:
-        from deploy.output.recorder import blueprint
-
         self.path = Path(path)
         self.rec = rr.RecordingStream("vpm", recording_id=run_id)
         self.rec.save(str(self.path))

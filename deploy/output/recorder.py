@@ -1,6 +1,6 @@
-"""Records a run into a Rerun `.rrd` (layout: docs/design.md, Recording layout). With
-deploy/output/net.py the only module that imports rerun (the coordinator and the in-process runner
-use it through this one); it takes reports and telemetry and logs them, nothing more."""
+"""Records a run into a Rerun `.rrd` (layout: docs/design.md, Recording layout). The runners (the
+coordinator, the in-process loop) reach Rerun only through this module; it takes reports and
+telemetry and logs them, nothing more. The default blueprint is in deploy/output/layout.py."""
 
 from __future__ import annotations
 
@@ -16,7 +16,8 @@ from comms.messages import Telemetry, TickReport
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 import rerun as rr  # noqa: E402  (after the analytics opt-out)
-import rerun.blueprint as rrb  # noqa: E402
+
+from deploy.output.layout import blueprint  # noqa: E402
 
 UGV_COLOUR = (40, 90, 255)
 UAV_COLOUR = (255, 200, 0)
@@ -38,45 +39,7 @@ METRIC_LABELS = (  # (series, legend, colour): plots that share a view get disti
     ("planning/max_ms", "planning time, max over agents (ms)", (220, 50, 50)),
     ("planning/mean_ms", "planning time, mean over agents (ms)", (40, 90, 255)),
 )
-
-
-def blueprint(l_max: float = 1.0, hosts: Sequence[str] = ()) -> rrb.Blueprint:
-    """The default layout: the map big on the left; beside it the headline, average latency on a
-    fixed 0..l_max axis, above tabs of one plot per quantity (and per-host network bytes, for an
-    emulated run on `hosts`)."""
-    tabs = [
-        rrb.TimeSeriesView(
-            name="belief error (cells)",
-            origin="/metrics",
-            contents=["/metrics/belief_error", "/metrics/uav_belief_error"],
-        ),
-        rrb.TimeSeriesView(name="radio (messages per tick)", origin="/metrics/radio"),
-        rrb.TimeSeriesView(name="planning time (ms)", origin="/metrics/planning"),
-    ]
-    if hosts:
-        tabs.append(rrb.TimeSeriesView(name="network (bytes per tick)", origin="/metrics/net"))
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial2DView(
-                name="map",
-                origin="/",
-                contents=["/world/**", "/ugv/**", "/uav/**", "/comms/**"],
-            ),
-            rrb.Vertical(
-                rrb.TimeSeriesView(
-                    name="average latency",
-                    origin="/metrics/avg_latency",
-                    axis_y=rrb.ScalarAxis(range=(0.0, l_max), zoom_lock=True),
-                ),
-                rrb.Tabs(*tabs, name="per quantity"),
-            ),
-            column_shares=[3, 2],
-        ),
-        collapse_panels=True,
-    )
-
-
-TRAIL_TICKS = 50
+TRAIL_TICKS = 50  # the default of record.trail_ticks
 
 
 def latency_image(latency_q: np.ndarray, occupancy: np.ndarray) -> np.ndarray:

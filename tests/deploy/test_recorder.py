@@ -90,7 +90,7 @@ def _views(container) -> list:
 
 
 def test_default_blueprint_has_one_plot_per_quantity():
-    from deploy.output.recorder import blueprint
+    from deploy.output.layout import blueprint
 
     root = blueprint(l_max=2.0).root_container
     views = {v.name: v for v in _views(root)}

@@ -148,6 +148,9 @@ class _Recorder:
     def log_tick(self, report, telemetry) -> None:
         self.ticks.append(report.tick)
 
+    def follow(self, report) -> None:
+        pass
+
     def rotate(self, path) -> None:
         self.close()  # the old file is complete
         self.path = path
