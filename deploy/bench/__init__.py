@@ -24,6 +24,20 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
 }
 
 
+def add_run_arguments(parser: argparse.ArgumentParser, ticks: int, before: str) -> None:
+    """--ticks N and repeated --set KEY=VALUE (as `overrides`): what a benchmark of a whole run
+    takes; `before` says which of the benchmark's own settings the --set come after."""
+    parser.add_argument("--ticks", type=int, default=ticks, metavar="N", help="ticks to run")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"override a scenario key (after {before}); repeatable",
+    )
+
+
 def main(name: str, args=None) -> int:
     if name not in BENCHMARKS:
         print(

@@ -24,6 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from deploy.bench import add_run_arguments
 from deploy.bench.soak import Sampler, memory_figures
 from deploy.runtime.child import STATS_FILE
 from deploy.runtime.distributed import default_endpoint, run_distributed
@@ -132,12 +133,4 @@ def bench_scale(ticks: int = DEFAULT_TICKS, overrides: list[str] | None = None) 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--ticks", type=int, default=DEFAULT_TICKS, metavar="N")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="change the case (after its own settings), e.g. ugv.count=20",
-    )
+    add_run_arguments(parser, DEFAULT_TICKS, "the case's own settings, e.g. ugv.count=20")

@@ -26,6 +26,7 @@ import zenoh
 from comms.keys import Keys
 from comms.messages import BadMessage, TickReport, decode
 from comms.session import open_client
+from deploy.bench import add_run_arguments
 from deploy.runtime.child import PROCESSES_FILE
 from deploy.runtime.distributed import default_endpoint, run_distributed
 from deploy.runtime.local import run_id
@@ -251,15 +252,7 @@ def _soak(sc: Scenario, run_dir: Path, endpoint: str, sample_s: float, sets: lis
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--ticks", type=int, default=DEFAULT_TICKS, help="ticks to run")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help=f"override a scenario key (after {', '.join(DEFAULT_SET)}); repeatable",
-    )
+    add_run_arguments(parser, DEFAULT_TICKS, ", ".join(DEFAULT_SET))
     parser.add_argument("--scenario", default="paper-ugv", help="a .toml file or a packaged name")
     parser.add_argument(
         "--sample",
