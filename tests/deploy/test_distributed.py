@@ -327,42 +327,30 @@ def test_kill_9_of_agents_leaves_the_result_bit_identical(launch):
 
 
 @pytest.mark.timeout(300)
-def test_kill_9_of_the_world_leaves_the_result_bit_identical(launch):
-    """The world server killed mid-run is restarted from its checkpoint of the last tick on the
-    same endpoint; every client reconnects, and the run and its recording are whole."""
-    ticks = 120
+@pytest.mark.parametrize(
+    "name, ticks, rate",
+    # The coordinator's run is longer than a segment (250 ticks), so a kill may fall after a seal.
+    [("world", 120, "25"), ("coordinator", 400, "50")],
+)
+def test_kill_9_of_the_world_or_the_coordinator_loses_nothing(launch, name, ticks, rate):
+    """Killed at a random tick, the world is restarted from its checkpoint of the last tick on
+    the same endpoint (every client reconnects), the coordinator from its sealed segments (the
+    world and the agents send again what it had not sealed): the result and the recording equal
+    a clean run's."""
     at = int(np.random.default_rng().integers(0.2 * ticks, 0.8 * ticks))
-    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", "25")
+    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", rate)
     with _connect(endpoint, out) as session:
         tap = Tap(session, "vpm/*/metrics")
         tap.wait_tick(at)
-        os.kill(_pids(out)["world"], signal.SIGKILL)
+        os.kill(_pids(out)[name], signal.SIGKILL)
         _, err = _finish(proc)
     summary = _summary(out)
     assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
-    assert summary["restarts_by_agent"] == {"world": 1} and summary["deadline_misses"] == 0
-    assert summary["complete"] and summary["messages"]["rejected_bad"] == 0
-    assert "resumed the world from its checkpoint" in (out / "logs" / "world.log").read_text()
-    _recorded_whole(out, ticks)
-
-
-@pytest.mark.timeout(300)
-def test_kill_9_of_the_coordinator_loses_nothing(launch):
-    """The coordinator killed at a random tick is restarted, takes up its sealed segments, and
-    is sent again every report and telemetry message it had not sealed: the result and the
-    recording equal a clean run's."""
-    ticks = 400  # two sealed segments of 250 ticks at most, so a kill may fall after a seal
-    at = int(np.random.default_rng().integers(0.2 * ticks, 0.8 * ticks))
-    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", "50")
-    with _connect(endpoint, out) as session:
-        tap = Tap(session, "vpm/*/metrics")
-        tap.wait_tick(at)
-        os.kill(_pids(out)["coordinator"], signal.SIGKILL)
-        _, err = _finish(proc)
-    summary = _summary(out)
-    assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
-    assert summary["restarts_by_agent"] == {"coordinator": 1}, err
-    assert summary["complete"] and summary["messages"]["rejected_bad"] == 0
+    assert summary["restarts_by_agent"] == {name: 1}, err
+    assert summary["complete"] and summary["deadline_misses"] == 0
+    assert summary["messages"]["rejected_bad"] == 0
+    if name == "world":
+        assert "resumed the world from its checkpoint" in (out / "logs" / "world.log").read_text()
     _recorded_whole(out, ticks)
 
 

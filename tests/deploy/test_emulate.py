@@ -233,6 +233,9 @@ def test_a_signal_mid_run_removes_every_namespace_and_process(tmp_path, sig):
         stderr=subprocess.STDOUT,
         text=True,
         start_new_session=True,
+        # Ctrl-C as at a terminal: a suite run as a background job ignores SIGINT, and a child
+        # that inherits the ignored signal never turns it into KeyboardInterrupt.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         deadline = time.monotonic() + 90

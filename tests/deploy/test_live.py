@@ -17,6 +17,12 @@ RERUN = Path(sys.executable).with_name("rerun")
 ENV = {**os.environ, "RERUN_ANALYTICS": "0"}
 
 
+def _sigint_default() -> None:
+    """In the child: SIGINT as at a terminal (a suite run as a background job ignores it, the
+    child would inherit that, and the saver below would never stop)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -53,11 +59,16 @@ def grpc_server():
 def _received(url: str, out: Path, wait_s: float = 5.0) -> str:
     """What the server holds, saved by a second client, as `rerun rrd print -v` lists it."""
     saver = subprocess.Popen([RERUN, url, "--save", str(out)], env=ENV, start_new_session=True,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             preexec_fn=_sigint_default)  # fmt: skip
     time.sleep(wait_s)
     with contextlib.suppress(ProcessLookupError):
         os.killpg(saver.pid, signal.SIGINT)
-    saver.wait(20)
+    try:
+        saver.wait(20)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(saver.pid, signal.SIGKILL)  # whatever happened, nothing is left running
     done = subprocess.run([RERUN, "rrd", "print", "-v", str(out)], env=ENV, capture_output=True,
                           text=True, timeout=60)  # fmt: skip
     return done.stdout
