@@ -48,10 +48,19 @@ def test_latency_follows_positions():
     assert r.avg_latency == pytest.approx(7 / 10)
 
 
+def test_detections_are_the_ugvs_in_the_half_open_fov_square():
+    # UAV at (10, 10), side 10: the square starts 5 cells before it, rows and cols 5..14.
+    occ = np.zeros((40, 40), dtype=bool)
+    ugvs = [[5, 5], [14, 14], [15, 10], [4, 10], [10, 15], [10, 4], [0, 0]]
+    w = make_world(occ, ugvs, uav=(10, 10), uav_fov=10)
+    assert w.detections() == {0: (5, 5), 1: (14, 14)}
+    assert make_world(occ, ugvs).detections() == {}  # no UAV, no sightings
+
+
 def test_uav_flies_and_detects():
     occ = np.zeros((40, 40), dtype=bool)
     w = make_world(occ, [[0, 0], [39, 39]], uav=(10, 10), uav_fov=10, uav_speed=6)
-    assert w.detections() == {0: (0, 0)} or w.detections() == {}
+    assert w.detections() == {}  # (0, 0) lies 5 rows above the FOV's first row
     r = w.step([STAY, STAY], SOUTH)
     assert w.uav_position == (16, 10) and r.detections == {}
     for _ in range(5):
