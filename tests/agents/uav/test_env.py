@@ -9,7 +9,9 @@ from gymnasium.utils.env_checker import check_env
 
 from agents.uav.env import ENV_ID, UAVSearchConfig, UAVSearchEnv, UAVSearchVecEnv
 from agents.uav.observation import egocentric_observation
+from agents.uav.policies import make_policy
 from world.fov import in_fov
+from world.grid import free_cells
 
 SMALL = {"rows": 30, "cols": 30, "obstacles": 3, "fov": 10, "speed": 3, "heatmap_cell": 5}
 
@@ -45,14 +47,23 @@ def test_reset_with_seed_reproduces_exactly():
 
 
 def test_reward_is_minus_sum_of_weights_and_episode_truncates():
-    env = UAVSearchEnv(**SMALL, episode_ticks=25)
+    # The weights kept here by Algorithm 2's rule (W <- 0 if seen, else W + D), from the UGVs that
+    # truly lie in the FOV square, not read back from the env's own arrays.
+    env = UAVSearchEnv(**SMALL, weight_gain=2.5, episode_ticks=25)
     env.reset(seed=3)
+    weights = np.zeros(env.config.n_ugvs)
+    seen_some = unseen_some = False
     for t in range(25):
         _, reward, terminated, truncated, info = env.step(t % 4)
-        assert reward == -env.weights.sum()
+        seen = in_fov(env._worlds.ugv[0], env.uav_position, env.config.fov)
+        np.testing.assert_array_equal(info["detected"], seen)
+        weights = np.where(seen, 0.0, weights + 2.5)
+        assert reward == -weights.sum()
+        seen_some, unseen_some = seen_some or seen.any(), unseen_some or not seen.all()
         assert not terminated
         assert truncated == (t == 24)
         assert info["tick"] == t + 1
+    assert seen_some and unseen_some  # both branches of the rule were exercised
 
 
 def test_detection_resets_weight_and_collapses_particles():
@@ -65,14 +76,37 @@ def test_detection_resets_weight_and_collapses_particles():
 
 
 def test_uav_state_never_holds_true_positions_and_particles_leave_fov():
-    env = UAVSearchEnv(**SMALL)
-    env.reset(seed=5)
+    # Two worlds alike in everything but where the unseen UGVs truly are: until one is seen, what
+    # the UAV has (its state, its observation, its policy's move) must be the same in both.
+    small_fov = {**SMALL, "fov": 6}
+    a, b = UAVSearchEnv(**small_fov), UAVSearchEnv(**small_fov)
+    a.reset(seed=5)
+    b.reset(seed=5)
+    assert not a._worlds.detected[0].any()
+    free = free_cells(b.occupancy)
+    away = free[np.abs(free - b.uav_position).max(axis=1) >= 12]  # far out of view
+    moved = away[np.linspace(0, len(away) - 1, b.config.n_ugvs).astype(int)]
+    assert not (moved == a._worlds.ugv[0]).all(axis=1).any()
+    b._worlds.ugv[0] = moved
+    policy = make_policy("greedy", a.occupancy.shape, np.random.default_rng(0), fov=6, speed=3,
+                         heatmap_cell=5, checkpoint=None)  # fmt: skip
+    ticks = 0
     for t in range(30):
-        env.step(t % 4)
-        state = env.uav_state()
-        assert set(vars(state)) == {"position", "particles", "weights", "occupancy"}
-        for r in np.flatnonzero(~env._worlds.detected[0]):
-            assert not in_fov(state.particles[r], state.position, env.config.fov).any()
+        oa, *_, ia = a.step(t % 2)  # north and south in turn: a small beat, few sightings
+        ob, *_, ib = b.step(t % 2)
+        if ia["detected"].any() or ib["detected"].any():
+            break
+        ticks += 1
+        sa, sb = a.uav_state(), b.uav_state()
+        assert sa.position == sb.position
+        np.testing.assert_array_equal(sa.particles, sb.particles)
+        np.testing.assert_array_equal(sa.weights, sb.weights)
+        np.testing.assert_array_equal(oa, ob)
+        assert policy.act(sa) == policy.act(sb)
+        for r in range(a.config.n_ugvs):  # negative information: no particle stays in view
+            assert not in_fov(sa.particles[r], sa.position, a.config.fov).any()
+    assert ticks >= 5
+    assert not np.array_equal(a._worlds.ugv[0], b._worlds.ugv[0])  # the truths did differ
 
 
 def test_observation_encodes_heatmap_and_map_extent():
