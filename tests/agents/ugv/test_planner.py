@@ -1,13 +1,27 @@
-"""Algorithm 1's simulate: the parallel driver adds nothing to one simulation, and the
-teammates' visits it returns are those of the paths it gave them."""
+"""Algorithm 1's steps: simulate (the parallel driver adds nothing to one simulation, and the
+teammates' visits it returns are those of the paths it gave them), updatePosition, updateLatency,
+a round alone (VPM-O), and a whole round against the plain reference implementation."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from agents.ugv import reference
 from agents.ugv.objective import Horizon, reference_visits
-from agents.ugv.planner import PlannerMap, PlannerParams, _simulate_one, sample, simulate
+from agents.ugv.planner import (
+    PlannerMap,
+    PlannerParams,
+    _simulate_one,
+    plan_round,
+    sample,
+    simulate,
+    update_latency,
+    update_position,
+)
+from agents.ugv.reference import masks_by_cell, reference_round
 from world.maps import random_map
 from world.visibility import VisibilityTable
 
@@ -53,3 +67,156 @@ def test_simulate_is_its_simulations_one_by_one(pm, seed, rollout):
             for c, ticks in reference_visits(positions[s, j], pm.sight).items():
                 want[c] |= np.uint64(sum(1 << (t - 1) for t in ticks))
         np.testing.assert_array_equal(team[s], want)
+
+
+# --- updatePosition and updateLatency, on cases small enough to work out by hand ---
+
+
+def test_update_position_draws_from_the_simulated_cells_at_tick_tp():
+    # positions[i, n, k] = 100 i + 10 n + k: simulation i puts robot n on that cell at tick k + 1.
+    positions = np.array([[[100 * i + 10 * n + k for k in range(4)] for n in range(2)]
+                          for i in range(3)])  # fmt: skip
+    got = update_position(positions, 300, 2, np.random.default_rng(0))
+    assert got.shape == (2, 300)
+    assert set(got[0]) == {1, 101, 201} and set(got[1]) == {11, 111, 211}  # tick 2, every sim
+    one = update_position(positions[:1], 5, 4, np.random.default_rng(0))
+    np.testing.assert_array_equal(one, [[3] * 5, [13] * 5])
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    sims=st.integers(1, 6), n=st.integers(1, 4), tq=st.integers(1, 8), data=st.data(),
+    seed=st.integers(0, 2**16),
+)  # fmt: skip
+def test_update_position_takes_only_cells_each_robot_stood_on_at_tp(sims, n, tq, data, seed):
+    tp = data.draw(st.integers(1, tq))
+    particles = data.draw(st.integers(1, 12))
+    rng = np.random.default_rng(seed)
+    positions = rng.integers(0, 50, size=(sims, n, tq))
+    got = update_position(positions, particles, tp, rng)
+    assert got.shape == (n, particles)
+    for j in range(n):
+        assert set(got[j]) <= set(positions[:, j, tp - 1])
+
+
+def test_update_latency_averages_the_latency_at_tp_over_the_simulations():
+    params = PlannerParams(tp=3, tq=5, rate=0.1, l_max=1.0)
+    l0 = np.array([0.5, 0.95, 0.2])
+    # Bit k of a mask: seen on tick k + 1. Ticks after tp (bits 3, 4) must not count.
+    bases = np.array([[0b10, 0, 0b10001], [0, 0b100, 0b1000]], dtype=np.uint64)
+    # cell 0: seen at 2 -> 0.1 after tick 3; unseen -> 0.5 + 0.3.      mean 0.45
+    # cell 1: unseen -> capped at 1.0; seen at 3 -> 0.                 mean 0.5
+    # cell 2: seen at 1 -> 0.2; seen only at 4 -> 0.2 + 0.3.           mean 0.35
+    np.testing.assert_allclose(update_latency(bases, l0, params), [0.45, 0.5, 0.35], atol=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    seed=st.integers(0, 2**16), sims=st.integers(1, 5), tp=st.integers(1, 12),
+    rate=st.sampled_from([0.0, 0.02, 0.1, 0.35]),
+)  # fmt: skip
+def test_update_latency_matches_tick_by_tick(seed, sims, tp, rate):
+    rng = np.random.default_rng(seed)
+    params = PlannerParams(tp=tp, tq=tp + 3, rate=rate, l_max=1.0)
+    l0 = rng.random(6)
+    bases = (rng.random((sims, 6, tp + 3)) < 0.2) @ (1 << np.arange(tp + 3, dtype=np.uint64))
+    want = np.zeros(6)
+    for s in range(sims):
+        lat = l0.copy()
+        for k in range(tp):  # tick k + 1: grow, then zero what is seen
+            seen = (bases[s] >> np.uint64(k)) & np.uint64(1) == 1
+            lat = np.where(seen, 0.0, np.minimum(lat + rate, 1.0))
+        want += lat / sims
+    np.testing.assert_allclose(update_latency(bases.astype(np.uint64), l0, params), want, atol=1e-9)
+
+
+# --- VPM-O and the reference round ---
+
+
+def test_alone_the_round_ignores_the_teammates_beliefs(pm):
+    params = PlannerParams(tp=5, tq=15, simulations=4, rrt_nodes=25, rollout=True)
+    l0 = np.random.default_rng(9).random(pm.n_free)
+    beliefs = [np.random.default_rng(s).integers(0, pm.n_free, size=(4, 6)) for s in (1, 2)]
+    for b in beliefs:
+        b[2] = 77  # robot 2's own row: its true position
+    a, b = (plan_round(pm, 2, bel, l0, params, np.random.default_rng(5), alone=True)
+            for bel in beliefs)  # fmt: skip
+    np.testing.assert_array_equal(a.path, b.path)
+    assert a.gain == b.gain and a.particles is None and a.expected_latency is None
+    # A team of one, with the same draws, plans the same.
+    solo = plan_round(pm, 0, beliefs[0][2:3], l0, params, np.random.default_rng(5), alone=True)
+    np.testing.assert_array_equal(solo.path, a.path)
+    # Not alone, the teammates' beliefs do change the plan (so the above could have failed).
+    c, d = (plan_round(pm, 2, bel, l0, params, np.random.default_rng(5)) for bel in beliefs)
+    assert not np.array_equal(c.path, d.path) or c.gain != d.gain
+
+
+class _ScriptedRng:
+    """Serves the reference round the very draws plan_round made, in the reference's order:
+    per simulation the sampled particles and the robot order, then each RRT's samples one by one
+    (the reference draws them singly and stops when the tree is full)."""
+
+    def __init__(self, xs_idx, samples, orders, final):
+        self.xs_idx, self.orders = list(xs_idx), list(orders)
+        self.trees = [samples[s, j] for s in range(len(orders)) for j in orders[s]] + [final]
+        self.sim, self.queue = -1, iter(())
+
+    def integers(self, low, high=None, size=None):
+        if size is None and high is None:  # one RRT sample
+            return int(next(self.queue))
+        self.sim += 1
+        return self.xs_idx[self.sim]
+
+    def permutation(self, n):
+        return self.orders[self.sim]
+
+    def next_tree(self):
+        self.queue = iter(self.trees.pop(0))
+
+
+class _RecordingRng:
+    def __init__(self, rng):
+        self.rng, self.draws = rng, []
+
+    def integers(self, *args, **kw):
+        self.draws.append(self.rng.integers(*args, **kw))
+        return self.draws[-1]
+
+    def permutation(self, n):
+        self.draws.append(self.rng.permutation(n))
+        return self.draws[-1]
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    occ = random_map(14, 14, 3, (2, 4), np.random.default_rng(7))
+    pm = PlannerMap(VisibilityTable.build(occ, 3), 3.0)
+    return pm, masks_by_cell(pm)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**16), n=st.integers(1, 3), me=st.integers(0, 2))
+def test_reference_round_chooses_the_path_plan_round_chooses(tiny, seed, n, me):
+    pm, masks = tiny
+    me %= n
+    params = PlannerParams(tp=3, tq=8, simulations=3, rrt_nodes=8, rrt_edge=3.0, rate=0.1)
+    rng = np.random.default_rng(seed)
+    belief = rng.integers(0, pm.n_free, size=(n, 4))
+    belief[me] = belief[me, 0]
+    l0 = rng.random(pm.n_free)
+    rec = _RecordingRng(np.random.default_rng(seed))
+    got = plan_round(pm, me, belief, l0, params, rec)
+    sims = params.simulations
+    xs_idx, samples, orders = rec.draws[:sims], rec.draws[sims], rec.draws[sims + 1 : 2 * sims + 1]
+    final = rec.draws[-1]  # (update_position's draw comes between)
+    script = _ScriptedRng(xs_idx, samples, orders, final)
+    tree = reference._rrt
+
+    def scripted_tree(pm, root, params, rng):
+        rng.next_tree()
+        return tree(pm, root, params, rng)
+
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(reference, "_rrt", scripted_tree)
+        want = reference_round(pm, me, belief, l0, params, script, masks)
+    np.testing.assert_array_equal(got.path, want)
