@@ -1,5 +1,7 @@
-"""UGV beliefs: collapse on contact, spread out of range, nothing learnt that could not be.
-UGV plans: followed cell by cell from the observed position, through missed commands."""
+"""UGV beliefs: collapse on contact and on the UAV's sightings, spread out of range, relayed by
+gossip, nothing learnt that could not be; the latency fold and the share's rate limit; VPM-T and
+VPM-O as defined. UGV plans: tp moves a round, followed cell by cell from the observed position,
+through missed commands."""
 
 from __future__ import annotations
 
@@ -11,12 +13,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from agents.ugv import reference
 from agents.ugv.agent import LatencyBelief, VPMAgent, _first_step, ugv_params
-from agents.ugv.planner import PlannerMap, PlannerParams, plan_round
-from comms.messages import Beacon, Envelope, Observation
+from agents.ugv.objective import Horizon
+from agents.ugv.planner import PlannerMap, PlannerParams, plan_round, sample, simulate
+from agents.ugv.reference import masks_by_cell
+from comms.messages import Beacon, Detections, Envelope, LatencyShare, Observation
 from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import load_scenario
-from deploy.scenario.team import build_team, latency_params
+from deploy.scenario.team import build_team, latency_params, make_agent, make_lockstep
 from world.grid import DELTAS, apply_move
 
 
@@ -82,28 +87,55 @@ def test_isolated_ugv_never_learns_a_teammate_position():
         np.testing.assert_array_equal(la, lb)
 
 
-def test_same_seed_same_latency_and_planners_order():
-    results = {}
+def test_same_seed_same_latency_and_vpm_t_knows_every_true_position():
     for planner in ("vpm", "vpm-t", "vpm-o"):
         sc = small(planner, ticks=80)
         a = run_inprocess(sc, None, progress=False)
         b = run_inprocess(sc, None, progress=False)
         assert a["latency_per_tick"] == b["latency_per_tick"]
-        results[planner] = a["avg_latency"]
-    assert results["vpm-t"] < results["vpm-o"] and results["vpm"] < results["vpm-o"]
+    # VPM-T's position belief is the truth, every teammate, every tick (the oracle's definition).
+    team = build_team(small("vpm-t", **{"ugv.count": 3}))
+    lock = make_lockstep(team)
+    agents = {name: make_agent(team, name) for name in team.ugv_names}
+    for _ in range(25):
+        cmds = {name: agent.step(lock.observation(name)) for name, agent in agents.items()}
+        truth = lock.world.ugv_positions
+        for agent in agents.values():
+            np.testing.assert_array_equal(
+                agent.pm.cells(agent.particles.reshape(-1)),
+                np.repeat(truth, agent.params.particles, axis=0),
+            )
+        lock.advance(cmds)
 
 
 def test_greedy_never_worse_than_staying_put():
+    # The round's gain, recomputed by simulating the whole latency map tick by tick against the
+    # simulations' teammate paths: it is the drop of that objective for the chosen path, and it
+    # beats staying put's.
     sc = small()
     team = build_team(sc)
     pm = PlannerMap(team.table, 4.0)
+    masks = masks_by_cell(pm)
     rng = np.random.default_rng(3)
     params = PlannerParams(tp=5, tq=15, simulations=4, rrt_nodes=30)
-    belief = np.repeat(rng.integers(0, pm.n_free, (5, 1)), 10, axis=1)
-    for _ in range(5):
+    for _ in range(3):
+        belief = np.repeat(rng.integers(0, pm.n_free, (5, 1)), 10, axis=1)
         l0 = rng.random(pm.n_free)
+        replay = np.random.default_rng()
+        replay.bit_generator.state = rng.bit_generator.state
         result = plan_round(pm, 0, belief, l0, params, rng)
-        assert result.gain >= 0.0  # staying put is a candidate with gain >= 0... and is beaten
+        xs = np.stack([sample(belief, replay) for _ in range(params.simulations)])
+        horizon = Horizon.build(l0, params.tq, params.rate, params.l_max)
+        positions, _ = simulate(pm, xs, 0, horizon, params, replay)
+        teams = [list(positions[s, 1:]) for s in range(params.simulations)]
+
+        def gain(path, teams=teams, l0=l0):
+            return np.mean([reference._objective(pm, masks, team, l0, params)
+                            - reference._objective(pm, masks, [*team, path], l0, params)
+                            for team in teams])  # fmt: skip
+
+        assert result.gain == pytest.approx(gain(result.path), rel=1e-9, abs=1e-9)
+        assert gain(result.path) > gain(np.full(params.tq, belief[0, 0])) > 0.0
         assert result.expected_latency.shape == (pm.n_free,)
         assert result.particles.shape == (5, 10)
 
@@ -272,3 +304,153 @@ def test_whatever_is_missed_a_round_visits_a_prefix_of_its_planned_cells(lost, s
         visited = _dedup(positions[t0 : t0 + tp + 1])
         planned = _dedup([positions[t0], *plan])
         assert visited == planned[: len(visited)]
+
+
+# --- Beliefs from the radio, the latency fold, rounds of exactly tp moves ---
+
+
+def _beacon_known(cmd) -> dict[int, tuple[int, int, int]]:
+    (beacon,) = [e.body for e in cmd.outbox if isinstance(e.body, Beacon)]
+    return {who: (r, c, t) for who, r, c, t in beacon.known}
+
+
+def _three(gossip: bool = True):
+    sc = small(obstacles=0, **{"ugv.count": 3, "ugv.start": "[[2, 2], [15, 15], [27, 27]]",
+                               "ugv.tp": 5, "ugv.gossip": str(gossip).lower()})  # fmt: skip
+    return make(sc)[1]
+
+
+@pytest.mark.parametrize("gossip", [True, False])
+def test_gossip_relays_known_positions_and_reanchors_on_them(gossip):
+    agent = _three(gossip)
+    agent.step(Observation("ugv-0", 0, (2, 2)))
+    # ugv-1, heard at tick 2, relays a sighting of ugv-2 at (2, 27) at tick 1 and a stale one of
+    # ugv-0 (about itself an agent knows better).
+    relay = Beacon((3, 2), ((0, 9, 9, 1), (1, 3, 2, 1), (2, 2, 27, 1)))
+    agent.step(Observation("ugv-0", 1, (2, 2)))
+    cmd = agent.step(Observation("ugv-0", 2, (2, 2), (Envelope("ugv-1", 1, relay),)))
+    if gossip:
+        known = _beacon_known(cmd)
+        assert known[1] == (3, 2, 1) and known[2] == (2, 27, 1)  # passed on
+        assert known[0][2] == 5  # its own entry: where its plan has it at the next round start
+        older = Beacon((4, 2), ((2, 20, 20, 0),))  # an older relay does not displace a newer one
+        cmd = agent.step(Observation("ugv-0", 3, (2, 2), (Envelope("ugv-1", 2, older),)))
+        known = _beacon_known(cmd)
+        assert known[1] == (4, 2, 2) and known[2] == (2, 27, 1)
+    else:
+        assert cmd.outbox[0].body.known == ()
+        agent.step(Observation("ugv-0", 3, (2, 2)))
+    agent.step(Observation("ugv-0", 4, (2, 2)))
+    agent.step(Observation("ugv-0", 5, (2, 2)))  # a round start: re-anchor, then plan tp = 5 on
+    cells = agent.pm.cells(agent.particles[2])
+    near = np.abs(cells - (2, 27)).sum(axis=1) <= 5  # reachable in tp unit moves from the relay
+    assert near.all() if gossip else not near.any()  # else within 10 moves of its start (27, 27)
+
+
+def test_uav_detections_collapse_the_seen_teammates_particles():
+    agent = _three()
+    agent.step(Observation("ugv-0", 0, (2, 2)))
+    seen = Detections(2, ((0, 9, 9), (1, 14, 16), (2, 20, 21)))
+    cmd = agent.step(Observation("ugv-0", 3, (2, 2), (Envelope("uav", 2, seen),)))
+    pm = agent.pm
+    assert {tuple(c) for c in pm.cells(agent.particles[0])} == {(2, 2)}  # itself: the truth
+    assert {tuple(c) for c in pm.cells(agent.particles[1])} == {(14, 16)}
+    assert {tuple(c) for c in pm.cells(agent.particles[2])} == {(20, 21)}
+    known = _beacon_known(cmd)
+    assert known[1] == (14, 16, 2) and known[2] == (20, 21, 2)  # and relays them, as of tick 2
+
+
+def test_expected_latency_is_folded_in_by_a_minimum_at_round_starts_only():
+    agent, occ, start = _fresh()
+    tp, rate = agent.params.planner_params.tp, agent.params.planner_params.rate
+    agent.step(Observation("ugv-0", 0, start))
+    expected = np.random.default_rng(1).random(agent.pm.n_free) * 0.3
+    agent._expected = expected.copy()  # what round 0's simulations predict the teammates see
+    vp, vi = agent.pm.sight.vis_ptr, agent.pm.sight.vis_idx
+    me = agent.pm.row(start)
+    for t in range(1, tp + 1):  # the robot is held at its start
+        before = agent.latency.values.copy()
+        agent.step(Observation("ugv-0", t, start))
+        want = np.minimum(before + rate, 1.0)
+        want[vi[vp[me] : vp[me + 1]]] = 0.0  # grow, then what it sees now
+        if t == tp:
+            want = np.minimum(want, expected)  # then the fold, after its own observations
+        np.testing.assert_array_equal(agent.latency.values, want)
+
+
+@pytest.mark.parametrize("tp", [4, 10])
+def test_a_round_is_exactly_tp_moves_and_ends_where_the_beacon_said(tp):
+    sc = small(**{"ugv.tp": tp})
+    _, agent = make(sc)
+    team = build_team(sc)
+    occ, pos = team.occupancy, tuple(int(x) for x in team.ugv_starts[0])
+    said = {}
+    for t in range(3 * tp):
+        cmd = agent.step(Observation("ugv-0", t, pos))
+        if t % tp == 0:
+            plan = [tuple(int(v) for v in c) for c in agent.telemetry().path]
+            assert len(plan) == tp
+            ends = {t + tp: plan[-1]}
+        r, c, tick = _beacon_known(cmd)[0]
+        assert ends.get(tick) == (r, c)  # every beacon of the round says the same end
+        said[tick] = (r, c)
+        (move,) = cmd.moves
+        pos = apply_move(occ, pos, move)
+        if (t + 1) % tp == 0:
+            assert pos == said[t + 1]  # after tp moves, on the plan's last cell
+
+
+def test_latency_share_goes_to_a_heard_partner_at_most_once_per_tp():
+    assert _shares({"ugv-1": set(range(1, 26)), "ugv-2": {3, 12, 14, 23}}) == {
+        "ugv-1": [1, 11, 21],
+        "ugv-2": [3, 14],
+    }
+
+
+def _shares(heard: dict[str, set[int]], ticks: int = 26) -> dict[str, list[int]]:
+    """The ticks at which a UGV held at its start sends its latency belief to each teammate,
+    hearing each one's beacon on the given ticks."""
+    agent, _, start = _fresh()
+    sent: dict[str, list[int]] = {name: [] for name in heard}
+    for t in range(ticks):
+        inbox = tuple(Envelope(n, t - 1, Beacon((1, 1))) for n in sorted(heard) if t in heard[n])
+        cmd = agent.step(Observation("ugv-0", t, start, inbox))
+        for env in cmd.outbox:
+            if isinstance(env.body, LatencyShare):
+                np.testing.assert_array_equal(env.body.stamps, agent.latency.stamps)
+                sent[env.to].append(t)
+    return sent
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.sets(st.integers(1, 29)), st.sets(st.integers(1, 29)))
+def test_latency_share_rate_limit_holds_for_any_hearing(heard_1, heard_2):
+    heard = {"ugv-1": heard_1, "ugv-2": heard_2}
+    sent = _shares(heard, 30)
+    for name, ticks in sent.items():
+        assert set(ticks) <= heard[name]  # only to a partner heard that tick
+        assert (np.diff(ticks) >= 10).all()  # at most once per tp
+        for t in heard[name]:  # and whenever it has not had one in the last tp ticks
+            assert t in ticks or any(t - 10 < s < t for s in ticks)
+
+
+def test_vpm_o_plans_the_same_whatever_it_hears_of_teammates():
+    def moves(hear: bool) -> list:
+        sc = small("vpm-o", obstacles=0, **{"ugv.count": 3})
+        _, agent = make(sc)
+        team = build_team(sc)
+        occ, pos, out = team.occupancy, tuple(int(x) for x in team.ugv_starts[0]), []
+        for t in range(30):
+            inbox = ()
+            if hear:
+                inbox = (
+                    Envelope("ugv-1", t - 1, Beacon((t % 30, 5), ((2, 20, 20, t),))),
+                    Envelope("uav", t - 1, Detections(t - 1, ((2, 25 - t % 20, 9),))),
+                )
+            cmd = agent.step(Observation("ugv-0", t, pos, inbox))
+            out.append(cmd.moves)
+            pos = apply_move(occ, pos, cmd.moves[0])
+            assert agent.telemetry().particles.size == 0
+        return out
+
+    assert moves(hear=True) == moves(hear=False)
