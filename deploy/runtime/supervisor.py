@@ -85,6 +85,7 @@ class Child:
     restart_at: float | None = None
     exits: list[int] = field(default_factory=list)
     started_at: float = 0.0
+    cpu: tuple[int, float] = (-1, 0.0)  # (CPU ticks of its process, when they last grew)
 
 
 def _failed(child: Child, what: str) -> SupervisorError:
@@ -222,12 +223,19 @@ class ProcessGroup:
         say(f"{child.name} exited with code {rc} (log: {child.log_path})")
 
     def _check_heart(self, child: Child, now: float) -> None:
-        """Kill a child that stopped beating (its restart then follows as for a crash)."""
+        """Kill a child that stopped beating and is not working either (its restart then follows
+        as for a crash). A process that holds the GIL in a long kernel, on a machine with many
+        more processes than cores, may not beat for longer than HANG_S: its CPU time still grows.
+        A stopped one (SIGSTOP) or a deadlocked one uses none."""
         try:
             age, limit = time.time() - self._heartbeat(child).stat().st_mtime, HANG_S
         except FileNotFoundError:  # not beating yet: still importing, on a busy machine maybe
             age, limit = now - child.started_at, START_GRACE_S
-        if age > limit:
+        state, ticks = _cpu_state(child.proc.pid)
+        if ticks is not None and ticks != child.cpu[0]:
+            child.cpu = (ticks, now)
+        idle = now - child.cpu[1] if ticks is not None else age
+        if age > limit and (state == "T" or idle > limit):
             say(f"{child.name} has not moved for {age:.0f} s (stopped or hung): killing it")
             _signal_group(child.proc, signal.SIGKILL)
             child.proc.wait()
@@ -442,6 +450,17 @@ class HostSupervisor(ProcessGroup):
             if all(c.proc.poll() == 0 and c.restart_at is None for c in self.children.values()):
                 return
             time.sleep(0.05)
+
+
+def _cpu_state(pid: int) -> tuple[str | None, int | None]:
+    """(state letter, user + system CPU ticks) of `pid` from /proc; (None, None) where there is
+    no /proc or the process is gone."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()  # after the command name, which may hold spaces
+        return fields[0].decode(), int(fields[11]) + int(fields[12])
+    except (OSError, IndexError, ValueError):
+        return None, None
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
