@@ -9,6 +9,7 @@ the default layout again, with a network plot added, so the merged recording ope
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -57,26 +58,39 @@ class NetRecording:
         self.rec.disconnect()
 
 
+def merge(paths: list[Path], out: Path, timeout_s: float = 600.0) -> None:
+    """Write the recordings `paths` (one recording id) as one `.rrd` at `out`, atomically: `out`
+    may be one of them. Raises RuntimeError, saying why."""
+    tmp = out.with_name(out.name + ".tmp")
+    if len(paths) == 1:
+        tmp.write_bytes(paths[0].read_bytes())
+    else:
+        viewer = rerun_binary()
+        if viewer is None:
+            raise RuntimeError("the rerun binary is not installed")
+        try:
+            done = subprocess.run(
+                [viewer, "rrd", "merge", "-o", str(tmp), *map(str, paths)],
+                capture_output=True,
+                text=True,
+                timeout=timeout_s,
+                env={**os.environ, "RERUN_ANALYTICS": "0"},
+            )
+        except (OSError, subprocess.TimeoutExpired) as e:
+            tmp.unlink(missing_ok=True)
+            raise RuntimeError(f"rerun rrd merge failed: {e}") from None
+        if done.returncode != 0:
+            tmp.unlink(missing_ok=True)
+            raise RuntimeError(f"rerun rrd merge failed: {done.stderr.strip()[-300:]}")
+    os.replace(tmp, out)
+
+
 def merge_into(run_rrd: Path, extra: Path, timeout_s: float = 120.0) -> str | None:
     """Merge `extra` into `run_rrd` in place; returns None, or why it could not (both files are
     then left as they were)."""
-    viewer = rerun_binary()
-    if viewer is None:
-        return "the rerun binary is not installed"
-    merged = run_rrd.with_name(run_rrd.stem + ".merged.rrd")
     try:
-        done = subprocess.run(
-            [viewer, "rrd", "merge", "-o", str(merged), str(run_rrd), str(extra)],
-            capture_output=True,
-            text=True,
-            timeout=timeout_s,
-        )
-    except (OSError, subprocess.TimeoutExpired) as e:
-        merged.unlink(missing_ok=True)
-        return f"rerun rrd merge failed: {e}"
-    if done.returncode != 0:
-        merged.unlink(missing_ok=True)
-        return f"rerun rrd merge failed: {done.stderr.strip()[-300:]}"
-    merged.replace(run_rrd)
+        merge([run_rrd, extra], run_rrd, timeout_s)
+    except RuntimeError as e:
+        return str(e)
     extra.unlink()
     return None

@@ -7,15 +7,14 @@ segment's per-tick latencies and the coordinator's counters at its end). A segme
 `.meta` was being written when the coordinator died: it is thrown away, and its ticks are
 recorded again from what the world and the agents kept for them (they keep it until the
 coordinator says, with an Ack, that it is sealed). When the run is over the sealed segments are
-merged into DIR/run.rrd (`rerun rrd merge`: files with one recording id are one recording) and
-removed.
+merged into DIR/run.rrd (deploy.output.net.merge: files with one recording id are one recording)
+and removed.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -86,31 +85,3 @@ def load_sealed(directory: Path) -> Sealed:
             log.info("removing %s: not part of the sealed recording", path.name)
             path.unlink()
     return found
-
-
-def merge(paths: list[Path], out: Path, timeout_s: float = 600.0) -> None:
-    """Write the segments `paths` as one `.rrd` at `out` (atomically); raises RuntimeError."""
-    tmp = out.with_name(out.name + ".tmp")
-    if len(paths) == 1:
-        tmp.write_bytes(paths[0].read_bytes())
-    else:
-        from deploy.output.net import rerun_binary  # imports rerun: not for the supervisor
-
-        viewer = rerun_binary()
-        if viewer is None:
-            raise RuntimeError("cannot merge the recording's segments: no rerun binary")
-        try:
-            done = subprocess.run(
-                [viewer, "rrd", "merge", "-o", str(tmp), *map(str, paths)],
-                capture_output=True,
-                text=True,
-                timeout=timeout_s,
-                env={**os.environ, "RERUN_ANALYTICS": "0"},
-            )
-        except (OSError, subprocess.TimeoutExpired) as e:
-            tmp.unlink(missing_ok=True)
-            raise RuntimeError(f"rerun rrd merge failed: {e}") from None
-        if done.returncode != 0:
-            tmp.unlink(missing_ok=True)
-            raise RuntimeError(f"rerun rrd merge failed: {done.stderr.strip()[-300:]}")
-    os.replace(tmp, out)

@@ -34,8 +34,9 @@ from comms.keys import COORDINATOR, WORLD, Keys
 from comms.messages import Ack, Telemetry, TickReport, decode, encode
 from comms.session import open_client
 from comms.transport import Presence, Receiver, Sender
+from deploy.output.net import merge
 from deploy.output.recorder import Recorder
-from deploy.output.segments import SEGMENTS_DIR, load_sealed, merge, seal, segment_path
+from deploy.output.segments import SEGMENTS_DIR, load_sealed, seal, segment_path
 from deploy.runtime.child import (
     CONNECT_TIMEOUT_MS,
     INCOMPLETE,

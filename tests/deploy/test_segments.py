@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 
 from comms.messages import TickReport
+from deploy.output.net import merge
 from deploy.output.recorder import Recorder
-from deploy.output.segments import load_sealed, merge, seal, segment_path
+from deploy.output.segments import load_sealed, seal, segment_path
 
 
 def _report(tick: int) -> TickReport:
