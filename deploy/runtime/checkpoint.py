@@ -28,6 +28,7 @@ import logging
 import pickle
 import struct
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -202,6 +203,18 @@ REPORTS_MAX_BYTES = 1 << 24
 _RECORD = struct.Struct("<II")  # payload length, CRC-32 of the payload
 
 
+def _records(data: bytes) -> Iterator[tuple[int, bytes]]:
+    """(end offset, body) of each whole record of a report log, in order, up to a torn one."""
+    at = 0
+    while at + _RECORD.size <= len(data):
+        size, crc = _RECORD.unpack_from(data, at)
+        body = data[at + _RECORD.size : at + _RECORD.size + size]
+        if len(body) != size or zlib.crc32(body) != crc:
+            return
+        at += _RECORD.size + size
+        yield at, body
+
+
 class ReportLog:
     """The world's reports not yet acknowledged by the coordinator (world.server.Journal), on disk.
 
@@ -225,16 +238,11 @@ class ReportLog:
 
     def _recover(self, path: Path, upto: int) -> list[int]:
         """The ticks of `path`'s whole records up to `upto`; the file is cut after the last."""
-        ticks, good = [], 0
+        ticks, good, whole = [], 0, 0
         with open(path, "r+b") as f:
             data = f.read()
-            while good + _RECORD.size <= len(data):
-                size, crc = _RECORD.unpack_from(data, good)
-                body = data[good + _RECORD.size : good + _RECORD.size + size]
-                if len(body) != size or zlib.crc32(body) != crc:
-                    after = f"tick {ticks[-1]}" if ticks else "its start"
-                    log.warning("report log %s is torn after %s: cut there", path, after)
-                    break
+            for end, body in _records(data):
+                whole = end
                 try:
                     tick = decode(body, TickReport, REPORTS_MAX_BYTES).tick
                 except BadMessage:
@@ -242,7 +250,11 @@ class ReportLog:
                 if tick > upto:
                     break
                 ticks.append(tick)
-                good += _RECORD.size + size
+                good = end
+            else:
+                if whole < len(data):
+                    after = f"tick {ticks[-1]}" if ticks else "its start"
+                    log.warning("report log %s is torn after %s: cut there", path, after)
             f.truncate(good)
         return ticks
 
@@ -270,15 +282,11 @@ class ReportLog:
     def unacked(self) -> list[TickReport]:
         if self._out is not None:
             self._out.flush()
-        out = []
-        for _, _, path in self._files:
-            data, at = path.read_bytes(), 0
-            while at + _RECORD.size <= len(data):
-                size, _ = _RECORD.unpack_from(data, at)
-                at += _RECORD.size
-                out.append(decode(data[at : at + size], TickReport, REPORTS_MAX_BYTES))
-                at += size
-        return out
+        return [
+            decode(body, TickReport, REPORTS_MAX_BYTES)
+            for _, _, path in self._files
+            for _, body in _records(path.read_bytes())
+        ]
 
     def close(self) -> None:
         if self._out is not None:
