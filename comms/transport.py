@@ -231,9 +231,11 @@ class Presence:
                 return True
             time.sleep(0.01)
 
-    def gone(self, name: str) -> bool:
-        """`name` was up once and is not now."""
-        self.poll()
+    def gone(self, name: str, poll: bool = True) -> bool:
+        """`name` was up once and is not now (as of the last poll, with `poll=False`: for a
+        caller that takes the changes from poll() itself)."""
+        if poll:
+            self.poll()
         return name in self.seen and name not in self.alive
 
     def close(self) -> None:
@@ -302,8 +304,8 @@ class AgentLink:
         return self._world in self.presence.seen
 
     def world_gone(self) -> bool:
-        self._tend()
-        return self._world in self.presence.seen and self._world not in self.presence.alive
+        self._tend()  # polls presence, and acts on a coordinator coming up
+        return self.presence.gone(self._world, poll=False)
 
     def settle(self, ticks: int, timeout: float) -> bool:
         """Wait until the coordinator has acked the run's last tick, `ticks` (so no telemetry
