@@ -25,6 +25,8 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import quote
 
+from comms.session import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM_FLAGS = [
     "--headless",
@@ -38,12 +40,6 @@ CHROMIUM_FLAGS = [
     "--use-angle=swiftshader",
     "--enable-unsafe-swiftshader",
 ]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait_port(port: int, timeout: float) -> None:
@@ -111,7 +107,7 @@ def screenshot(recording: Path, out: Path, size: str = "1600,1000", hold_s: floa
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
         raise SystemExit("needs Chromium: apt-get install chromium")
-    web, grpc = _free_port(), _free_port()
+    web, grpc = free_port(), free_port()
     env = {**os.environ, "RERUN_ANALYTICS": "0"}
     server = subprocess.Popen(  # the web viewer's own files (its gRPC proxy stays idle)
         [str(rerun), "--serve-web", "--bind", "127.0.0.1",

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from comms.session import free_port
+
 RERUN = Path(sys.executable).with_name("rerun")
 ENV = {**os.environ, "RERUN_ANALYTICS": "0"}
 
@@ -21,12 +23,6 @@ def _sigint_default() -> None:
     """In the child: SIGINT as at a terminal (a suite run as a background job ignores it, the
     child would inherit that, and the saver below would never stop)."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait_port(port: int, timeout: float = 30) -> None:
@@ -42,7 +38,7 @@ def _wait_port(port: int, timeout: float = 30) -> None:
 @pytest.fixture
 def grpc_server():
     """A headless Rerun gRPC server on loopback (what a viewer listens with); always stopped."""
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen(
         [RERUN, "--serve-grpc", "--port", str(port), "--bind", "127.0.0.1"],
         env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
