@@ -7,9 +7,9 @@ import os
 import subprocess
 import sys
 import types
-from pathlib import Path
 
 import pytest
+from launching import vpm_command
 
 from comms.session import EndpointError
 from deploy import cli
@@ -17,11 +17,6 @@ from deploy.cli import main
 from world.errors import ParamError
 
 QUICK = ["--set", 'ugv.planner="random"', "--ticks", "20"]
-
-
-def _vpm() -> list[str]:
-    script = Path(sys.executable).with_name("vpm")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "deploy.cli"]
 
 
 @pytest.mark.timeout(120)
@@ -40,7 +35,7 @@ def test_run_inprocess(tmp_path, capsys):
 def test_run_distributed_as_a_process(tmp_path):
     out = tmp_path / "dist"
     done = subprocess.run(
-        [*_vpm(), "run", *QUICK, "--out", str(out), "--no-progress"],
+        [*vpm_command(), "run", *QUICK, "--out", str(out), "--no-progress"],
         capture_output=True,
         text=True,
         timeout=150,

@@ -20,6 +20,7 @@ import pytest
 pytest.importorskip("distributed")
 
 from distributed import Client, LocalCluster  # noqa: E402
+from launching import vpm_command  # noqa: E402
 
 from deploy.cli import main  # noqa: E402
 from deploy.experiments.executor import SweepError, parse_cluster  # noqa: E402
@@ -33,11 +34,6 @@ SEEDS = 3
 TICKS = 60
 SWEEP = ["--planners", ",".join(PLANNERS), "--tq", "10,15", "--seeds", "3", "--ticks", "60"]
 N_RUNS = len(PLANNERS) * len(TQS) * SEEDS
-
-
-def _vpm() -> list[str]:
-    script = Path(sys.executable).with_name("vpm")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "deploy.cli"]
 
 
 def _rows(path: Path) -> list[dict]:
@@ -151,7 +147,9 @@ def test_resume_runs_only_the_missing_episodes(reference, dask_cluster, tmp_path
     csv_path = out / "horizon.csv"
     # A serial sweep in its own process, killed (as a lost node or job limit would) mid-sweep.
     argv = ["experiment", "horizon", *SWEEP, "--workers", "1", "--no-progress", "--out", str(out)]
-    proc = subprocess.Popen([*_vpm(), *argv], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [*vpm_command(), *argv], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     try:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and proc.poll() is None:

@@ -17,8 +17,10 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from launching import kill_run, vpm_command
 
 from comms.messages import Ack, BadMessage, Command, Observation, TickReport, decode, encode
+from comms.session import free_port
 from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import load_scenario
 
@@ -26,32 +28,8 @@ QUICK = ['ugv.planner="random"', 'uav.policy="greedy"', "ticks=60"]
 RUN = "vpm/*"  # every run's keys start vpm/<run>/
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _env() -> dict:
     return {**os.environ, "RERUN_ANALYTICS": "0"}
-
-
-def _vpm() -> list[str]:
-    script = Path(sys.executable).with_name("vpm")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "deploy.cli"]
-
-
-def _kill_run(proc: subprocess.Popen, out: Path) -> None:
-    """Whatever happened, leave no process of the run behind."""
-    pids = [proc.pid]
-    with contextlib.suppress(OSError, ValueError):
-        pids += [p["pid"] for p in json.loads((out / "processes.json").read_text())]
-    for pid in pids:
-        for kill in (os.killpg, os.kill):
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                kill(pid, signal.SIGKILL)
-    with contextlib.suppress(subprocess.TimeoutExpired):
-        proc.wait(5)
 
 
 @pytest.fixture
@@ -61,9 +39,18 @@ def launch(tmp_path):
 
     def start(*args: str, name: str = "run") -> tuple[subprocess.Popen, Path, str]:
         out = tmp_path / name
-        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
         proc = subprocess.Popen(
-            [*_vpm(), "run", *args, "--out", str(out), "--listen", endpoint, "--no-progress"],
+            [
+                *vpm_command(),
+                "run",
+                *args,
+                "--out",
+                str(out),
+                "--listen",
+                endpoint,
+                "--no-progress",
+            ],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -76,7 +63,7 @@ def launch(tmp_path):
 
     yield start
     for proc, out in started:
-        _kill_run(proc, out)
+        kill_run(proc, out)
 
 
 def _like_a_terminal() -> None:
@@ -296,6 +283,28 @@ def _pids(out: Path) -> dict[str, int]:
     return {p["name"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
 
 
+def _kill_during_run(launch, ticks: int, rate: str, kills: list[tuple[int, tuple[str, ...]]]):
+    """A QUICK run of `ticks` at `rate` in which, at each (tick, names) of `kills`, those
+    processes are killed with SIGKILL (one killed before, once its restart is up); returns the
+    run's folder, its summary and the supervisor's stderr."""
+    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", rate)
+    killed: dict[str, int] = {}
+    with _connect(endpoint, out) as session:
+        tap = Tap(session, "vpm/*/metrics")
+        for at, names in kills:
+            tap.wait_tick(at)
+            deadline = time.monotonic() + 60
+            while any(_pids(out)[n] == killed.get(n) for n in names):  # a restart under way
+                assert time.monotonic() < deadline
+                time.sleep(0.1)
+            pids = _pids(out)
+            for name in names:
+                os.kill(pids[name], signal.SIGKILL)
+                killed[name] = pids[name]
+        _, err = _finish(proc)
+    return out, _summary(out), err
+
+
 @pytest.mark.timeout(300)
 def test_kill_9_of_agents_leaves_the_result_bit_identical(launch):
     """kill -9 of a UGV and the UAV in the same tick, then of the UGV again: each resumes from
@@ -304,21 +313,8 @@ def test_kill_9_of_agents_leaves_the_result_bit_identical(launch):
     ticks = 150
     first = int(rng.integers(0.2 * ticks, 0.5 * ticks))
     second = int(rng.integers(0.6 * ticks, 0.8 * ticks))
-    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", "25")
-    with _connect(endpoint, out) as session:
-        tap = Tap(session, "vpm/*/metrics")
-        tap.wait_tick(first)
-        pids = _pids(out)
-        for name in ("ugv-1", "uav"):
-            os.kill(pids[name], signal.SIGKILL)
-        tap.wait_tick(second)
-        deadline = time.monotonic() + 60
-        while _pids(out)["ugv-1"] == pids["ugv-1"]:  # its restart is under way
-            assert time.monotonic() < deadline
-            time.sleep(0.1)
-        os.kill(_pids(out)["ugv-1"], signal.SIGKILL)
-        _, err = _finish(proc)
-    summary = _summary(out)
+    kills = [(first, ("ugv-1", "uav")), (second, ("ugv-1",))]
+    out, summary, _ = _kill_during_run(launch, ticks, "25", kills)
     assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
     assert summary["restarts_by_agent"] == {"ugv-1": 2, "uav": 1}
     assert summary["deadline_misses"] == 0 and summary["complete"]
@@ -338,13 +334,7 @@ def test_kill_9_of_the_world_or_the_coordinator_loses_nothing(launch, name, tick
     world and the agents send again what it had not sealed): the result and the recording equal
     a clean run's."""
     at = int(np.random.default_rng().integers(0.2 * ticks, 0.8 * ticks))
-    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", rate)
-    with _connect(endpoint, out) as session:
-        tap = Tap(session, "vpm/*/metrics")
-        tap.wait_tick(at)
-        os.kill(_pids(out)[name], signal.SIGKILL)
-        _, err = _finish(proc)
-    summary = _summary(out)
+    out, summary, err = _kill_during_run(launch, ticks, rate, [(at, (name,))])
     assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
     assert summary["restarts_by_agent"] == {name: 1}, err
     assert summary["complete"] and summary["deadline_misses"] == 0
@@ -358,15 +348,7 @@ def test_kill_9_of_the_world_or_the_coordinator_loses_nothing(launch, name, tick
 def test_world_and_coordinator_killed_in_the_same_tick(launch):
     ticks = 150
     at = int(np.random.default_rng().integers(0.2 * ticks, 0.8 * ticks))
-    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", "25")
-    with _connect(endpoint, out) as session:
-        tap = Tap(session, "vpm/*/metrics")
-        tap.wait_tick(at)
-        pids = _pids(out)
-        for name in ("world", "coordinator"):
-            os.kill(pids[name], signal.SIGKILL)
-        _, err = _finish(proc)
-    summary = _summary(out)
+    out, summary, err = _kill_during_run(launch, ticks, "25", [(at, ("world", "coordinator"))])
     assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
     assert summary["restarts_by_agent"] == {"world": 1, "coordinator": 1}, err
     assert summary["complete"] and summary["deadline_misses"] == 0
@@ -384,9 +366,9 @@ def test_a_run_killed_whole_is_resumed_to_the_same_result(launch, tmp_path):
     with _connect(endpoint, out) as session:
         tap = Tap(session, "vpm/*/metrics")
         tap.wait_tick(at)
-        _kill_run(proc, out)
+        kill_run(proc, out)
     assert not (out / "summary.json").exists()
-    resume = [*_vpm(), "run", "--resume", str(out), "--no-progress"]
+    resume = [*vpm_command(), "run", "--resume", str(out), "--no-progress"]
     done = subprocess.run(resume, capture_output=True, text=True, timeout=200, env=_env())
     assert done.returncode == 0, done.stderr
     summary = _summary(out)
@@ -523,7 +505,7 @@ def test_busy_endpoint_fails_clearly(tmp_path):
         busy.listen()
         port = busy.getsockname()[1]
         proc = subprocess.run(
-            [*_vpm(), "run", *_sets(*QUICK), "--listen", f"tcp/127.0.0.1:{port}",
+            [*vpm_command(), "run", *_sets(*QUICK), "--listen", f"tcp/127.0.0.1:{port}",
              "--no-progress", "--out", str(tmp_path / "run")],
             capture_output=True, text=True, timeout=60, env=_env(),
         )  # fmt: skip

@@ -2,49 +2,22 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import os
-import signal
-import socket
 import statistics
 import subprocess
-import sys
-from pathlib import Path
 
 import pytest
+from launching import kill_run, vpm_command
 
+from comms.session import free_port
 from deploy.bench.soak import Samples, _slope, memory_figures, rss_mb, wall_figures
 
 TICKS = 3000
 # Generous: keeping every report cost the coordinator 40-100 MB per 1000 ticks; now every process
 # stays within a few MB past the warm-up.
 MAX_MB_PER_1000_TICKS = 15.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _vpm() -> list[str]:
-    script = Path(sys.executable).with_name("vpm")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "deploy.cli"]
-
-
-def _kill_run(proc: subprocess.Popen, out: Path) -> None:
-    """Whatever happened, leave no process of the run behind."""
-    pids = [proc.pid]
-    with contextlib.suppress(OSError, ValueError):
-        pids += [p["pid"] for p in json.loads((out / "processes.json").read_text())]
-    for pid in pids:
-        for kill in (os.killpg, os.kill):
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                kill(pid, signal.SIGKILL)
-    with contextlib.suppress(subprocess.TimeoutExpired):
-        proc.wait(5)
 
 
 def _growth(samples: list, name: str) -> float:
@@ -63,8 +36,8 @@ def _growth(samples: list, name: str) -> float:
 @pytest.mark.timeout(150)
 def test_short_soak_keeps_every_process_flat(tmp_path):
     out = tmp_path / "run"
-    argv = [*_vpm(), "bench", "soak", "--ticks", str(TICKS), "--sample", "0.5"]
-    argv += ["--listen", f"tcp/127.0.0.1:{_free_port()}", "--out", str(out)]
+    argv = [*vpm_command(), "bench", "soak", "--ticks", str(TICKS), "--sample", "0.5"]
+    argv += ["--listen", f"tcp/127.0.0.1:{free_port()}", "--out", str(out)]
     proc = subprocess.Popen(
         argv,
         stdout=subprocess.PIPE,
@@ -76,7 +49,7 @@ def test_short_soak_keeps_every_process_flat(tmp_path):
     try:
         stdout, stderr = proc.communicate(timeout=140)
     finally:
-        _kill_run(proc, out)
+        kill_run(proc, out)
     assert proc.returncode == 0, f"rc {proc.returncode}\n{stdout}\n{stderr}"
     figures = json.loads(stdout)
     assert figures["complete"] is True
