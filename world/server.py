@@ -136,13 +136,13 @@ class WorldServer:
         self.stats = ServerStats()
         self._checkpoint = checkpoint
         self.journal = journal if journal is not None else MemoryJournal()
-        self.acked = 0  # the coordinator's last ack
+        kept = self.journal.unacked()
         if resumed is not None:
             self.stats, report = resumed
-            kept = self.journal.unacked()
             if report is not None and (not kept or kept[-1].tick < report.tick):
                 self.journal.append(report)  # the crash came before it was journaled
-        kept = self.journal.unacked()
+                kept.append(report)
+        # The coordinator's last ack: the tick before the first report kept (none: all acked).
         self.acked = kept[0].tick - 1 if kept else lock.tick
         self._rejected_before = self.stats.rejected
         self._names = lock.names
@@ -211,14 +211,15 @@ class WorldServer:
             self._resend()
 
     def _keep_pace(self) -> None:
-        """Wait while the world is `ahead_max` ticks past the coordinator's last ack."""
+        """Wait while the world is `ahead_max` ticks past the coordinator's last ack (acks are
+        taken every tick while commands are collected: only a world that is ahead looks here)."""
         since = None
-        while True:
-            self._tend_coordinator(self._changes(self.lock.tick))
-            if self.lock.tick - self.acked < self.params.ahead_max:
-                return
+        while self.lock.tick - self.acked >= self.params.ahead_max:
+            self._tend_coordinator(self._changes(self.lock.tick))  # an ack may be waiting
             now = time.monotonic()
-            if since is None or now - since > 30.0:
+            if self.lock.tick - self.acked >= self.params.ahead_max and (
+                since is None or now - since > 30.0
+            ):
                 log.warning("waiting for the coordinator: recorded to tick %d of %d",
                             self.acked, self.lock.tick)  # fmt: skip
                 since = now
