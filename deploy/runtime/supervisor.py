@@ -154,9 +154,13 @@ class ProcessGroup:
             for c in self.children.values()
             if c.proc is not None
         ]
-        tmp = self.out / (PROCESSES_FILE + ".tmp")
-        tmp.write_text(json.dumps(rows, indent=1) + "\n")
-        tmp.replace(self.out / PROCESSES_FILE)
+        self._write_json(PROCESSES_FILE, rows)
+
+    def _write_json(self, name: str, data: object) -> None:
+        """DIR/`name` written whole or not at all (readers may look at any moment)."""
+        tmp = self.out / (name + ".tmp")
+        tmp.write_text(json.dumps(data, indent=1) + "\n")
+        tmp.replace(self.out / name)
 
     def _stop_all(self) -> None:
         """SIGTERM every child's group, then SIGKILL whatever is left after the grace time."""
@@ -279,7 +283,8 @@ class Supervisor(ProcessGroup):
             shutil.rmtree(self.out / SEGMENTS_DIR, ignore_errors=True)
         else:
             self.instance = resume["instance"]
-        self._write_run_file(0 if resume is None else resume.get("resumes", 0) + 1)
+        self.resumes = 0 if resume is None else resume.get("resumes", 0) + 1
+        self._write_run_file()
         scenario = write_scenario(self.sc, self.out)
         start_positions(self.sc, build_map(self.sc))  # a bad map or start fails here, at once
         p = self.params
@@ -306,7 +311,7 @@ class Supervisor(ProcessGroup):
         self._supervised(lambda: (self._start(), self._watch()))
         return self._finish(t0)
 
-    def _write_run_file(self, resumes: int) -> None:
+    def _write_run_file(self) -> None:
         params = dataclasses.asdict(self.params)
         params["secure"] = None if self.params.secure is None else str(self.params.secure)
         record = {
@@ -315,12 +320,9 @@ class Supervisor(ProcessGroup):
             "endpoint": self.endpoint,
             "local_agents": self.local_agents,
             "params": params,
-            "resumes": resumes,
+            "resumes": self.resumes,
         }
-        self.resumes = resumes
-        tmp = self.out / (RUN_FILE + ".tmp")
-        tmp.write_text(json.dumps(record, indent=1) + "\n")
-        tmp.replace(self.out / RUN_FILE)
+        self._write_json(RUN_FILE, record)
 
     def _start(self) -> None:
         """Start everyone at once (clients keep trying to connect while the world comes up), then
