@@ -138,7 +138,7 @@ class Coordinator:
         self.received = counters.get("received", 0)  # reports accepted: each tick at most once
         last = counters.get("last")
         # The report of the highest tick accepted.
-        self.last: TickReport | None = None if last is None else decode(last, TickReport, 1 << 24)
+        self.last: TickReport | None = None if last is None else decode(last, TickReport)
         self.lost = counters.get("lost", 0)  # ticks given up on (never came while later ones did)
         self.resent = counters.get("resent", 0)  # reports for a tick had already (sent again)
         self.telemetry: dict[int, dict[str, Telemetry]] = {}
