@@ -94,18 +94,31 @@ def _map_text(sc: Scenario, shape: tuple[int, int]) -> str:
     m = sc.map
     if m.file is not None:
         origin = f"file {resolve_path(sc, m.file)}"
+        if m.crop is not None:
+            margin = "one cell" if m.crop_margin_m is None else f"{m.crop_margin_m:g} m"
+            origin += f", cropped to its {m.crop} area + {margin}"
     else:
         lo, hi = m.obstacle_side
         origin = f"random, {m.obstacles} obstacles of side {lo}..{hi}"
-    return f"{shape[0]} x {shape[1]} cells (rows x cols), {origin}"
+    size = f"{shape[0]} x {shape[1]} cells (rows x cols)"
+    if m.cell_m is not None:  # a metric map: its size in metres too
+        size += f" of {m.cell_m:g} m = {shape[0] * m.cell_m:g} x {shape[1] * m.cell_m:g} m"
+    return f"{size}, {origin}"
+
+
+def _length(sc: Scenario, cells: float) -> str:
+    """A range in cells, and in metres beside it on a metric map."""
+    if sc.map.cell_m is None:
+        return f"{cells:g}"
+    return f"{cells:g} cells ({cells * sc.map.cell_m:g} m)"
 
 
 def _ugv_text(sc: Scenario) -> str:
     ugv = sc.ugv
     start = ugv.start if isinstance(ugv.start, str) else f"given {[list(p) for p in ugv.start]}"
     return (
-        f"{ugv.count}  vis_range {ugv.vis_range:g}  comm_range {ugv.comm_range:g}  "
-        f"speed {ugv.speed}  start {start}"
+        f"{ugv.count}  vis_range {_length(sc, ugv.vis_range)}  "
+        f"comm_range {_length(sc, ugv.comm_range)}  speed {ugv.speed}  start {start}"
     )
 
 
@@ -126,7 +139,8 @@ def _uav_text(sc: Scenario) -> str:
     if not uav.enabled:
         return "off"
     text = (
-        f"on  policy {uav.policy}  speed {uav.speed}  fov {uav.fov}  comm_range {uav.comm_range:g}  "
+        f"on  policy {uav.policy}  speed {uav.speed}  fov {_length(sc, uav.fov)}  "
+        f"comm_range {_length(sc, uav.comm_range)}  "
         f"particles {uav.particles}  D {uav.weight_gain:g}  heatmap cell {uav.heatmap_cell}  "
         f"start {uav.start if isinstance(uav.start, str) else list(uav.start)}"
     )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -73,6 +74,15 @@ _ROS_MODES = ("trinary", "scale", "raw")
 _8BIT = ("1", "L", "LA", "P", "PA", "RGB", "RGBA")
 
 
+@dataclass(frozen=True, eq=False)
+class MapFile:
+    """A map file as read: its grid, which of its cells the file knows, and its scale."""
+
+    occupancy: np.ndarray  # (rows, cols) bool, True = blocked (unknown cells included)
+    known: np.ndarray  # (rows, cols) bool, False where the file marks the cell unknown
+    resolution: float | None  # metres per cell (a ROS yaml's `resolution`); None: no scale
+
+
 def load_map(path: str | os.PathLike[str]) -> np.ndarray:
     """Read an occupancy grid from a file, choosing the format by extension.
 
@@ -81,6 +91,15 @@ def load_map(path: str | os.PathLike[str]) -> np.ndarray:
     [row, col], True = blocked. Every problem (unknown extension, missing or unreadable file, bad
     content, a map with no free cell) raises MapError whose message starts with `path`.
     """
+    return read_map(path).occupancy
+
+
+def read_map(path: str | os.PathLike[str]) -> MapFile:
+    """load_map's grid, with the file's unknown cells and its resolution (see MapFile).
+
+    Only a ROS map has unknown cells (trinary and raw modes) and a resolution; a Moving AI or
+    `.npy` map is known everywhere and has no scale.
+    """
     label = str(path)
     loaders = {".map": _load_movingai, ".yaml": _load_ros, ".yml": _load_ros, ".npy": _load_npy}
     suffix = Path(path).suffix.lower()
@@ -88,10 +107,78 @@ def load_map(path: str | os.PathLike[str]) -> np.ndarray:
         raise MapError(f"{label}: unknown map extension {suffix!r} (expected .map, .yaml or .npy)")
     if not Path(path).is_file():
         raise MapError(f"{label}: no such file")
-    occupancy = loaders[suffix](Path(path), label)
+    loaded = loaders[suffix](Path(path), label)
+    occupancy, known, resolution = loaded if isinstance(loaded, tuple) else (loaded, None, None)
     if occupancy.all():
         raise MapError(f"{label}: the map has no free cell")
-    return np.ascontiguousarray(occupancy, dtype=bool)
+    occupancy = np.ascontiguousarray(occupancy, dtype=bool)
+    known = np.ones_like(occupancy) if known is None else np.ascontiguousarray(known, dtype=bool)
+    return MapFile(occupancy, known, resolution)
+
+
+def is_ros_map(path: str | os.PathLike[str]) -> bool:
+    """Whether load_map reads `path` as a ROS map_server yaml (the one format with a scale)."""
+    return Path(path).suffix.lower() in (".yaml", ".yml")
+
+
+def ros_resolution(path: str | os.PathLike[str]) -> float:
+    """A ROS map yaml's `resolution` in metres per cell, checked like load_map checks the whole
+    yaml (the image is not read). Raises MapError naming `path`."""
+    label = str(path)
+    if not Path(path).is_file():
+        raise MapError(f"{label}: no such file")
+    doc = _ros_doc(Path(path), label)
+    _ros_fields(doc, label)
+    return float(doc["resolution"])
+
+
+def known_box(known: np.ndarray, margin: int) -> tuple[slice, slice]:
+    """Row and column slices of the bounding box of the known cells, grown by `margin` cells on
+    every side and clipped to the grid. Raises MapError if no cell is known."""
+    if margin < 0:
+        raise MapError(f"a crop margin must be >= 0 cells, got {margin}")
+    rows = np.flatnonzero(known.any(axis=1))
+    cols = np.flatnonzero(known.any(axis=0))
+    if len(rows) == 0:
+        raise MapError("the map has no known cell to crop to")
+    r0, r1 = max(int(rows[0]) - margin, 0), min(int(rows[-1]) + 1 + margin, known.shape[0])
+    c0, c1 = max(int(cols[0]) - margin, 0), min(int(cols[-1]) + 1 + margin, known.shape[1])
+    return slice(r0, r1), slice(c0, c1)
+
+
+def coarsen(occupancy: np.ndarray, factor: int) -> np.ndarray:
+    """Planning cells of `factor` x `factor` map cells: blocked if any map cell in it is.
+
+    Cell (i, j) covers map rows factor*i .. factor*i + factor - 1 (and the same for columns). The
+    grid is ceil(rows / factor) x ceil(cols / factor): a last cell that reaches past the map's edge
+    is blocked, since what lies beyond the map is not known to be free.
+    """
+    if factor < 1:
+        raise MapError(f"a coarsening factor must be >= 1, got {factor}")
+    rows, cols = occupancy.shape
+    out_r, out_c = -(-rows // factor), -(-cols // factor)
+    padded = np.ones((out_r * factor, out_c * factor), dtype=bool)
+    padded[:rows, :cols] = occupancy
+    blocks = padded.reshape(out_r, factor, out_c, factor)
+    return np.ascontiguousarray(blocks.any(axis=(1, 3)))
+
+
+# A cell size within this relative distance of a whole multiple of the resolution is that
+# multiple (0.15 / 0.05 is 2.9999999999999996 in floats).
+_RATIO_TOLERANCE = 1e-6
+
+
+def coarsen_factor(resolution: float, cell_m: float) -> int:
+    """How many map cells of `resolution` metres make a planning cell of `cell_m` metres: a whole
+    number >= 1, or MapError (a cell size that is not a whole multiple of the resolution)."""
+    ratio = cell_m / resolution
+    factor = round(ratio)
+    if factor < 1 or abs(ratio - factor) > _RATIO_TOLERANCE * ratio:
+        raise MapError(
+            f"expected a whole multiple of the map's resolution ({resolution:g} m), got "
+            f"{cell_m:g} m ({cell_m:g} / {resolution:g} = {ratio:.6g})"
+        )
+    return int(factor)
 
 
 def _read_text(path: Path, label: str) -> str:
@@ -145,26 +232,44 @@ def _movingai_size(line: str, key: str, lineno: int, label: str) -> int:
     return int(fields[1])
 
 
-def _load_ros(path: Path, label: str) -> np.ndarray:
+def _load_ros(path: Path, label: str) -> tuple[np.ndarray, np.ndarray | None, float]:
     """ROS map_server `.yaml` plus its image (PGM/PPM/PBM or PNG, decoded by Pillow).
 
     Keys: `image` (relative to the yaml's folder, or absolute), `resolution` (> 0), `origin`
     ([x, y, yaw]), `negate` (0/1 or a bool), `occupied_thresh` and `free_thresh` (in [0, 1],
     free <= occupied), optional `mode` (`trinary`, the default, `scale` or `raw`). Unknown keys are
-    an error. `resolution` and `origin` are checked but not returned: the grid is in cells.
+    an error. `origin` is checked but not used; `resolution` (metres per cell) is returned.
 
     A pixel's value is the mean of its 8-bit channels, as ROS 1 map_server computes it (alpha is
     averaged in for `trinary` and left out for `scale`/`raw`). Palette images use their colours,
     grey+alpha counts as RGBA with R = G = B = grey, and images with more than 8 bits a channel are
     rejected. Then, with p = (255 - value) / 255 (or value / 255 when negate), a cell is free if
     p < free_thresh, occupied if p > occupied_thresh, and unknown otherwise; unknown counts as
-    blocked. For a bool grid `scale` differs from `trinary` only in leaving alpha out, since its
-    partial occupancies are not free. In `raw` mode the value (255 - value when negate) is the
-    occupancy itself and a cell is free when it is 0 (below 1); the thresholds are not used.
+    blocked (and not known). For a bool grid `scale` differs from `trinary` only in leaving alpha
+    out, since its partial occupancies are not free. In `raw` mode the value (255 - value when negate) is the
+    occupancy itself and a cell is free when it is 0 (below 1), unknown when it is 255 (-1 in
+    map_server's int8); the thresholds are not used. In `scale` mode every cell counts as known.
 
     Orientation: image row 0 (the top of the picture) is grid row 0. map_server flips the rows so
     that its row 0 is the bottom; we keep the picture's orientation so the grid looks like the file.
     """
+    doc = _ros_doc(path, label)
+    negate, occupied_thresh, free_thresh, mode = _ros_fields(doc, label)
+    image = path.parent / doc["image"]  # an absolute `image` replaces the folder
+    if not image.is_file():
+        raise MapError(f"{label}: image file {image} does not exist")
+    value = _pixel_values(image, include_alpha=mode == "trinary", label=label)
+    resolution = float(doc["resolution"])
+    if mode == "raw":
+        occupancy = 255.0 - value if negate else value
+        return occupancy >= 1.0, occupancy != 255.0, resolution
+    p = value / 255.0 if negate else (255.0 - value) / 255.0
+    known = (p < free_thresh) | (p > occupied_thresh) if mode == "trinary" else None
+    return ~(p < free_thresh), known, resolution
+
+
+def _ros_doc(path: Path, label: str) -> dict:
+    """The yaml's keys, checked for presence (required ones) and absence (unknown ones)."""
     try:
         doc = yaml.safe_load(_read_text(path, label))
     except yaml.YAMLError as e:
@@ -177,15 +282,7 @@ def _load_ros(path: Path, label: str) -> np.ndarray:
     unknown = sorted(str(key) for key in doc if key not in (*_ROS_REQUIRED, "mode"))
     if unknown:
         raise MapError(f"{label}: unknown key(s) {', '.join(unknown)}")
-    negate, occupied_thresh, free_thresh, mode = _ros_fields(doc, label)
-    image = path.parent / doc["image"]  # an absolute `image` replaces the folder
-    if not image.is_file():
-        raise MapError(f"{label}: image file {image} does not exist")
-    value = _pixel_values(image, include_alpha=mode == "trinary", label=label)
-    if mode == "raw":
-        return (255.0 - value if negate else value) >= 1.0
-    p = value / 255.0 if negate else (255.0 - value) / 255.0
-    return ~(p < free_thresh)
+    return doc
 
 
 def _ros_fields(doc: dict, label: str) -> tuple[bool, float, float, str]:

@@ -19,10 +19,19 @@ from agents.ugv.agent import PLANNERS as VPM_PLANNERS
 from agents.ugv.objective import MAX_TQ
 from agents.ugv.simple import BASELINES
 from comms.messages import DEFAULT_MAX_BYTES
+from world.maps import MapError, is_ros_map, ros_resolution
 
 SCENARIO_DIR = Path(__file__).parent.parent / "scenarios"
 UGV_PLANNERS = VPM_PLANNERS + BASELINES
 RADIO_MODELS = ("disk", "los")
+CROP_MODES = ("known",)
+# Ranges that may be given in metres instead of cells: (section, cells key, metres key).
+METRE_KEYS = (
+    ("ugv", "vis_range", "vis_range_m"),
+    ("ugv", "comm_range", "comm_range_m"),
+    ("uav", "fov", "fov_m"),
+    ("uav", "comm_range", "comm_range_m"),
+)
 # Keys holding a path: relative to the scenario file's folder, or to the working directory for --set.
 _PATH_KEYS = frozenset({"map.file", "uav.checkpoint"})
 _RANDOM_MAP_KEYS = ("rows", "cols", "obstacles", "obstacle_side")
@@ -195,6 +204,11 @@ class MapConfig:
     cols: int = _key(50, _integer(2))
     obstacles: int = _key(10, _integer(0))
     obstacle_side: tuple[int, int] = _key((4, 11), _side_range)  # closed range of rectangle sides
+    # Metres per planning cell: a ROS map's resolution coarsened to it (set to the resolution when
+    # the scenario loads, if not given); on a map without a scale, the size of one of its cells.
+    cell_m: float | None = _key(None, _optional(_number(0.0, lo_open=True)))
+    crop: str | None = _key(None, _optional(_one_of(CROP_MODES)))  # "known": to the known area
+    crop_margin_m: float | None = _key(None, _optional(_number(0.0)))  # None: one planning cell
 
 
 @dataclass(frozen=True)
@@ -215,8 +229,11 @@ class UGVConfig:
     """[ugv]: the ground team and its planner (Algorithm 1)."""
 
     count: int = _key(5, _integer(0))
-    vis_range: float = _key(5.0, _number(0.0, lo_open=True))
-    comm_range: float = _key(5.0, _number(0.0))
+    vis_range: float = _key(5.0, _number(0.0, lo_open=True))  # cells
+    comm_range: float = _key(5.0, _number(0.0))  # cells
+    # The same in metres, on a metric map (instead of the cells key; it then sets that key).
+    vis_range_m: float | None = _key(None, _optional(_number(0.0, lo_open=True)))
+    comm_range_m: float | None = _key(None, _optional(_number(0.0)))
     speed: int = _key(1, _integer(1))  # unit moves per tick
     planner: str = _key("vpm", _planner)  # or a plug-in, "package.module:factory"
     tp: int = _key(10, _integer(1))  # ticks executed per planning round
@@ -241,7 +258,10 @@ class UAVConfig:
     enabled: bool = _key(True, _boolean)
     speed: int = _key(6, _integer(1))  # cells per tick
     fov: int = _key(30, _integer(1))  # side of the square field of view, in cells
-    comm_range: float = _key(15.0, _number(0.0))
+    comm_range: float = _key(15.0, _number(0.0))  # cells
+    # The same in metres, on a metric map (instead of the cells key; it then sets that key).
+    fov_m: float | None = _key(None, _optional(_number(0.0, lo_open=True)))
+    comm_range_m: float | None = _key(None, _optional(_number(0.0)))
     policy: str = _key("greedy", _one_of(POLICIES))
     particles: int = _key(10, _integer(1))  # per UGV
     weight_gain: float = _key(1.0, _number(0.0))  # the paper's D
@@ -290,6 +310,10 @@ def _check_map(m: MapConfig, table: Mapping[str, Any]) -> None:
         for key in _RANDOM_MAP_KEYS:
             if key in table:
                 raise _Bad("not allowed together with map.file", key)
+    elif m.crop is not None:
+        raise _Bad("needs map.file (a random map has no unknown cells to crop)", "crop")
+    if m.crop_margin_m is not None and m.crop is None:
+        raise _Bad("only allowed together with map.crop", "crop_margin_m")
 
 
 def _check_latency(lat: LatencyConfig, table: Mapping[str, Any]) -> None:
@@ -309,6 +333,11 @@ def _check_ugv(ugv: UGVConfig, table: Mapping[str, Any]) -> None:
         detail = f"expected {ugv.count} cells (one per UGV, ugv.count), got {len(ugv.start)}"
         raise _Bad(detail, "start")
 
+
+_METRE_FIELDS = tuple(
+    ({"ugv": UGVConfig, "uav": UAVConfig}[section], cells, metres)
+    for section, cells, metres in METRE_KEYS
+)
 
 _CROSS_CHECKS: dict[type, Callable[[Any, Mapping[str, Any]], None]] = {
     MapConfig: _check_map,
@@ -367,7 +396,62 @@ def _parse_table(cls: type, table: Any, prefix: str, ctx: _Context) -> Any:
 
 
 def _parse(data: Any, ctx: _Context, source: Path | None) -> Scenario:
-    return dataclasses.replace(_parse_table(Scenario, data, "", ctx), source=source)
+    sc = dataclasses.replace(_parse_table(Scenario, data, "", ctx), source=source)
+    return _resolve_metres(sc, data, ctx)
+
+
+# Metres become cells rounded to this many decimals, so that 0.3 m at 0.1 m a cell is 3 cells
+# (not 2.9999999999999996, which would leave out the cell at exactly 3).
+_CELL_DECIMALS = 9
+
+
+def metres_to_cells(metres: float, cell_m: float) -> float:
+    """A length in metres as planning cells of `cell_m` metres (rounded to 1e-9 cells)."""
+    return round(metres / cell_m, _CELL_DECIMALS)
+
+
+def _resolve_metres(sc: Scenario, data: Mapping[str, Any], ctx: _Context) -> Scenario:
+    """Set map.cell_m of a ROS map from its yaml when not given, and every range given in metres
+    as the cells key it stands for. A ROS map's yaml is read here, when the scenario loads."""
+    m = sc.map
+    if m.file is not None and m.cell_m is None and is_ros_map(m.file):
+        try:
+            resolution = ros_resolution(resolve_path(sc, m.file))
+        except MapError as e:
+            raise ctx.error("map.file", f"cannot read the map's resolution: {e}") from None
+        sc = dataclasses.replace(sc, map=dataclasses.replace(m, cell_m=resolution))
+    cell_m = sc.map.cell_m
+    if m.crop_margin_m is not None and cell_m is None:  # a Moving AI or .npy map, say
+        raise ctx.error("map.crop_margin_m", _NOT_METRIC)
+    for section, cells_key, metres_key in METRE_KEYS:
+        table = data.get(section, {})
+        metres = getattr(getattr(sc, section), metres_key)
+        if metres is None:
+            continue
+        dotted = f"{section}.{metres_key}"
+        if cells_key in table:
+            raise ctx.error(
+                dotted,
+                f"not allowed together with {section}.{cells_key} (cells or metres, not both)",
+            )
+        if cell_m is None:
+            raise ctx.error(dotted, _NOT_METRIC)
+        cells = metres_to_cells(metres, cell_m)
+        if cells_key == "fov":  # a whole number of cells, the nearest
+            cells = math.floor(cells + 0.5)
+            if cells < 1:
+                raise ctx.error(
+                    dotted, f"expected at least half a cell ({cell_m / 2:g} m), got {metres:g}"
+                )
+        part = dataclasses.replace(getattr(sc, section), **{cells_key: cells})
+        sc = dataclasses.replace(sc, **{section: part})
+    return sc
+
+
+_NOT_METRIC = (
+    "metres need a map that knows its cell size: a ROS .yaml map.file, or map.cell_m "
+    "(a Moving AI, .npy or random map has no scale)"
+)
 
 
 def _parse_value(text: str) -> Any:
@@ -474,7 +558,10 @@ def scenario_from_dict(data: Mapping[str, Any], source: Path | None = None) -> S
 
 
 def with_changes(sc: Scenario, changes: Mapping[str, Any]) -> Scenario:
-    """A validated copy of `sc` with dotted keys changed, e.g. {"ugv.tq": 20, "seed": 3}."""
+    """A validated copy of `sc` with dotted keys changed, e.g. {"ugv.tq": 20, "seed": 3}.
+
+    A new map.file keeps the loaded map.cell_m; add {"map.cell_m": None} to take the new ROS
+    map's own resolution."""
     label = scenario_label(sc)
     data = scenario_to_dict(sc)
     for key, value in changes.items():
@@ -501,6 +588,9 @@ def _table_to_dict(obj: Any) -> dict[str, Any]:
     if isinstance(obj, MapConfig) and obj.file is not None:
         for key in _RANDOM_MAP_KEYS:
             del out[key]
+    for section_cls, cells_key, metres_key in _METRE_FIELDS:
+        if isinstance(obj, section_cls) and out[metres_key] is not None:
+            del out[cells_key]  # it follows from the metres
     return out
 
 
@@ -517,4 +607,3 @@ def resolve_path(sc: Scenario, path: str) -> Path:
 def scenario_label(sc: Scenario) -> str:
     """How messages name the scenario: its file's name, or `scenario NAME` for one built in code."""
     return sc.source.name if sc.source is not None else f"scenario {sc.name}"
-

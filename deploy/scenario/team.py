@@ -8,6 +8,7 @@ they agree on every seed: the map from [seed, 0], the starts from [seed, 1], UGV
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,7 +20,15 @@ from deploy.scenario.plugins import is_plugin, load_factory, source_prefix
 from world.grid import in_bounds
 from world.latency import LatencyParams
 from world.lockstep import Lockstep
-from world.maps import MapError, load_map, random_free_cells, random_map
+from world.maps import (
+    MapError,
+    coarsen,
+    coarsen_factor,
+    known_box,
+    random_free_cells,
+    random_map,
+    read_map,
+)
 from world.sim import World, WorldParams
 from world.visibility import VisibilityTable
 
@@ -53,7 +62,7 @@ def build_team(sc: Scenario) -> Team:
 def build_map(sc: Scenario) -> np.ndarray:
     """The scenario's occupancy grid (True = blocked): its map file, or a random map of its seed."""
     if sc.map.file is not None:
-        return load_map(resolve_path(sc, sc.map.file))
+        return _file_map(sc)
     m = sc.map
     rng = np.random.default_rng([sc.seed, 0])
     try:
@@ -62,17 +71,52 @@ def build_map(sc: Scenario) -> np.ndarray:
         raise MapError(f"{scenario_label(sc)}: map: {e}") from None
 
 
+def _file_map(sc: Scenario) -> np.ndarray:
+    """The map file's grid, cropped to its known area (map.crop) and coarsened to planning cells
+    of map.cell_m metres when the file has a resolution (a ROS map). A map without a scale is
+    taken as it is: there map.cell_m is the size of its cells."""
+    m = sc.map
+    read = read_map(resolve_path(sc, m.file))
+    grid = read.occupancy
+    factor = 1
+    if read.resolution is not None and m.cell_m is not None:
+        try:
+            factor = coarsen_factor(read.resolution, m.cell_m)
+        except MapError as e:
+            raise ScenarioError(f"{scenario_label(sc)}: map.cell_m: {e}") from None
+    if m.crop == "known":
+        margin = 0  # a map without a scale knows every cell: the box is the whole map
+        if read.resolution is not None:
+            margin_m = m.crop_margin_m if m.crop_margin_m is not None else factor * read.resolution
+            margin = math.ceil(round(margin_m / read.resolution, 9))
+        rows, cols = known_box(read.known, margin)
+        grid = grid[rows, cols]
+    grid = coarsen(grid, factor) if factor > 1 else grid
+    if grid.all():
+        raise MapError(
+            f"{resolve_path(sc, m.file)}: no free cell is left at map.cell_m {m.cell_m:g}"
+        )
+    return np.ascontiguousarray(grid)
+
+
+def map_is_metric(sc: Scenario) -> bool:
+    """Whether the scenario's cells have a size in metres (map.cell_m: every ROS map has one)."""
+    return sc.map.cell_m is not None
+
+
 def start_positions(
     sc: Scenario, occupancy: np.ndarray
 ) -> tuple[np.ndarray, tuple[int, int] | None]:
     """UGV starts as a (count, 2) int64 array, and the UAV's start (None when it is disabled).
 
     Random starts come from one generator seeded [seed, 1]: distinct free cells for the UGVs, then
-    any cell for the UAV (it flies above obstacles). Given starts are checked against the map.
+    any cell for the UAV (it flies above obstacles), or a free cell on a metric map, whose blocked
+    cells are mostly unknown space that a UAV has no reason to start over. Given starts are
+    checked against the map.
     """
     rng = np.random.default_rng([sc.seed, 1])
     ugvs = _ugv_starts(sc, occupancy, rng)
-    uav = _uav_start_cell(sc, occupancy.shape, rng) if sc.uav.enabled else None
+    uav = _uav_start_cell(sc, occupancy, rng) if sc.uav.enabled else None
     return ugvs, uav
 
 
@@ -99,8 +143,12 @@ def _ugv_starts(sc: Scenario, occupancy: np.ndarray, rng: np.random.Generator) -
 
 
 def _uav_start_cell(
-    sc: Scenario, shape: tuple[int, int], rng: np.random.Generator
+    sc: Scenario, occupancy: np.ndarray, rng: np.random.Generator
 ) -> tuple[int, int]:
+    shape = occupancy.shape
+    if sc.uav.start == "random" and map_is_metric(sc):
+        r, c = random_free_cells(occupancy, 1, rng)[0]
+        return int(r), int(c)
     if sc.uav.start == "random":
         return int(rng.integers(shape[0])), int(rng.integers(shape[1]))
     r, c = sc.uav.start
@@ -204,7 +252,9 @@ def _make_plugin(team: Team, name: str, index: int, rng: np.random.Generator) ->
         ) from e
     missing = [a for a in ("step", "telemetry") if not callable(getattr(agent, a, None))]
     if missing or getattr(agent, "name", None) != name:
-        what = f"no {' or '.join(missing)}()" if missing else f"name {getattr(agent, 'name', None)!r}"
+        what = (
+            f"no {' or '.join(missing)}()" if missing else f"name {getattr(agent, 'name', None)!r}"
+        )
         raise ScenarioError(
             f"{where} made an agent with {what}; "
             f"it needs name == {name!r}, step(observation) and telemetry()"

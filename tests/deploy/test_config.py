@@ -228,7 +228,9 @@ def test_bad_override(tmp_path, override, fragment):
 def test_set_map_file_replaces_random_map(tmp_path):
     sc = load_scenario("paper-ugv", [f"map.file={tmp_path / 'm.npy'}"])
     assert sc.map.file == str(tmp_path / "m.npy")
-    assert scenario_to_dict(sc)["map"] == {"file": str(tmp_path / "m.npy")}
+    assert scenario_to_dict(sc)["map"] == {
+        "file": str(tmp_path / "m.npy"), "cell_m": None, "crop": None, "crop_margin_m": None,
+    }  # fmt: skip
 
 
 def test_set_path_is_relative_to_the_working_directory(tmp_path, monkeypatch):
@@ -263,3 +265,92 @@ def test_scenario_built_in_code_has_defaults():
     sc = Scenario(name="code")
     assert sc.ugv.tq == 30 and sc.source is None
     assert scenario_from_dict(scenario_to_dict(sc)) == sc
+
+
+# --- metric maps: ranges in metres ----------------------------------------------------------------
+
+ROS_YAML = (
+    "image: m.pgm\nresolution: 0.05\norigin: [-10.0, -10.0, 0.0]\nnegate: 0\n"
+    "occupied_thresh: 0.65\nfree_thresh: 0.196\n"
+)
+
+
+def metric(tmp_path: Path, body: str, overrides: tuple[str, ...] = ()):
+    """A scenario on a ROS map yaml (the image is not read when the scenario loads)."""
+    (tmp_path / "m.yaml").write_text(ROS_YAML)
+    return load_scenario(write(tmp_path, MINIMAL + '[map]\nfile = "m.yaml"\n' + body), overrides)
+
+
+def test_metres_become_cells_exactly(tmp_path):
+    sc = metric(
+        tmp_path,
+        "cell_m = 0.25\n[ugv]\nvis_range_m = 2.0\ncomm_range_m = 0.75\n"
+        "[uav]\nfov_m = 3.1\ncomm_range_m = 15\n",
+    )
+    assert (sc.ugv.vis_range, sc.ugv.comm_range) == (8.0, 3.0)
+    assert (sc.uav.fov, sc.uav.comm_range) == (12, 60.0)  # 12.4 cells: the nearest whole cell
+    assert (sc.ugv.vis_range_m, sc.uav.fov_m) == (2.0, 3.1)
+    # 0.3 / 0.1 is 2.9999999999999996 in floats; the range is 3 cells, so offset (3, 0) is in.
+    assert metric(tmp_path, "cell_m = 0.1\n[ugv]\nvis_range_m = 0.3\n").ugv.vis_range == 3.0
+
+
+def test_a_ros_map_without_cell_m_takes_its_resolution(tmp_path):
+    sc = metric(tmp_path, "[ugv]\nvis_range_m = 0.25\n")
+    assert sc.map.cell_m == 0.05 and sc.ugv.vis_range == 5.0
+    assert metric(tmp_path, "").map.cell_m == 0.05
+
+
+def test_metric_scenario_round_trips(tmp_path):
+    sc = metric(tmp_path, 'crop = "known"\n[ugv]\nvis_range_m = 2.0\n[uav]\nfov_m = 3\n')
+    data = scenario_to_dict(sc)
+    assert "vis_range" not in data["ugv"] and data["ugv"]["vis_range_m"] == 2.0
+    assert data["map"]["cell_m"] == 0.05
+    assert scenario_from_dict(data, sc.source) == sc
+
+
+def test_cells_and_metres_together_are_refused(tmp_path):
+    with pytest.raises(ScenarioError) as info:
+        metric(tmp_path, "[ugv]\nvis_range = 5\nvis_range_m = 2.0\n")
+    message = str(info.value)
+    assert message == (
+        "x.toml: ugv.vis_range_m: not allowed together with ugv.vis_range (cells or metres, not both)"
+    )
+    with pytest.raises(ScenarioError, match=r"^x.toml: --set uav.comm_range_m: not allowed"):
+        metric(tmp_path, "[uav]\ncomm_range = 10\n", ("uav.comm_range_m=3",))
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        "[ugv]\nvis_range_m = 2.0\n",  # a random map
+        '[map]\nfile = "den.map"\n[uav]\nfov_m = 3.0\n',  # Moving AI
+        '[map]\nfile = "m.npy"\ncrop = "known"\ncrop_margin_m = 1.0\n',
+    ],
+)
+def test_metres_on_a_map_without_a_scale_are_refused(tmp_path, body):
+    message = error_of(write(tmp_path, MINIMAL + body))
+    assert (
+        message.startswith("x.toml: ") and "metres need a map that knows its cell size" in message
+    )
+
+
+def test_cell_m_gives_a_map_without_a_scale_its_size(tmp_path):
+    sc = load_scenario(write(tmp_path, MINIMAL + "[map]\ncell_m = 0.5\n[ugv]\ncomm_range_m = 4\n"))
+    assert sc.ugv.comm_range == 8.0
+
+
+@pytest.mark.parametrize(
+    ("body", "key", "expected"),
+    [
+        ('[map]\ncrop = "known"\n', "map.crop", "needs map.file"),
+        ('[map]\ncrop = "all"\nfile = "m.map"\n', "map.crop", 'one of "known"'),
+        ('[map]\nfile = "m.map"\ncrop_margin_m = 1\n', "map.crop_margin_m", "only allowed"),
+        ("[map]\ncell_m = 0\n", "map.cell_m", "expected a number > 0"),
+        ("[map]\ncell_m = 1\n[uav]\nfov_m = 0.4\n", "uav.fov_m", "at least half a cell"),
+        ('[map]\nfile = "gone.yaml"\n', "map.file", "cannot read the map's resolution"),
+    ],
+)
+def test_metric_map_errors_name_the_key(tmp_path, body, key, expected):
+    message = error_of(write(tmp_path, MINIMAL + body))
+    assert message.startswith(f"x.toml: {key}"), message
+    assert expected in message, message

@@ -10,7 +10,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from world.maps import MapError, load_map, random_free_cells, random_map
+from world.maps import (
+    MapError,
+    coarsen,
+    coarsen_factor,
+    known_box,
+    load_map,
+    random_free_cells,
+    random_map,
+    read_map,
+    ros_resolution,
+)
 
 DEN312D = Path(__file__).resolve().parents[2] / "deploy" / "scenarios" / "maps" / "den312d.map"
 
@@ -332,6 +342,62 @@ def test_npy_rejects_object_arrays_and_garbage(tmp_path):
     (tmp_path / "arch.npz").rename(tmp_path / "arch.npy")
     with pytest.raises(MapError, match="arch.npy.*npz"):
         load_map(tmp_path / "arch.npy")
+
+
+# --- metric maps: what map_saver writes, cropping to the known area, coarsening ----------------
+
+# map_saver (ROS 1) writes trinary PGMs: 254 free, 0 occupied, 205 unknown, and a comment line.
+FREE, OCCUPIED, UNKNOWN = 254, 0, 205
+
+
+def map_saver_pgm(values: list[list[int]]) -> bytes:
+    rows, cols = len(values), len(values[0])
+    header = f"P5\n# CREATOR: map_saver.cpp 0.050 m/pix\n{cols} {rows}\n255\n".encode()
+    return header + bytes(v for row in values for v in row)
+
+
+def test_map_saver_pgm_reads_with_unknown_cells_and_resolution(tmp_path):
+    F, B, U = FREE, OCCUPIED, UNKNOWN
+    write(tmp_path / "m.pgm", map_saver_pgm([[U, U, U, U], [U, B, F, U], [U, F, F, U]]))
+    read = read_map(ros_yaml(tmp_path, origin=[-10.0, -10.0, 0.0]))
+    np.testing.assert_array_equal(read.occupancy, [[1, 1, 1, 1], [1, 1, 0, 1], [1, 0, 0, 1]])
+    np.testing.assert_array_equal(read.known, [[0, 0, 0, 0], [0, 1, 1, 0], [0, 1, 1, 0]])
+    assert read.resolution == 0.05
+    assert ros_resolution(tmp_path / "m.yaml") == 0.05
+    movingai = read_map(write(tmp_path / "tiny.map", TINY_MAP))
+    assert movingai.known.all() and movingai.resolution is None
+
+
+def test_known_box_is_the_bounding_box_plus_the_margin_clipped():
+    known = np.zeros((10, 12), dtype=bool)
+    known[3, 4] = known[6, 8] = True
+    assert known_box(known, 0) == (slice(3, 7), slice(4, 9))
+    assert known_box(known, 2) == (slice(1, 9), slice(2, 11))
+    assert known_box(known, 5) == (slice(0, 10), slice(0, 12))  # clipped to the grid
+    with pytest.raises(MapError, match="no known cell"):
+        known_box(np.zeros((3, 3), dtype=bool), 1)
+
+
+def test_coarsen_blocks_a_cell_if_any_fine_cell_is_blocked():
+    fine = np.zeros((5, 6), dtype=bool)
+    fine[0, 1] = True  # coarse (0, 0)
+    fine[3, 5] = True  # coarse (1, 2)
+    coarse = coarsen(fine, 2)
+    # 5 rows make 3 coarse rows; the third reaches past the edge, so it is blocked.
+    np.testing.assert_array_equal(coarse, [[1, 0, 0], [0, 0, 1], [1, 1, 1]])
+    np.testing.assert_array_equal(coarsen(fine, 1), fine)
+    np.testing.assert_array_equal(coarsen(np.zeros((4, 4), dtype=bool), 2), np.zeros((2, 2)))
+    assert coarsen(np.zeros((6, 6), dtype=bool), 3).flags.c_contiguous
+
+
+def test_coarsen_factor_takes_whole_multiples_only():
+    assert coarsen_factor(0.05, 0.25) == 5
+    assert coarsen_factor(0.05, 0.15) == 3  # 2.9999999999999996 in floats
+    assert coarsen_factor(0.05, 0.05) == 1
+    with pytest.raises(MapError, match=r"whole multiple of the map's resolution \(0.05 m\).*2.4"):
+        coarsen_factor(0.05, 0.12)
+    with pytest.raises(MapError, match="whole multiple"):
+        coarsen_factor(0.05, 0.02)
 
 
 # --- dispatch -------------------------------------------------------------------------------------
