@@ -21,6 +21,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "transport": ("deploy.bench.transport", "bench_transport"),
     "soak": ("deploy.bench.soak", "bench_soak"),
     "scale": ("deploy.bench.scale", "bench_scale"),
+    "marl": ("deploy.bench.marl", "bench_marl"),
 }
 
 
