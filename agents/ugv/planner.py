@@ -48,6 +48,7 @@ class PlannerParams:
     rate: float = 0.02
     l_max: float = 1.0
     rollout: bool = False  # beyond the paper: add a greedy rollout to every RRT's candidates
+    prune: bool = True  # skip simulated teammates too far to matter (see `interaction_reach`)
 
     def __post_init__(self) -> None:
         if not 1 <= self.tp <= self.tq <= MAX_TQ:
@@ -132,6 +133,18 @@ def grow_rrt(pm: PlannerMap, root: int, params: PlannerParams, rng: np.random.Ge
     return paths[distinct_candidates(parent, length, params.tq)]
 
 
+def interaction_reach(vis_range: float, tq: int) -> float:
+    """How far apart two robots' positions can be and still see a common cell within the horizon.
+
+    A robot stands on cells at most tq unit moves from where it starts (RRT paths and rollouts are
+    4-connected walks, and a Euclidean distance is at most the number of unit moves), and sees
+    cells at most `vis_range` from where it stands. So two robots whose starts are more than
+    2 (vis_range + tq) apart never see a common cell in the horizon: the path one of them chooses
+    changes no cell the other could see, and so none of the other's gains.
+    """
+    return 2.0 * (vis_range + tq)
+
+
 def sample(position_belief: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """One particle per robot from (N, P) particles (table rows) -> (N,) positions."""
     n, p = position_belief.shape
@@ -139,12 +152,24 @@ def sample(position_belief: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 @njit(cache=True)
+def _too_far(x, j, me, free_rc, reach2) -> bool:
+    """Teammate j, sampled on x[j], is beyond the interaction reach of robot `me` (reach2 is the
+    reach squared; negative: nobody is)."""
+    dr = free_rc[x[j], 0] - free_rc[x[me], 0]
+    dc = free_rc[x[j], 1] - free_rc[x[me], 1]
+    return reach2 >= 0 and j != me and dr * dr + dc * dc > reach2
+
+
+@njit(cache=True)
 def _simulate_one(
-    x, samples, order, me, n_nodes, edge, rollout, sight, rrt, h, l0, l0_cost, positions, team
-):
+    x, samples, order, me, n_nodes, edge, rollout, reach2, sight, rrt, h, l0, l0_cost, positions,
+    team,
+):  # fmt: skip
     """One simulation: RRTs from the sampled positions x (N,), then robot by robot in `order`
     the path that lowers the objective most given those already given. Fills `positions`
-    (N, tq) and `team` (n_free,): the ticks on which robot `me`'s teammates see each cell."""
+    (N, tq) and `team` (n_free,): the ticks on which robot `me`'s teammates see each cell.
+    A teammate beyond the interaction reach (`reach2`, squared) is not simulated: it stays on
+    x[j] and sees nothing. Returns how many were skipped."""
     free_rc, vis_ptr, vis_idx = sight.free_rc, sight.vis_ptr, sight.vis_idx
     step_ptr, step_idx = sight.step_ptr, sight.step_idx
     grid_index = rrt.grid_index
@@ -155,7 +180,12 @@ def _simulate_one(
     since = np.full(n_free, -1, dtype=np.int64)
     base = np.zeros(n_free, dtype=np.uint64)
     base_cost = l0_cost.copy()
+    skipped = 0
     for j in order:
+        if _too_far(x, j, me, free_rc, reach2):
+            positions[j] = x[j]
+            skipped += 1
+            continue
         nodes, parent = build_rrt(
             x[j], samples[j], n_nodes, edge, free_rc, grid_index, rrt.edge_masks, rrt.offset_k,
             rrt.reach,
@@ -179,22 +209,25 @@ def _simulate_one(
                 best, tq, free_rc, vis_ptr, vis_idx, step_ptr, step_idx, team, visits,
                 touched, since,
             )  # fmt: skip
+    return skipped
 
 
 @njit(cache=True, parallel=True)
-def _simulate_all(xs, samples, orders, me, n_nodes, edge, rollout, sight, rrt, h, l0):
+def _simulate_all(xs, samples, orders, me, n_nodes, edge, rollout, reach2, sight, rrt, h, l0):
     """Every simulation, in parallel: they are independent and each writes only its own rows,
-    so results do not depend on the thread count. Returns (positions (S, N, tq), team (S, n_free))."""
+    so results do not depend on the thread count. Returns (positions (S, N, tq), team (S, n_free),
+    teammates skipped (S,))."""
     sims, n = xs.shape
     positions = np.empty((sims, n, h.tq), dtype=np.int64)
     team = np.zeros((sims, sight.free_rc.shape[0]), dtype=np.uint64)
+    skipped = np.zeros(sims, dtype=np.int64)
     l0_cost = h.prefix[:, h.tq].copy()  # every cell's cost when no robot sees it
     for s in prange(sims):
-        _simulate_one(
-            xs[s], samples[s], orders[s], me, n_nodes, edge, rollout, sight, rrt, h, l0, l0_cost,
-            positions[s], team[s],
+        skipped[s] = _simulate_one(
+            xs[s], samples[s], orders[s], me, n_nodes, edge, rollout, reach2, sight, rrt, h, l0,
+            l0_cost, positions[s], team[s],
         )  # fmt: skip
-    return positions, team
+    return positions, team, skipped
 
 
 def simulate(
@@ -209,10 +242,30 @@ def simulate(
     """The paper's simulate, for each row of sampled positions xs (I, N): RRTs from the sampled
     positions, then in a random robot order each robot greedily gets the path that lowers the
     objective most given the paths already given. Returns every robot's path (I, N, tq) and the
-    teammates' visit masks (I, n_free) for robot `me`."""
+    teammates' visit masks (I, n_free) for robot `me`.
+
+    With `params.prune` (beyond the paper), a teammate sampled beyond `interaction_reach` of `me`
+    is not simulated (it stays put and sees nothing): its path could change none of `me`'s gains
+    directly. The random draws are the same either way, so when nobody is that far the result is
+    bit-identical to simulating everyone. `simulate_pruned` also says how many were skipped."""
+    positions, team, _ = simulate_pruned(pm, xs, me, horizon, params, rng, l0)
+    return positions, team
+
+
+def simulate_pruned(
+    pm: PlannerMap,
+    xs: np.ndarray,
+    me: int,
+    horizon: Horizon,
+    params: PlannerParams,
+    rng: np.random.Generator,
+    l0: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`simulate`, plus the number of teammates skipped in each simulation (I,)."""
     sims, n = xs.shape
     samples = rng.integers(0, pm.n_free, size=(sims, n, 20 * params.rrt_nodes))
     orders = np.stack([rng.permutation(n) for _ in range(sims)])
+    reach = interaction_reach(pm.table.radius, params.tq)
     return _simulate_all(
         xs,
         samples,
@@ -221,6 +274,7 @@ def simulate(
         params.rrt_nodes,
         params.rrt_edge,
         params.rollout and l0 is not None,
+        reach * reach if params.prune else -1.0,
         pm.lists,
         pm.rrt,
         horizon,
@@ -276,6 +330,7 @@ class RoundResult:
     gain: float
     particles: np.ndarray | None  # (N, P) new position belief, None without one
     expected_latency: np.ndarray | None  # latency after tp from teammates' simulated visits
+    skipped: int = 0  # teammates not simulated (beyond the interaction reach), over all sims
 
 
 def plan_round(
@@ -298,8 +353,8 @@ def plan_round(
         path, gain = find_best_path(pm, root, empty, horizon, params, rng, l0)
         return RoundResult(path, gain, None, None)
     xs = np.stack([sample(position_belief, rng) for _ in range(params.simulations)])
-    positions, bases = simulate(pm, xs, me, horizon, params, rng, l0)
+    positions, bases, skipped = simulate_pruned(pm, xs, me, horizon, params, rng, l0)
     expected = update_latency(bases, l0, params)
     particles = update_position(positions, n_particles, params.tp, rng)
     path, gain = find_best_path(pm, root, bases, horizon, params, rng, l0)
-    return RoundResult(path, gain, particles, expected)
+    return RoundResult(path, gain, particles, expected, int(skipped.sum()))

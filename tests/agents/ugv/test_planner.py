@@ -15,9 +15,11 @@ from agents.ugv.planner import (
     PlannerMap,
     PlannerParams,
     _simulate_one,
+    interaction_reach,
     plan_round,
     sample,
     simulate,
+    simulate_pruned,
     update_latency,
     update_position,
 )
@@ -53,7 +55,7 @@ def test_simulate_is_its_simulations_one_by_one(pm, seed, rollout):
         one_positions = np.empty((n, params.tq), dtype=np.int64)
         one_team = np.zeros(pm.n_free, dtype=np.uint64)
         _simulate_one(
-            xs[s], samples[s], orders[s], me, params.rrt_nodes, params.rrt_edge, rollout,
+            xs[s], samples[s], orders[s], me, params.rrt_nodes, params.rrt_edge, rollout, -1.0,
             pm.lists, pm.rrt, h, l0, l0_cost, one_positions, one_team,
         )  # fmt: skip
         np.testing.assert_array_equal(positions[s], one_positions)
@@ -149,6 +151,87 @@ def test_alone_the_round_ignores_the_teammates_beliefs(pm):
     # Not alone, the teammates' beliefs do change the plan (so the above could have failed).
     c, d = (plan_round(pm, 2, bel, l0, params, np.random.default_rng(5)) for bel in beliefs)
     assert not np.array_equal(c.path, d.path) or c.gain != d.gain
+
+
+# --- Pruning teammates beyond the interaction reach (beyond the paper) ---------------------------
+
+
+@pytest.fixture(scope="module")
+def wide():
+    """A 60x60 map: wide enough, at range 3 and tq 6 (reach 18), for teammates to be out of reach."""
+    occ = random_map(60, 60, 8, (3, 6), np.random.default_rng(4))
+    return PlannerMap(VisibilityTable.build(occ, 3), 4.0)
+
+
+def _round(pm, belief, l0, prune, me=0, **kw):
+    params = PlannerParams(tp=3, tq=6, simulations=5, rrt_nodes=20, rollout=True, prune=prune, **kw)
+    return plan_round(pm, me, belief, l0, params, np.random.default_rng(8), n_particles=4)
+
+
+def _distance(pm, a, b):
+    return float(np.hypot(*(pm.free_rc[a] - pm.free_rc[b])))
+
+
+def test_pruning_changes_nothing_when_every_teammate_is_within_reach(wide):
+    rng = np.random.default_rng(3)
+    l0 = rng.random(wide.n_free)
+    me = int(wide.row((30, 30)))
+    near = [r for r in range(wide.n_free) if _distance(wide, r, me) <= 10]
+    belief = rng.choice(near, size=(4, 4))
+    belief[0] = me
+    pruned, full = _round(wide, belief, l0, True), _round(wide, belief, l0, False)
+    assert pruned.skipped == 0
+    np.testing.assert_array_equal(pruned.path, full.path)
+    np.testing.assert_array_equal(pruned.particles, full.particles)
+    np.testing.assert_array_equal(pruned.expected_latency, full.expected_latency)
+    assert pruned.gain == full.gain
+
+
+def test_a_teammate_out_of_reach_changes_none_of_the_robots_choices(wide):
+    """With no third robot to pass its influence on, a teammate beyond the reach leaves the
+    robot's plan exactly as simulating it would; only the belief about that teammate differs."""
+    rng = np.random.default_rng(5)
+    l0 = rng.random(wide.n_free)
+    me = int(wide.row((8, 8)))
+    reach = interaction_reach(wide.table.radius, 6)
+    far = [r for r in range(wide.n_free) if _distance(wide, r, me) > reach]
+    for seed in range(3):
+        belief = np.random.default_rng(seed).choice(far, size=(2, 4))
+        belief[0] = me
+        pruned, full = _round(wide, belief, l0, True), _round(wide, belief, l0, False)
+        assert pruned.skipped == 5  # the teammate, in every simulation
+        np.testing.assert_array_equal(pruned.path, full.path)
+        assert pruned.gain == full.gain
+        # Not simulated, the teammate stays on the cells it was sampled on.
+        assert set(pruned.particles[1].tolist()) <= set(belief[1].tolist())
+        # Its simulated sightings fall beyond anything the robot could see: only there does the
+        # expected latency differ.
+        differs = np.flatnonzero(pruned.expected_latency != full.expected_latency)
+        assert all(_distance(wide, c, me) > 6 + wide.table.radius for c in differs)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(2, 6))
+def test_skipped_teammates_are_those_sampled_beyond_the_reach_and_see_nothing_near(wide, seed, n):
+    rng = np.random.default_rng(seed)
+    params = PlannerParams(tp=3, tq=6, simulations=4, rrt_nodes=15, rollout=True)
+    l0 = rng.random(wide.n_free)
+    xs = rng.integers(0, wide.n_free, size=(params.simulations, n))
+    h = Horizon.build(l0, params.tq, params.rate, params.l_max)
+    reach = interaction_reach(wide.table.radius, params.tq)
+    state = rng.bit_generator.state
+    _, _, skipped = simulate_pruned(wide, xs, 0, h, params, rng, l0)
+    rng.bit_generator.state = state
+    unpruned = PlannerParams(**{**params.__dict__, "prune": False})
+    positions, _ = simulate(wide, xs, 0, h, unpruned, rng, l0)
+    for s in range(params.simulations):
+        far = [j for j in range(1, n) if _distance(wide, xs[s, j], xs[s, 0]) > reach]
+        assert skipped[s] == len(far)
+        # The bound holds for the paths really simulated: what a far teammate sees lies beyond
+        # every cell the robot could see in the horizon.
+        for j in far:
+            for c in reference_visits(positions[s, j], wide.sight):
+                assert _distance(wide, c, xs[s, 0]) > params.tq + wide.table.radius
 
 
 class _ScriptedRng:
