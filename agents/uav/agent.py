@@ -39,7 +39,13 @@ class UAVAgent:
         t0 = time.perf_counter()
         self._tick = obs.tick
         sightings = {i: (r, c) for i, r, c in obs.detections}
-        self.lpf.step(obs.position, sightings)
+        # One definition of a tick, the env's (the shipped PPO policy was trained on it): tick 0
+        # is the start, no UGV has moved yet, so only the measurement; every later tick runs
+        # motion, measurement, resample and updateLatency (docs/uav.md, Tick order).
+        if obs.tick == 0:
+            self.lpf.start(obs.position, sightings)
+        else:
+            self.lpf.step(obs.position, sightings)
         state = UAVState(obs.position, self.lpf.particles, self.lpf.weights, self.occupancy)
         move = int(self.policy.act(state))
         outbox = [Envelope(self.name, obs.tick, Beacon(obs.position))]

@@ -224,7 +224,8 @@ class LatencyParticleFilter:
     """Algorithm 2 for `n_ugvs` UGVs on a known map; all randomness from the given generator.
 
     `particles` is (R, P, 2) int64 (row, col), `weights` is W (R,) float64; both are live arrays for
-    telemetry (do not write to them). Use `step` once per tick, or `predict` then `observe`.
+    telemetry (do not write to them). Use `start` at tick 0 (the env's reset), then `step` once per
+    tick (or `predict` then `observe`).
     """
 
     def __init__(
@@ -292,6 +293,21 @@ class LatencyParticleFilter:
 
         `detections` maps a UGV index to the cell where the UAV saw it (normally inside its FOV).
         """
+        detected = self._measure(uav_position, detections)
+        self._kernels[2](self.weights, detected, float(self.config.weight_gain))
+
+    def start(
+        self, uav_position: tuple[int, int], detections: dict[int, tuple[int, int]]
+    ) -> np.ndarray:
+        """Tick 0, as the env's reset: measurement + resample only (no motion, W unchanged);
+        returns the heatmap. Every later tick is `step`."""
+        self._measure(uav_position, detections)
+        return self.heatmap(uav_position)
+
+    def _measure(
+        self, uav_position: tuple[int, int], detections: dict[int, tuple[int, int]]
+    ) -> np.ndarray:
+        """measurement + resample; returns which UGVs were detected."""
         shape = (self.n_ugvs, self.config.particles)
         pick = self.rng.random(shape)
         exits = self.rng.random((*shape, self.config.exit_tries))
@@ -304,9 +320,9 @@ class LatencyParticleFilter:
             where[int(r)] = self._check_positions(np.asarray(cell, dtype=np.int64), 1)[0]
         uav_position = self._check_uav(uav_position)
         box = np.array(fov_bounds(uav_position, self.config.fov, self.occupancy.shape))
-        _, resample, update_latency, _ = self._kernels
+        resample = self._kernels[1]
         resample(self.particles, detected, where, box, pick, exits, self.free, self.config.scatter)
-        update_latency(self.weights, detected, float(self.config.weight_gain))
+        return detected
 
     def step(
         self, uav_position: tuple[int, int], detections: dict[int, tuple[int, int]]

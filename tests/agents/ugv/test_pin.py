@@ -15,8 +15,8 @@ from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import load_scenario
 
 PINNED = [  # (overrides on top of ticks=60, digest)
-    ((), "d0a8afadf4ecaf70df46033d3db1a8aa8b81ac5892e9251a85873353232b127c"),
-    (("ugv.rollout=false",), "3451853797d9408aef51123075be16b386d5d900e4035e4689c200a848d7ae2f"),
+    ((), "220b75eeef929c551a9b1dfe59cac7b006cf3a7215eef1b017977a71e03229f4"),
+    (("ugv.rollout=false",), "eb1ac586a4b404c8a4356db2123316b182a3b35d22940ad4e5cbf3c9114eed29"),
     (('ugv.planner="vpm-o"',), "4fb27dd98fad022c7728ed588e17cd9be088eea3c71989c2c792e2ddfb0b0347"),
 ]
 
