@@ -75,7 +75,7 @@ def _check(args: argparse.Namespace) -> int:
 def describe(sc: Scenario, occupancy: np.ndarray) -> str:
     """A compact block saying what a scenario sets up."""
     free = int(np.count_nonzero(~occupancy))
-    lat, radio = sc.latency, sc.radio
+    lat = sc.latency
     lines = [
         ("scenario", f"{sc.name}  ({sc.source})"),
         ("map", _map_text(sc, occupancy.shape)),
@@ -83,7 +83,7 @@ def describe(sc: Scenario, occupancy: np.ndarray) -> str:
         ("ugvs", _ugv_text(sc)),
         ("planner", _planner_text(sc)),
         ("uav", _uav_text(sc)),
-        ("radio", f"{radio.model}  loss {radio.loss:g}  max message {radio.max_message_bytes} B"),
+        ("radio", _radio_text(sc)),
         ("latency", f"l_max {lat.l_max:g}  initial {lat.initial_latency:g}  rate {lat.rate:g}"),
         ("run", f"{sc.ticks} ticks  seed {sc.seed}"),
     ]
@@ -111,6 +111,26 @@ def _length(sc: Scenario, cells: float) -> str:
     if sc.map.cell_m is None:
         return f"{cells:g}"
     return f"{cells:g} cells ({cells * sc.map.cell_m:g} m)"
+
+
+def _radio_text(sc: Scenario) -> str:
+    from deploy.scenario.team import radio_params  # the parameters the world will use
+
+    radio = sc.radio
+    text = radio.model
+    ld = radio_params(sc).log_distance
+    if ld is not None:
+        reach = f"reach {ld.reach_m(ld.exponent):.4g} m"
+        if ld.blocked_exponent is not None:
+            n = ld.blocked_exponent
+            reach += f", {ld.reach_m(n):.4g} m out of sight (n {n:g})"
+        text += (
+            f"  tx {ld.tx_power_dbm:g} dBm  L0 {ld.l0_db:g} dB at {ld.d0_m:g} m  "
+            f"n {ld.exponent:g}  "
+            f"sigma {ld.sigma_db:g} dB  sensitivity {ld.sensitivity_dbm:g} dBm  "
+            f"{ld.cell_m:g} m a cell  ({reach} at sigma 0; comm_range unused)"
+        )
+    return f"{text}  loss {radio.loss:g}  max message {radio.max_message_bytes} B"
 
 
 def _ugv_text(sc: Scenario) -> str:

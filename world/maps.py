@@ -246,9 +246,10 @@ def _load_ros(path: Path, label: str) -> tuple[np.ndarray, np.ndarray | None, fl
     rejected. Then, with p = (255 - value) / 255 (or value / 255 when negate), a cell is free if
     p < free_thresh, occupied if p > occupied_thresh, and unknown otherwise; unknown counts as
     blocked (and not known). For a bool grid `scale` differs from `trinary` only in leaving alpha
-    out, since its partial occupancies are not free. In `raw` mode the value (255 - value when negate) is the
-    occupancy itself and a cell is free when it is 0 (below 1), unknown when it is 255 (-1 in
-    map_server's int8); the thresholds are not used. In `scale` mode every cell counts as known.
+    out, since its partial occupancies are not free. In `raw` mode the value (255 - value when
+    negate) is the occupancy itself and a cell is free when it is 0 (below 1), unknown when it is
+    255 (-1 in map_server's int8); the thresholds are not used. In `scale` mode every cell counts
+    as known.
 
     Orientation: image row 0 (the top of the picture) is grid row 0. map_server flips the rows so
     that its row 0 is the bottom; we keep the picture's orientation so the grid looks like the file.

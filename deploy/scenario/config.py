@@ -23,7 +23,8 @@ from world.maps import MapError, is_ros_map, ros_resolution
 
 SCENARIO_DIR = Path(__file__).parent.parent / "scenarios"
 UGV_PLANNERS = VPM_PLANNERS + BASELINES
-RADIO_MODELS = ("disk", "los")
+RADIO_MODELS = ("disk", "los", "log_distance", "log_distance_los")
+LOG_DISTANCE_MODELS = ("log_distance", "log_distance_los")
 CROP_MODES = ("known",)
 # Ranges that may be given in metres instead of cells: (section, cells key, metres key).
 METRE_KEYS = (
@@ -103,6 +104,13 @@ def _number(lo: float, *, lo_open: bool = False, hi: float | None = None) -> Che
         return x
 
     return check
+
+
+def _finite(value: Any) -> float:
+    """Any finite number (a power in dBm may be negative)."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise _expected("a finite number", value)
+    return float(value)
 
 
 def _optional(check: Check) -> Check:
@@ -277,6 +285,16 @@ class RadioConfig:
     model: str = _key("disk", _one_of(RADIO_MODELS))
     loss: float = _key(0.0, _number(0.0, hi=1.0))
     max_message_bytes: int = _key(DEFAULT_MAX_BYTES, _integer(1024))
+    # The log-distance models (docs/radio.md); defaults are gz-sim RFComms' range model.
+    tx_power_dbm: float = _key(27.0, _finite)
+    l0_db: float = _key(40.0, _finite)  # path loss at d0_m
+    d0_m: float = _key(1.0, _number(0.0, lo_open=True))
+    exponent: float = _key(2.5, _number(0.0, lo_open=True))
+    exponent_blocked: float = _key(4.0, _number(0.0, lo_open=True))  # log_distance_los only
+    sigma_db: float = _key(10.0, _number(0.0))
+    sensitivity_dbm: float = _key(-90.0, _finite)
+    # Metres per cell for a map that has no scale; a metric map's own map.cell_m is used instead.
+    cell_m: float | None = _key(None, _optional(_number(0.0, lo_open=True)))  # None: 1 m
 
 
 @dataclass(frozen=True)
@@ -421,6 +439,11 @@ def _resolve_metres(sc: Scenario, data: Mapping[str, Any], ctx: _Context) -> Sce
             raise ctx.error("map.file", f"cannot read the map's resolution: {e}") from None
         sc = dataclasses.replace(sc, map=dataclasses.replace(m, cell_m=resolution))
     cell_m = sc.map.cell_m
+    if sc.radio.cell_m is not None and cell_m is not None:
+        raise ctx.error(
+            "radio.cell_m",
+            f"not allowed on a metric map (the radio uses map.cell_m, {cell_m:g} m)",
+        )
     if m.crop_margin_m is not None and cell_m is None:  # a Moving AI or .npy map, say
         raise ctx.error("map.crop_margin_m", _NOT_METRIC)
     for section, cells_key, metres_key in METRE_KEYS:

@@ -14,8 +14,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents.base import UAV_NAME, Agent, UGVContext, ugv_index, ugv_name
-from comms.radio import RadioParams
-from deploy.scenario.config import Scenario, ScenarioError, resolve_path, scenario_label
+from comms.radio import LogDistance, RadioParams
+from deploy.scenario.config import (
+    LOG_DISTANCE_MODELS,
+    Scenario,
+    ScenarioError,
+    resolve_path,
+    scenario_label,
+)
 from deploy.scenario.plugins import is_plugin, load_factory, source_prefix
 from world.grid import in_bounds
 from world.latency import LatencyParams
@@ -174,12 +180,33 @@ def world_params(sc: Scenario) -> WorldParams:
 
 
 def radio_params(sc: Scenario) -> RadioParams:
+    radio = sc.radio
+    log_distance = None
+    if radio.model in LOG_DISTANCE_MODELS:
+        log_distance = LogDistance(
+            tx_power_dbm=radio.tx_power_dbm,
+            l0_db=radio.l0_db,
+            d0_m=radio.d0_m,
+            exponent=radio.exponent,
+            sigma_db=radio.sigma_db,
+            sensitivity_dbm=radio.sensitivity_dbm,
+            cell_m=radio_cell_m(sc),
+            blocked_exponent=radio.exponent_blocked if radio.model == "log_distance_los" else None,
+        )
     return RadioParams(
-        line_of_sight=sc.radio.model == "los",
-        loss=sc.radio.loss,
+        line_of_sight=radio.model == "los",
+        loss=radio.loss,
         seed=sc.seed,
-        max_message_bytes=sc.radio.max_message_bytes,
+        max_message_bytes=radio.max_message_bytes,
+        log_distance=log_distance,
     )
+
+
+def radio_cell_m(sc: Scenario) -> float:
+    """Metres per cell for the radio's distances: the metric map's, else radio.cell_m (1 m)."""
+    if sc.map.cell_m is not None:
+        return sc.map.cell_m
+    return sc.radio.cell_m if sc.radio.cell_m is not None else 1.0
 
 
 def make_lockstep(team: Team) -> Lockstep:

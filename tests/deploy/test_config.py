@@ -137,7 +137,7 @@ ERRORS = [
     ("[ugv]\ntq = 64\n", "ugv.tq", "expected an integer <= 63 (the planner's tick masks)"),
     ('[ugv]\nplanner = "best"\n', "ugv.planner", 'one of "vpm", "vpm-t"'),
     ('[uav]\npolicy = "smart"\n', "uav.policy", 'one of "random", "lawnmower"'),
-    ('[radio]\nmodel = "mesh"\n', "radio.model", 'one of "disk", "los"'),
+    ('[radio]\nmodel = "mesh"\n', "radio.model", 'one of "disk", "los", "log_distance"'),
     ("[radio]\nloss = 1.0\n", "radio.loss", "expected a number in [0, 1), got 1.0"),
     ("[radio]\nmax_message_bytes = 100\n", "radio.max_message_bytes", "integer >= 1024"),
     ("[latency]\nl_max = 0\n", "latency.l_max", "expected a number > 0"),
@@ -313,7 +313,8 @@ def test_cells_and_metres_together_are_refused(tmp_path):
         metric(tmp_path, "[ugv]\nvis_range = 5\nvis_range_m = 2.0\n")
     message = str(info.value)
     assert message == (
-        "x.toml: ugv.vis_range_m: not allowed together with ugv.vis_range (cells or metres, not both)"
+        "x.toml: ugv.vis_range_m: not allowed together with ugv.vis_range "
+        "(cells or metres, not both)"
     )
     with pytest.raises(ScenarioError, match=r"^x.toml: --set uav.comm_range_m: not allowed"):
         metric(tmp_path, "[uav]\ncomm_range = 10\n", ("uav.comm_range_m=3",))
@@ -351,6 +352,46 @@ def test_cell_m_gives_a_map_without_a_scale_its_size(tmp_path):
     ],
 )
 def test_metric_map_errors_name_the_key(tmp_path, body, key, expected):
+    message = error_of(write(tmp_path, MINIMAL + body))
+    assert message.startswith(f"x.toml: {key}"), message
+    assert expected in message, message
+
+
+# --- the log-distance radio -----------------------------------------------------------------------
+
+
+def test_log_distance_keys_reach_the_radio(tmp_path):
+    from comms.radio import LogDistance
+    from deploy.scenario.team import radio_params
+
+    sc = load_scenario(write(tmp_path, MINIMAL + '[radio]\nmodel = "log_distance"\n'))
+    assert radio_params(sc).log_distance == LogDistance()  # the documented defaults, 1 m a cell
+    assert not radio_params(sc).line_of_sight
+    body = (
+        '[radio]\nmodel = "log_distance_los"\ntx_power_dbm = 20\nl0_db = 35.5\nd0_m = 2\n'
+        "exponent = 3\nexponent_blocked = 5\nsigma_db = 0\nsensitivity_dbm = -80\ncell_m = 0.5\n"
+    )
+    ld = radio_params(load_scenario(write(tmp_path, MINIMAL + body))).log_distance
+    assert ld == LogDistance(20.0, 35.5, 2.0, 3.0, 0.0, -80.0, 0.5, blocked_exponent=5.0)
+    assert radio_params(load_scenario("paper-ugv")).log_distance is None
+    # On a metric map the radio measures in the map's cells.
+    on_map = metric(tmp_path, 'cell_m = 0.25\n[radio]\nmodel = "log_distance"\n')
+    assert radio_params(on_map).log_distance.cell_m == 0.25
+
+
+@pytest.mark.parametrize(
+    ("body", "key", "expected"),
+    [
+        ("[radio]\nsigma_db = -1\n", "radio.sigma_db", "expected a number >= 0"),
+        ("[radio]\nexponent = 0\n", "radio.exponent", "expected a number > 0"),
+        ('[radio]\ntx_power_dbm = "high"\n', "radio.tx_power_dbm", "expected a finite number"),
+        ("[radio]\nsensitivity_dbm = inf\n", "radio.sensitivity_dbm", "a finite number"),
+        ("[radio]\nd0_m = 0\n", "radio.d0_m", "expected a number > 0"),
+        ("[radio]\nwatts = 1\n", "radio.watts", "unknown key"),
+        ("[map]\ncell_m = 1\n[radio]\ncell_m = 2\n", "radio.cell_m", "not allowed on a metric map"),
+    ],
+)
+def test_radio_errors_name_the_key(tmp_path, body, key, expected):
     message = error_of(write(tmp_path, MINIMAL + body))
     assert message.startswith(f"x.toml: {key}"), message
     assert expected in message, message
