@@ -26,3 +26,11 @@ def apply_move(occupancy: np.ndarray, position: tuple[int, int], move: int) -> t
     if in_bounds(occupancy.shape, row, col) and not occupancy[row, col]:
         return row, col
     return position
+
+
+def random_walk_moves(rng: np.random.Generator, size) -> np.ndarray:
+    """The UGV random walk, drawn: int8 unit moves, each uniform over stay, N, S, E, W. Applied as
+    by `apply_move`, a blocked move is a stay. The one model of a UGV that moves at random (the
+    `random` baseline, the UAV env's UGVs) and of where an unseen UGV may have gone (the L-PF's
+    particles, a VPM UGV's aged particles of a teammate)."""
+    return rng.integers(0, len(DELTAS), size=size, dtype=np.int8)

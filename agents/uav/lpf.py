@@ -22,10 +22,10 @@ from numba import njit
 
 from world.errors import ParamError
 from world.fov import fov_bounds
-from world.grid import DELTAS, free_cells
+from world.grid import DELTAS, free_cells, random_walk_moves
 
 UAV_CELL_VALUE = -100.0  # the paper's heatmap value of the coarse cell holding the UAV
-N_MOVES = 5  # STAY, NORTH, SOUTH, EAST, WEST: the UGV random walk picks uniformly among them
+N_MOVES = len(DELTAS)  # STAY, NORTH, SOUTH, EAST, WEST: world.grid.random_walk_moves's choices
 
 
 @dataclass(frozen=True)
@@ -281,9 +281,9 @@ class LatencyParticleFilter:
         return row, col
 
     def predict(self) -> None:
-        """motion: move every particle by the UGV motion model."""
+        """motion: move every particle by the UGV motion model (world.grid.random_walk_moves)."""
         shape = (self.n_ugvs * self.config.particles, self.config.ugv_speed)
-        moves = self.rng.integers(0, N_MOVES, size=shape, dtype=np.int8)
+        moves = random_walk_moves(self.rng, shape)
         self._kernels[0](self.occupancy, self.particles.reshape(-1, 2), moves, DELTAS)
 
     def observe(

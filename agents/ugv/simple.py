@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from comms.messages import Beacon, Command, Envelope, Observation, Telemetry
-from world.grid import DELTAS, apply_move
+from world.grid import STAY, apply_move, random_walk_moves
 
 BASELINES = ("random", "stay")  # the planner names of RandomWalkUGV and StayUGV
 
@@ -28,7 +28,8 @@ class StayUGV:
 
 
 class RandomWalkUGV:
-    """`speed` unit moves a tick, each uniform over the directions that lead to a free cell."""
+    """`speed` unit moves a tick, each uniform over stay, N, S, E, W, a blocked move being a stay:
+    the UGV random walk of world.grid.random_walk_moves, the very model the UAV's L-PF assumes."""
 
     def __init__(self, name: str, occupancy: np.ndarray, speed: int, rng: np.random.Generator):
         self.name = name
@@ -41,13 +42,11 @@ class RandomWalkUGV:
         self._tick = obs.tick
         pos = obs.position
         moves = []
-        for _ in range(self.speed):
-            options = [
-                m for m in range(1, len(DELTAS)) if apply_move(self.occupancy, pos, m) != pos
-            ]
-            move = int(self.rng.choice(options)) if options else 0
-            pos = apply_move(self.occupancy, pos, move)
-            moves.append(move)
+        for move in random_walk_moves(self.rng, self.speed).tolist():
+            new = apply_move(self.occupancy, pos, move)
+            # A blocked move is sent as the stay it amounts to, so the world counts no refusal.
+            moves.append(move if new != pos else STAY)
+            pos = new
         beacon = Envelope(self.name, obs.tick, Beacon(obs.position))
         return Command(self.name, obs.tick, tuple(moves), (beacon,))
 
