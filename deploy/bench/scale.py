@@ -6,7 +6,8 @@ The case is 40 UGVs (and the UAV) on a 250x250 map with 150 obstacles, vision an
 - in-process: the time to build the team (map, visibility table, lockstep, agents) and ticks/s
   of the tick loop after it;
 - distributed: start-up to tick 0, ticks/s (from the world's own per-tick wall times), and the
-  peak resident memory of the agent processes (sampled every second from /proc);
+  peak memory of the agent processes, RSS and PSS (sampled every second from /proc; the agents
+  are forked from the host's zygote, so RSS counts the pages they share with it in each);
 - the world's own time per tick (what it computes: every observation, and `Lockstep.advance`),
   measured in-process so that no waiting for agents is in it, with what costs most.
 
@@ -99,7 +100,7 @@ def bench_scale(ticks: int = DEFAULT_TICKS, overrides: list[str] | None = None) 
         loop_s = max(1e-9, local_wall - world["inprocess_build_s"])
         endpoint = default_endpoint()
         run_dir = tmp / "distributed"
-        sampler = Sampler(run_dir, endpoint, run_id(sc, "distributed"), sc.ticks, 1.0)
+        sampler = Sampler(run_dir, endpoint, run_id(sc, "distributed"), sc.ticks, 1.0, pss=True)
         sampler.start()
         try:
             dist = run_distributed(sc, run_dir, listen=endpoint, progress=False)
@@ -110,6 +111,11 @@ def bench_scale(ticks: int = DEFAULT_TICKS, overrides: list[str] | None = None) 
     memory = memory_figures(sampler.samples, sc.ticks)
     agents = {n: m["rss_mb_peak"] for n, m in memory.items() if n.startswith(("ugv-", "uav"))}
     peaks = [v for v in agents.values() if v is not None]
+    pss_peaks: dict[str, float] = {}
+    for _, _, pss in sampler.samples.pss:
+        for name, mb in pss.items():
+            if name.startswith(("ugv-", "uav")):
+                pss_peaks[name] = max(mb, pss_peaks.get(name, 0.0))
     return {
         "benchmark": "scale",
         "scenario": f"{sc.name}: {sc.map.rows}x{sc.map.cols}, {sc.map.obstacles} obstacles, "
@@ -128,6 +134,12 @@ def bench_scale(ticks: int = DEFAULT_TICKS, overrides: list[str] | None = None) 
         "distributed_tick_ms_median": round(statistics.median(tick_s) * 1e3, 3) if tick_s else None,
         "agent_rss_mb_peak_max": max(peaks) if peaks else None,
         "agent_rss_mb_peak_mean": round(statistics.mean(peaks), 1) if peaks else None,
+        # RSS counts pages shared with the zygote in full, in every agent; PSS splits them.
+        "agent_pss_mb_peak_max": round(max(pss_peaks.values()), 1) if pss_peaks else None,
+        "agent_pss_mb_peak_mean": (
+            round(statistics.mean(pss_peaks.values()), 1) if pss_peaks else None
+        ),
+        "zygote_prepare_s": dist.get("zygote_prepare_s"),
         **world,
     }
 

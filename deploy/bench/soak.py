@@ -53,6 +53,19 @@ def rss_mb(pid: int) -> float | None:
     return None  # a zombie has no VmRSS
 
 
+def pss_mb(pid: int) -> float | None:
+    """Proportional set size of `pid` in MB: its private pages plus its share of the pages it
+    shares (with the zygote it was forked from, say), None when it is gone."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1]) / 1024
+    except (OSError, ValueError):
+        return None
+    return None
+
+
 def _processes(out: Path) -> dict[str, int]:
     try:
         return {p["name"]: int(p["pid"]) for p in json.loads((out / PROCESSES_FILE).read_text())}
@@ -66,6 +79,7 @@ class Samples:
 
     ticks: list[tuple[float, int]] = dataclasses.field(default_factory=list)
     rss: list[tuple[float, int, dict[str, float]]] = dataclasses.field(default_factory=list)
+    pss: list[tuple[float, int, dict[str, float]]] = dataclasses.field(default_factory=list)
 
 
 class Sampler(threading.Thread):
@@ -73,10 +87,13 @@ class Sampler(threading.Thread):
     reports (a ring that keeps only the newest, so it can never hold the run back), and the RSS of
     every process in processes.json."""
 
-    def __init__(self, out: Path, endpoint: str, run: str, ticks: int, sample_s: float) -> None:
+    def __init__(
+        self, out: Path, endpoint: str, run: str, ticks: int, sample_s: float, pss: bool = False
+    ) -> None:
         super().__init__(name="soak-sampler", daemon=True)
         self.out, self.endpoint, self.run_key, self.total = out, endpoint, run, ticks
         self.sample_s = sample_s
+        self.pss = pss  # also sample PSS (slower to read: the kernel walks the page tables)
         self.samples = Samples()
         self.stop = threading.Event()
         self.error: BaseException | None = None
@@ -105,7 +122,7 @@ class Sampler(threading.Thread):
                             tick = max(tick, decode(newest.payload.to_bytes(), TickReport).tick)
                     now = time.monotonic() - t0
                     self.samples.ticks.append((now, tick))
-                    if now >= next_rss:
+                    if now >= next_rss and tick > 0:  # from the first tick on
                         self._sample_rss(now, tick)
                         next_rss = now + self.sample_s
                     self.stop.wait(TICK_POLL_S)
@@ -114,13 +131,18 @@ class Sampler(threading.Thread):
 
     def _sample_rss(self, now: float, tick: int) -> None:
         # The supervisor runs in this process: its figure includes the sampler's own memory.
-        rss = {}
+        rss, pss = {}, {}
         for name, pid in _processes(self.out).items():
             mb = rss_mb(pid)
             if mb is not None:
                 rss[name] = mb
+            mb = pss_mb(pid) if self.pss else None
+            if mb is not None:
+                pss[name] = mb
         if rss and tick > 0:
             self.samples.rss.append((now, tick, rss))
+        if pss and tick > 0:
+            self.samples.pss.append((now, tick, pss))
 
 
 def _slope(points: list[tuple[int, float]]) -> float | None:

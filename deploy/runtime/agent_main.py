@@ -20,7 +20,7 @@ from deploy.runtime.child import (
     read_scenario,
     start_child,
 )
-from deploy.scenario.team import build_team, make_agent
+from deploy.scenario.team import Team, build_team, make_agent
 
 log = logging.getLogger(__name__)
 # After the run, how long telemetry is kept for a coordinator that has not recorded it all yet
@@ -28,7 +28,8 @@ log = logging.getLogger(__name__)
 SETTLE_S = 120.0
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, team: Team | None = None) -> int:
+    """Run one agent; `team` is the run's, already built (by the host's zygote), or None."""
     parser = argparse.ArgumentParser(prog="python -m deploy.runtime.agent_main")
     add_child_arguments(parser)
     parser.add_argument("--name", required=True, help="the agent, e.g. ugv-0 or uav")
@@ -36,7 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     start_child(args.name)
     sc = read_scenario(args.scenario)
-    team = build_team(sc)
+    if team is None or team.scenario != sc:
+        team = build_team(sc)
     agent = make_agent(team, args.name)
     store, resume = None, None
     if args.checkpoints is not None:

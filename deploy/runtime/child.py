@@ -25,6 +25,7 @@ READY_FILE = "world.ready"  # written by the world server once it listens
 STATS_FILE = "world.json"  # written by the world server at the end: its timings
 HEARTBEAT_ENV = "VPM_HEARTBEAT"  # the file a child touches to say it is alive
 HEARTBEAT_S = 0.5
+ORPHAN_GRACE_S = 5.0  # an orphan that has not stopped on its own this long after SIGTERM exits
 INCOMPLETE = 4  # coordinator exit code: done, but some ticks never came (a restart would not help)
 
 
@@ -60,6 +61,18 @@ def credentials(args: argparse.Namespace, name: str) -> Credentials | None:
     return Credentials(args.secure, name) if args.secure else None
 
 
+def cpu_state(pid: int) -> tuple[str | None, int | None]:
+    """(state letter, user + system CPU ticks) of `pid` from /proc; (None, None) where there is
+    no /proc or the process is gone."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            # The fields after the command name, which may hold spaces.
+            fields = f.read().rsplit(b")", 1)[1].split()
+        return fields[0].decode(), int(fields[11]) + int(fields[12])
+    except (OSError, IndexError, ValueError):
+        return None, None
+
+
 def _terminate(signum: int, frame: object) -> None:
     raise SystemExit(128 + signum)
 
@@ -86,5 +99,9 @@ def start_child(name: str) -> None:
                     Path(heartbeat).touch()
             time.sleep(HEARTBEAT_S)
         os.kill(os.getpid(), signal.SIGTERM)  # the supervisor is gone: do not outlive it
+        # The handler runs only once the main thread is back in Python; one blocked in a call
+        # (connecting to a world that is not there) is not waited for.
+        time.sleep(ORPHAN_GRACE_S)
+        os._exit(128 + signal.SIGTERM)
 
     threading.Thread(target=guard, name="orphan-guard", daemon=True).start()

@@ -5,6 +5,9 @@ The world host's supervisor runs the world server, the coordinator and the agent
 
 Children are started with `python -m ...` (never forked with a Zenoh session open), each in its own
 process group so that a terminal's Ctrl-C reaches only the supervisor, which then stops them all.
+Agents are forked instead from the host's zygote (deploy/runtime/zygote.py), which has imported
+their code and built the map's tables once; without it (VPM_ZYGOTE=0, or if it fails or dies)
+they start plainly.
 The world server starts first (its router is the run's endpoint); once it says it listens, the
 coordinator and the agents connect to it. A crashed agent is restarted, with bounded retries and a
 growing backoff, and rejoins at the current tick; DIR/processes.json always lists who runs now.
@@ -43,10 +46,15 @@ from deploy.runtime.child import (
     READY_FILE,
     STATS_FILE,
     agent_names,
+    cpu_state,
     write_scenario,
 )
+from deploy.runtime.zygote import ZYGOTE_ENV, Zygote, ZygoteError
 from deploy.scenario.config import Scenario
 from deploy.scenario.team import build_map, start_positions
+
+AGENT_MODULE = "deploy.runtime.agent_main"
+ZYGOTE = "zygote"  # its name in processes.json and the summary
 
 STOP_GRACE_S = 3.0  # SIGTERM, then SIGKILL after this long
 # A child whose heartbeat (deploy.runtime.child) is older than this is hung or stopped (SIGSTOP, a
@@ -112,6 +120,8 @@ class ProcessGroup:
         self.logs = self.out / "logs"
         self.instance = ""  # this start of the run; agents' checkpoints carry it
         self.resumes = 0  # how many times the run was resumed (vpm run --resume)
+        self.zygote: Zygote | None = None
+        self._zygote_failed = False
 
     def numba_threads(self) -> int:
         """Threads for each child's numba `prange` loops: the host's cores shared among the
@@ -123,15 +133,49 @@ class ProcessGroup:
     def _heartbeat(self, child: Child) -> Path:
         return self.logs / f"{child.name}.heartbeat"
 
-    def _spawn(self, child: Child) -> None:
+    def _env(self) -> dict[str, str]:
+        """Every child's environment, but its heartbeat file."""
         env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0")
-        beat = self._heartbeat(child)
-        beat.unlink(missing_ok=True)
-        env[HEARTBEAT_ENV] = str(beat)
-        child.started_at = time.monotonic()
         # Eight processes import the same modules: let the first compile them for the others.
         env.pop("PYTHONDONTWRITEBYTECODE", None)
         env.setdefault("NUMBA_NUM_THREADS", str(self.numba_threads()))
+        return env
+
+    def _zygote_for(self, child: Child) -> Zygote | None:
+        """The host's zygote (deploy/runtime/zygote.py), started at the first agent, if the
+        child is an agent and a zygote can serve it; None: start the child plainly."""
+        if child.argv[0] != AGENT_MODULE or os.environ.get(ZYGOTE_ENV) == "0":
+            return None
+        if self.zygote is None and not self._zygote_failed:
+            scenario = Path(child.argv[child.argv.index("--scenario") + 1])
+            self.zygote = Zygote(scenario, self.logs / "zygote.log", self._env())
+            try:
+                self.zygote.start(self.params.start_timeout_s)
+            except ZygoteError as e:
+                say(f"{e}; starting the agents without it")
+                self._zygote_failed = True
+            self._write_processes()
+        if self.zygote is not None and not self.zygote.alive:
+            if not self._zygote_failed:
+                say("the zygote is gone; starting the agents without it from now on")
+            self._zygote_failed = True
+        return None if self._zygote_failed else self.zygote
+
+    def _spawn(self, child: Child) -> None:
+        beat = self._heartbeat(child)
+        beat.unlink(missing_ok=True)
+        child.started_at = time.monotonic()
+        zygote = self._zygote_for(child)
+        if zygote is not None:
+            try:
+                child.proc = zygote.spawn(child.argv, {HEARTBEAT_ENV: str(beat)}, child.log_path)
+                self._write_processes()
+                return
+            except ZygoteError as e:
+                say(f"{e}; starting the agents without it")
+                self._zygote_failed = True
+        env = self._env()
+        env[HEARTBEAT_ENV] = str(beat)
         out = open(child.log_path, "ab") if child.log_path else None  # noqa: SIM115
         try:
             child.proc = subprocess.Popen(
@@ -149,6 +193,8 @@ class ProcessGroup:
 
     def _write_processes(self) -> None:
         rows = [{"name": "supervisor", "pid": os.getpid(), "restarts": 0}]
+        if self.zygote is not None and self.zygote.proc is not None:
+            rows.append({"name": ZYGOTE, "pid": self.zygote.proc.pid, "restarts": 0})
         rows += [
             {"name": c.name, "pid": c.proc.pid, "restarts": c.restarts}
             for c in self.children.values()
@@ -184,7 +230,7 @@ class ProcessGroup:
         return common
 
     def _agent_child(self, common: list[str], name: str) -> Child:
-        argv = ["deploy.runtime.agent_main", *common, "--name", name]
+        argv = [AGENT_MODULE, *common, "--name", name]
         argv += ["--checkpoints", str(self.out / CHECKPOINTS_DIR)]
         return Child(name, argv, self.logs / f"{name}.log")
 
@@ -198,6 +244,8 @@ class ProcessGroup:
             body()
         finally:
             self._stop_all()
+            if self.zygote is not None:
+                self.zygote.close()
             if in_main:
                 for s, handler in previous.items():
                     signal.signal(s, handler)
@@ -235,7 +283,7 @@ class ProcessGroup:
             age, limit = time.time() - self._heartbeat(child).stat().st_mtime, HANG_S
         except FileNotFoundError:  # not beating yet: still importing, on a busy machine maybe
             age, limit = now - child.started_at, START_GRACE_S
-        state, ticks = _cpu_state(child.proc.pid)
+        state, ticks = cpu_state(child.proc.pid)
         if ticks is not None and ticks != child.cpu[0]:
             child.cpu = (ticks, now)
         idle = now - child.cpu[1] if ticks is not None else age
@@ -390,6 +438,9 @@ class Supervisor(ProcessGroup):
         summary["processes"] = [{"name": "supervisor", "pid": os.getpid()}] + [
             {"name": c.name, "pid": c.proc.pid} for c in self.children.values()
         ]
+        if self.zygote is not None and self.zygote.proc is not None:
+            summary["processes"].append({"name": ZYGOTE, "pid": self.zygote.proc.pid})
+            summary["zygote_prepare_s"] = self.zygote.prepare_s
         summary["restarts"] = sum(c.restarts for c in self.children.values())
         summary["resumes"] = self.resumes
         summary["restarts_by_agent"] = {
@@ -452,17 +503,6 @@ class HostSupervisor(ProcessGroup):
             if all(c.proc.poll() == 0 and c.restart_at is None for c in self.children.values()):
                 return
             time.sleep(0.05)
-
-
-def _cpu_state(pid: int) -> tuple[str | None, int | None]:
-    """(state letter, user + system CPU ticks) of `pid` from /proc; (None, None) where there is
-    no /proc or the process is gone."""
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            fields = f.read().rsplit(b")", 1)[1].split()  # after the command name, which may hold spaces
-        return fields[0].decode(), int(fields[11]) + int(fields[12])
-    except (OSError, IndexError, ValueError):
-        return None, None
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:

@@ -484,7 +484,7 @@ def test_signal_stops_every_process(launch, sig):
             procs = json.loads((out / "processes.json").read_text())
         except (OSError, ValueError):
             procs = []
-        if len(procs) == 9:
+        if len(procs) == 10:  # the supervisor, world, coordinator, 6 agents and the zygote
             break
         assert time.monotonic() < deadline and proc.poll() is None
         time.sleep(0.1)
@@ -581,3 +581,18 @@ def test_a_run_that_cannot_start_fails_before_spawning(tmp_path):
     with pytest.raises(SupervisorError, match="cannot start.*none.pt"):
         run_distributed(sc, tmp_path / "run", progress=False, max_restarts=1)
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.timeout(300)
+def test_kill_9_of_the_zygote_leaves_the_result_bit_identical(launch):
+    """The agents forked from the host's zygote stop with it (their parent is gone); each is
+    restarted plainly from its checkpoint, and the run equals the clean in-process run."""
+    ticks = 150
+    at = int(np.random.default_rng().integers(0.2 * ticks, 0.8 * ticks))
+    out, summary, err = _kill_during_run(launch, ticks, "25", [(at, ("zygote",))])
+    assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
+    agents = ["uav", *(f"ugv-{i}" for i in range(5))]
+    assert summary["restarts_by_agent"] == dict.fromkeys(agents, 1), err
+    assert summary["complete"] and summary["deadline_misses"] == 0
+    assert "the zygote is gone" in err
+    _recorded_whole(out, ticks)
