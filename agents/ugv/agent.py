@@ -10,8 +10,10 @@ radio and predicts. Each tick:
    collapse the particles of the UGVs it saw;
 2. latency belief: every cell grows by `rate`, the cells it sees now are 0 (observed now);
 3. at the start of a planning round (every tp ticks): fold in what the last round's simulations
-   expected the teammates to have seen, then run Algorithm 1 (agents.ugv.planner) and keep the
-   first tp ticks of the best path;
+   expected the teammates to have seen, re-anchor on relayed positions (gossip), carry every
+   teammate's particles from the tick they describe to now by the UGV random walk (a position
+   heard, seen or relayed k ticks ago is k ticks old), then run Algorithm 1 (agents.ugv.planner)
+   and keep the first tp ticks of the best path;
 4. send a beacon; take one unit step toward the plan's next cell.
 
 The plan is a queue of target cells, not of moves, and the observed position is the truth: each
@@ -31,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.base import ugv_index
+from agents.uav.lpf import motion_kernel
 from agents.ugv.planner import PlannerMap, PlannerParams, plan_round
 from comms.messages import (
     Beacon,
@@ -42,7 +45,7 @@ from comms.messages import (
     Telemetry,
 )
 from world.errors import ParamError
-from world.grid import DELTAS
+from world.grid import DELTAS, random_walk_moves
 from world.visibility import VisibilityTable
 
 PLANNERS = ("vpm", "vpm-t", "vpm-o")
@@ -146,6 +149,9 @@ class VPMAgent:
         # each teammate's particles were last anchored to.
         self.known = np.stack([starts, np.zeros_like(starts)], axis=1)
         self.anchor = np.zeros(len(starts), dtype=np.int64)
+        # The tick each UGV's particles describe: a collapse's (when it was heard or seen), or
+        # the next round start's after a round's updatePosition. Aged to now before planning.
+        self.belief_tick = np.zeros(len(starts), dtype=np.int64)
         self.latency = LatencyBelief(self.pm.n_free, initial_latency, pp.l_max, pp.rate)
         self._expected: np.ndarray | None = None
         # The planned cells still to reach (table rows), and the target the last command aimed
@@ -163,11 +169,13 @@ class VPMAgent:
         return len(self.particles)
 
     def _collapse(self, who: int, cell: tuple[int, int], tick: int) -> None:
-        """Direct knowledge that UGV `who` was on `cell` at `tick`."""
-        if 0 <= who < self.n_ugvs and who != self.index:
+        """Direct knowledge that UGV `who` was on `cell` at `tick` (none older than what its
+        particles are anchored to displaces them)."""
+        if 0 <= who < self.n_ugvs and who != self.index and tick >= self.anchor[who]:
             self.particles[who, :] = self.pm.row(cell)
+            self.belief_tick[who] = tick
             self._learn(who, cell, tick)
-            self.anchor[who] = max(self.anchor[who], tick)
+            self.anchor[who] = tick
 
     def _learn(self, who: int, cell: tuple[int, int], tick: int) -> None:
         if 0 <= who < self.n_ugvs and who != self.index and tick > self.known[who, 1]:
@@ -203,6 +211,23 @@ class VPMAgent:
             if who != self.index and tick > self.anchor[who]:
                 self.particles[who, :] = row
                 self.anchor[who] = tick
+                self.belief_tick[who] = tick
+
+    def _age_beliefs(self, t: int) -> None:
+        """Carry each teammate's particles from the tick they describe to `t` by the UGV random
+        walk (world.grid.random_walk_moves: stay included, a blocked move a stay), `speed` unit
+        moves a tick, each particle on its own: a point heard `age` ticks ago becomes a cloud of
+        where the teammate may be now. Draws from the agent's generator, teammates in order."""
+        steps = self.params.speed
+        for who in range(self.n_ugvs):
+            age = t - int(self.belief_tick[who])
+            if who == self.index or age <= 0:
+                continue
+            cells = self.pm.cells(self.particles[who])
+            moves = random_walk_moves(self.rng, (len(cells), age * steps))
+            motion_kernel(self.pm.table.occupancy, cells, moves, DELTAS)
+            self.particles[who] = self.pm.free_index_grid[cells[:, 0], cells[:, 1]]
+            self.belief_tick[who] = t
 
     def step(self, obs: Observation) -> Command:
         t = obs.tick
@@ -248,6 +273,8 @@ class VPMAgent:
             self.latency.expect(self._expected)
         if self.params.gossip and self.params.planner == "vpm":
             self._use_gossip()
+        if self.params.planner != "vpm-o":  # VPM-O keeps no position belief
+            self._age_beliefs(self._tick)
         pp = self.params.planner_params
         result = plan_round(
             self.pm,
@@ -263,6 +290,7 @@ class VPMAgent:
             mine = self.particles[self.index].copy()
             self.particles = result.particles
             self.particles[self.index] = mine
+            self.belief_tick[:] = self._tick + pp.tp  # updatePosition: positions at tp
         self._expected = result.expected_latency
         self._path = result.path[: pp.tp]
         self._plan_end = (int(self._path[-1]), self._tick + pp.tp)

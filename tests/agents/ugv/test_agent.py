@@ -1,6 +1,6 @@
-"""UGV beliefs: collapse on contact and on the UAV's sightings, spread out of range, relayed by
-gossip, nothing learnt that could not be; the latency fold and the share's rate limit; VPM-T and
-VPM-O as defined. UGV plans: tp moves a round, followed cell by cell from the observed position,
+"""UGV beliefs: collapse on contact and on the UAV's sightings, aged by the UGV random walk to
+the round start, spread out of range, relayed by gossip, nothing learnt that could not be; the
+latency fold and the share's rate limit; VPM-T and VPM-O as defined. UGV plans: tp moves a round, followed cell by cell from the observed position,
 through missed commands."""
 
 from __future__ import annotations
@@ -22,20 +22,32 @@ from comms.messages import Beacon, Detections, Envelope, LatencyShare, Observati
 from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import load_scenario
 from deploy.scenario.team import build_team, latency_params, make_agent, make_lockstep
-from world.grid import DELTAS, apply_move
+from world.grid import DELTAS, apply_move, random_walk_moves
 
 
 def small(planner="vpm", obstacles=4, **sets):
-    overrides = [f'ugv.planner="{planner}"', "uav.enabled=false", "ticks=60",
-                 "map.rows=30", "map.cols=30", f"map.obstacles={obstacles}"]
+    overrides = [
+        f'ugv.planner="{planner}"',
+        "uav.enabled=false",
+        "ticks=60",
+        "map.rows=30",
+        "map.cols=30",
+        f"map.obstacles={obstacles}",
+    ]
     overrides += [f"{k}={v}" for k, v in sets.items()]
     return load_scenario("paper-ugv", overrides)
 
 
 def make(sc, index=0):
     team = build_team(sc)
-    return team, VPMAgent(f"ugv-{index}", index, team.table, team.ugv_starts,
-                          ugv_params(sc.ugv, latency_params(sc)), np.random.default_rng(index))
+    return team, VPMAgent(
+        f"ugv-{index}",
+        index,
+        team.table,
+        team.ugv_starts,
+        ugv_params(sc.ugv, latency_params(sc)),
+        np.random.default_rng(index),
+    )
 
 
 def test_particles_collapse_on_contact_and_spread_out_of_range():
@@ -63,8 +75,14 @@ def _spy_beliefs(walker_seed: int) -> list:
     sc = small("random", obstacles=0, **{"ugv.count": 2, "ugv.start": "[[1, 1], [28, 28]]"})
     team = build_team(sc)
     lock = make_lockstep(team)
-    spy = VPMAgent("ugv-0", 0, team.table, team.ugv_starts,
-                   ugv_params(small().ugv, latency_params(sc)), np.random.default_rng(0))
+    spy = VPMAgent(
+        "ugv-0",
+        0,
+        team.table,
+        team.ugv_starts,
+        ugv_params(small().ugv, latency_params(sc)),
+        np.random.default_rng(0),
+    )
     walker = RandomWalkUGV("ugv-1", team.occupancy, 1, np.random.default_rng(walker_seed))
     beliefs = []
     for _ in range(40):
@@ -197,9 +215,15 @@ def _world(obstacles: int):
 def _fresh(obstacles: int = 4) -> tuple[VPMAgent, np.ndarray, Cell]:
     """A new agent on a cached small map (the same seed, so the same plans every time)."""
     sc, team, pm = _world(obstacles)
-    agent = VPMAgent("ugv-0", 0, team.table, team.ugv_starts,
-                     ugv_params(sc.ugv, latency_params(sc)), np.random.default_rng(0),
-                     planner_map=pm)
+    agent = VPMAgent(
+        "ugv-0",
+        0,
+        team.table,
+        team.ugv_starts,
+        ugv_params(sc.ugv, latency_params(sc)),
+        np.random.default_rng(0),
+        planner_map=pm,
+    )
     start = tuple(int(x) for x in team.ugv_starts[0])
     return agent, team.occupancy, start
 
@@ -216,7 +240,9 @@ def test_clean_run_replays_the_planned_path_move_for_move():
     reference = []
     for t0 in range(0, 60, tp):
         cells = [positions[t0], *plans[t0]]
-        reference += [code[(b[0] - a[0], b[1] - a[1])] for a, b in zip(cells[:-1], cells[1:], strict=True)]
+        reference += [
+            code[(b[0] - a[0], b[1] - a[1])] for a, b in zip(cells[:-1], cells[1:], strict=True)
+        ]
         assert positions[t0 + 1 : t0 + tp + 1] == plans[t0]
     assert moves == reference
     assert any(moves)  # it did patrol
@@ -277,11 +303,7 @@ def test_off_course_robot_walks_back_to_the_next_planned_cell():
 
 
 def test_first_step_goes_around_walls_and_stays_when_cut_off():
-    free = np.array(
-        [[1, 1, 1, 1],
-         [1, 0, 0, 1],
-         [1, 1, 0, 1],
-         [0, 0, 0, 1]], dtype=bool)
+    free = np.array([[1, 1, 1, 1], [1, 0, 0, 1], [1, 1, 0, 1], [0, 0, 0, 1]], dtype=bool)
     grid = np.where(free, np.cumsum(free).reshape(free.shape) - 1, -1)
     # From (2, 0) to (2, 3): the wall at column 2 forces the way up through row 0.
     assert _first_step(grid, (2, 0), (2, 3)) == 1  # north
@@ -298,8 +320,9 @@ def test_first_step_goes_around_walls_and_stays_when_cut_off():
 def test_whatever_is_missed_a_round_visits_a_prefix_of_its_planned_cells(lost, skipped):
     agent, occ, start = _fresh()
     tp = agent.params.planner_params.tp
-    positions, _, plans = _drive(agent, occ, start, 30, lost=lambda t, move: t in lost,
-                                 skipped=frozenset(skipped))
+    positions, _, plans = _drive(
+        agent, occ, start, 30, lost=lambda t, move: t in lost, skipped=frozenset(skipped)
+    )
     for t0, plan in plans.items():
         visited = _dedup(positions[t0 : t0 + tp + 1])
         planned = _dedup([positions[t0], *plan])
@@ -341,13 +364,48 @@ def test_gossip_relays_known_positions_and_reanchors_on_them(gossip):
         assert cmd.outbox[0].body.known == ()
         agent.step(Observation("ugv-0", 3, (2, 2)))
     agent.step(Observation("ugv-0", 4, (2, 2)))
-    agent.step(Observation("ugv-0", 5, (2, 2)))  # a round start: re-anchor, then plan tp = 5 on
+    # A round start: re-anchor on the relay, age it the 4 ticks since, then plan tp = 5 on.
+    planned = _planned_particles(agent, Observation("ugv-0", 5, (2, 2)))
+    cells = agent.pm.cells(planned[2])
+    aged = np.abs(cells - (2, 27)).sum(axis=1)
+    if gossip:  # a cloud within 4 moves of the relayed cell, not the point itself
+        assert (aged <= 4).all() and len({tuple(c) for c in cells}) > 1
     cells = agent.pm.cells(agent.particles[2])
-    near = np.abs(cells - (2, 27)).sum(axis=1) <= 5  # reachable in tp unit moves from the relay
+    near = np.abs(cells - (2, 27)).sum(axis=1) <= 4 + 5  # then tp simulated unit moves
     assert near.all() if gossip else not near.any()  # else within 10 moves of its start (27, 27)
 
 
-def test_uav_detections_collapse_the_seen_teammates_particles():
+def _planned_particles(agent: VPMAgent, obs: Observation) -> np.ndarray:
+    """The position belief (table rows) that `agent.step(obs)` hands to Algorithm 1."""
+    import agents.ugv.agent as module
+
+    seen = []
+
+    def spy(pm, index, particles, *args, **kwargs):
+        seen.append(particles.copy())
+        return plan_round(pm, index, particles, *args, **kwargs)
+
+    real, module.plan_round = module.plan_round, spy
+    try:
+        agent.step(obs)
+    finally:
+        module.plan_round = real
+    (particles,) = seen
+    return particles
+
+
+def _walked(occ: np.ndarray, cell: tuple[int, int], steps: int, rng) -> list[tuple[int, int]]:
+    """Ten particles on `cell` after `steps` moves of the UGV random walk each, by apply_move."""
+    out = []
+    for moves in random_walk_moves(rng, (10, steps)).tolist():
+        pos = cell
+        for move in moves:
+            pos = apply_move(occ, pos, move)
+        out.append(pos)
+    return out
+
+
+def test_uav_detections_collapse_the_seen_teammates_particles_then_age_them():
     agent = _three()
     agent.step(Observation("ugv-0", 0, (2, 2)))
     seen = Detections(2, ((0, 9, 9), (1, 14, 16), (2, 20, 21)))
@@ -358,6 +416,30 @@ def test_uav_detections_collapse_the_seen_teammates_particles():
     assert {tuple(c) for c in pm.cells(agent.particles[2])} == {(20, 21)}
     known = _beacon_known(cmd)
     assert known[1] == (14, 16, 2) and known[2] == (20, 21, 2)  # and relays them, as of tick 2
+    agent.step(Observation("ugv-0", 4, (2, 2)))
+    # The round start at tick 5 plans on where they may be now, 3 ticks after the sighting: each
+    # particle walked 3 random-walk steps on its own, drawn from the agent's generator.
+    replay = np.random.default_rng()
+    replay.bit_generator.state = agent.rng.bit_generator.state
+    occ = pm.table.occupancy
+    want = {1: _walked(occ, (14, 16), 3, replay), 2: _walked(occ, (20, 21), 3, replay)}
+    planned = _planned_particles(agent, Observation("ugv-0", 5, (2, 2)))
+    for who, cells in want.items():
+        assert [tuple(c) for c in pm.cells(planned[who]).tolist()] == cells
+        assert len(set(cells)) > 1  # a cloud, not a point
+    assert {tuple(c) for c in pm.cells(planned[0])} == {(2, 2)}
+
+
+def test_a_beacon_is_a_tick_old_and_older_news_does_not_displace_it():
+    agent = _three()
+    agent.step(Observation("ugv-0", 0, (2, 2)))
+    beacon = Envelope("ugv-1", 3, Beacon((12, 12)))  # where ugv-1 was at tick 3
+    stale = Envelope("uav", 2, Detections(2, ((1, 18, 18),)))  # seen before the beacon was sent
+    agent.step(Observation("ugv-0", 4, (2, 2), (beacon, stale)))
+    assert {tuple(c) for c in agent.pm.cells(agent.particles[1])} == {(12, 12)}
+    planned = _planned_particles(agent, Observation("ugv-0", 5, (2, 2)))
+    dist = np.abs(agent.pm.cells(planned[1]) - (12, 12)).sum(axis=1)
+    assert (dist <= 2).all() and dist.max() > 0  # aged two ticks, from tick 3 to 5
 
 
 def test_expected_latency_is_folded_in_by_a_minimum_at_round_starts_only():

@@ -15,8 +15,8 @@ from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import load_scenario
 
 PINNED = [  # (overrides on top of ticks=60, digest)
-    ((), "220b75eeef929c551a9b1dfe59cac7b006cf3a7215eef1b017977a71e03229f4"),
-    (("ugv.rollout=false",), "eb1ac586a4b404c8a4356db2123316b182a3b35d22940ad4e5cbf3c9114eed29"),
+    ((), "1db4b2ce67d62efddfce59f00e27e44c177ad170c3ebc8474b1edfc4785c1ffa"),
+    (("ugv.rollout=false",), "0eda977891a99f1a4b7698f93ef614b72c2068873d6ba89db0026fb1b9055eae"),
     (('ugv.planner="vpm-o"',), "4fb27dd98fad022c7728ed588e17cd9be088eea3c71989c2c792e2ddfb0b0347"),
 ]
 
