@@ -18,7 +18,9 @@ from deploy.runtime.certs import check_team
 from deploy.runtime.child import SCENARIO_FILE, agent_names, read_scenario
 from deploy.runtime.local import run_id, run_inprocess
 from deploy.runtime.supervisor import RUN_FILE, Supervisor, SupervisorError, SupervisorParams
+from deploy.runtime.zygote import zygote_enabled
 from deploy.scenario.config import Scenario, ScenarioError, with_changes
+from deploy.scenario.team import build_team, make_agent
 from world.maps import MapError
 
 __all__ = ["SupervisorError", "default_endpoint", "resume_distributed", "run_distributed"]
@@ -30,15 +32,25 @@ def default_endpoint() -> str:
 
 
 def warm_kernels(sc: Scenario, progress: bool = True) -> float:
-    """Compile (or load from numba's cache) every kernel the run's processes will use, here,
-    once: on a fresh install, seven processes compiling the same kernels at once on two cores
-    took longer than the start-up timeout. One tick in-process walks every code path the
-    scenario's agents and world take; returns the seconds it took."""
+    """Build the run's agents here, once, before anything starts, so that a scenario whose agents
+    cannot be built (a plug-in that fails, a bad checkpoint) fails at once, in one line. Without
+    a zygote (deploy/runtime/zygote.py: VPM_ZYGOTE=0), also compile (or load from numba's
+    cache) every kernel the processes will use: on a fresh install, seven processes compiling
+    the same kernels at once on two cores took longer than the start-up timeout; one tick
+    in-process walks every code path. With one, the zygote loads them once for its children.
+    Returns the seconds it took."""
     t0 = time.perf_counter()
-    if progress:
-        print("vpm: preparing kernels (compiled on the first run, then cached)...", flush=True)
     try:
-        run_inprocess(with_changes(sc, {"ticks": 1}), None, progress=False, record=False)
+        if zygote_enabled():
+            team = build_team(sc)
+            for name in dict.fromkeys(team.names[:1] + team.names[-1:]):  # a UGV and the UAV
+                make_agent(team, name)
+        else:
+            if progress:
+                print(
+                    "vpm: preparing kernels (compiled on the first run, then cached)...", flush=True
+                )
+            run_inprocess(with_changes(sc, {"ticks": 1}), None, progress=False, record=False)
     except (ScenarioError, MapError):
         raise  # the scenario's own fault: the CLI prints it as one line, exit code 2
     except (OSError, ValueError) as exc:  # e.g. a missing checkpoint: every process would fail

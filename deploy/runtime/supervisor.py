@@ -5,9 +5,9 @@ The world host's supervisor runs the world server, the coordinator and the agent
 
 Children are started with `python -m ...` (never forked with a Zenoh session open), each in its own
 process group so that a terminal's Ctrl-C reaches only the supervisor, which then stops them all.
-Agents are forked instead from the host's zygote (deploy/runtime/zygote.py), which has imported
-their code and built the map's tables once; without it (VPM_ZYGOTE=0, or if it fails or dies)
-they start plainly.
+Agents and the world server are forked instead from the host's zygote (deploy/runtime/zygote.py),
+which has imported their code and built the map's tables once; without it (VPM_ZYGOTE=0, or if
+it fails or dies) they start plainly.
 The world server starts first (its router is the run's endpoint); once it says it listens, the
 coordinator and the agents connect to it. A crashed agent is restarted, with bounded retries and a
 growing backoff, and rejoins at the current tick; DIR/processes.json always lists who runs now.
@@ -49,7 +49,8 @@ from deploy.runtime.child import (
     cpu_state,
     write_scenario,
 )
-from deploy.runtime.zygote import ZYGOTE_ENV, Zygote, ZygoteError
+from deploy.runtime.zygote import MODULES as ZYGOTE_MODULES
+from deploy.runtime.zygote import Zygote, ZygoteError, zygote_enabled
 from deploy.scenario.config import Scenario
 from deploy.scenario.team import build_map, start_positions
 
@@ -142,9 +143,9 @@ class ProcessGroup:
         return env
 
     def _zygote_for(self, child: Child) -> Zygote | None:
-        """The host's zygote (deploy/runtime/zygote.py), started at the first agent, if the
-        child is an agent and a zygote can serve it; None: start the child plainly."""
-        if child.argv[0] != AGENT_MODULE or os.environ.get(ZYGOTE_ENV) == "0":
+        """The host's zygote (deploy/runtime/zygote.py), started for the first child it can
+        fork (an agent, the world server); None: start the child plainly."""
+        if child.argv[0] not in ZYGOTE_MODULES or not zygote_enabled():
             return None
         if self.zygote is None and not self._zygote_failed:
             scenario = Path(child.argv[child.argv.index("--scenario") + 1])
@@ -375,7 +376,8 @@ class Supervisor(ProcessGroup):
     def _start(self) -> None:
         """Start everyone at once (clients keep trying to connect while the world comes up), then
         wait for the world to say it listens."""
-        for child in self.children.values():
+        # The coordinator first: its imports go on while the zygote prepares the world's.
+        for child in sorted(self.children.values(), key=lambda c: c.name != "coordinator"):
             self._spawn(child)
         world = self.children["world"]
         deadline = time.monotonic() + self.params.start_timeout_s

@@ -29,13 +29,14 @@ from deploy.runtime.child import (
     start_child,
 )
 from deploy.runtime.spec import build_spec
-from deploy.scenario.team import build_team, make_lockstep
+from deploy.scenario.team import Team, build_team, make_lockstep
 from world.server import ServerError, ServerParams, WorldServer
 
 log = logging.getLogger(__name__)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, team: Team | None = None) -> int:
+    """Serve the run; `team` is the run's, already built (by the host's zygote), or None."""
     parser = argparse.ArgumentParser(prog="python -m deploy.runtime.world_main")
     add_child_arguments(parser)
     parser.add_argument("--out", required=True, type=Path)
@@ -46,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     start_child("world")
     sc = read_scenario(args.scenario)
-    team = build_team(sc)
+    if team is None or team.scenario != sc:
+        team = build_team(sc)
     lock = make_lockstep(team)
     # After every tick the lockstep is saved (the map and its table are references, not copies);
     # a restarted world goes on from the last good one.

@@ -1,5 +1,6 @@
-"""A zygote per host: one process that imports the agents' code, builds the team (map, visibility
-table, planner map) and loads every kernel once, then forks each agent process from itself.
+"""A zygote per host: one process that imports the agents' and the world's code, builds the team
+(map, visibility table, planner map) and loads their kernels once, then forks each agent process
+(and, on the world's host, the world server) from itself.
 
 Started plainly, each of a host's N agent processes spent about 2 s of CPU on the same work before
 its first tick (imports 0.7 s, the 250x250 map's tables 1.1 s, kernels from numba's cache 0.25 s),
@@ -9,7 +10,7 @@ of the zygote starts with all of it done, sharing the tables' pages until it wri
 The zygote never opens a Zenoh session (each child opens its own after the fork) and runs numba's
 `workqueue` threading layer, which survives a fork where GNU OpenMP does not. It is one thread, so
 a fork never copies a lock another thread holds. The supervisor talks to it in JSON lines: it
-writes `{"argv": [...], "env": {...}, "log": PATH}` on the zygote's stdin, and reads `{"ready":
+writes `{"module": M, "argv": [...], "env": {...}, "log": PATH}` on the zygote's stdin, and reads `{"ready":
 ...}` once, then `{"pid": N}` for each request and `{"exit": N, "rc": RC}` when a child ends (RC
 as `subprocess` gives it: negative for a signal). The zygote exits when its stdin closes or its
 parent dies; its children, which watch their parent, follow it.
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import json
 import os
 import select
@@ -40,18 +42,26 @@ POLL_S = 0.5
 # --- The zygote process --------------------------------------------------------------------------
 
 
+# The process mains a zygote forks: each has main(argv, team=...).
+MODULES = ("deploy.runtime.agent_main", "deploy.runtime.world_main")
+
+
 def _prepare(scenario: Path):
-    """Import the agents' code, build the team and run one UGV step (which loads the planner's
-    kernels and builds the shared planner map); returns the team."""
-    from deploy.runtime import agent_main  # noqa: F401  (the imports every child needs)
+    """Import the children's code, build the team, and run one UGV step and one world tick (which
+    loads the planner's and the world's kernels and builds the shared planner map); returns the
+    team. The UAV's filter kernels load in its own process: its policy may need torch, which is
+    best not imported here."""
+    from deploy.runtime import agent_main, world_main  # noqa: F401  (what every child imports)
     from deploy.runtime.child import read_scenario
     from deploy.scenario.team import build_team, make_agent, make_lockstep
 
     team = build_team(read_scenario(scenario))
+    lock = make_lockstep(team)
+    commands = {}
     if team.ugv_names:
-        lock = make_lockstep(team)
         name = team.ugv_names[0]
-        make_agent(team, name).step(lock.observation(name))
+        commands[name] = make_agent(team, name).step(lock.observation(name))
+    lock.advance(commands)
     return team
 
 
@@ -72,10 +82,9 @@ def _child(request: dict, team, fds: tuple[int, ...]) -> int:
         os.dup2(out, 2)
         os.close(out)
     os.environ.update(request.get("env", {}))
-    from deploy.runtime import agent_main
-
+    module = importlib.import_module(request["module"])
     try:
-        return agent_main.main(request["argv"], team=team)
+        return module.main(request["argv"], team=team)
     except SystemExit as e:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
     except BaseException:
@@ -142,6 +151,10 @@ def _reap(reply) -> None:
         if pid == 0:
             return
         reply({"exit": pid, "rc": os.waitstatus_to_exitcode(status)})
+
+
+def zygote_enabled() -> bool:
+    return os.environ.get(ZYGOTE_ENV, "1") != "0"
 
 
 # --- The supervisor's side -----------------------------------------------------------------------
@@ -216,11 +229,12 @@ class Zygote:
         self.prepare_s = ready["prepare_s"]
 
     def spawn(self, argv: list[str], env: dict[str, str], log_path: Path | None) -> Forked:
-        """Fork `python -m argv` (an agent_main command line) from the zygote."""
+        """Fork `python -m argv` (a command line of one of MODULES) from the zygote."""
         module, *args = argv
-        if module != "deploy.runtime.agent_main":
-            raise ValueError(f"the zygote forks agents only, not {module}")
-        request = {"argv": args, "env": env, "log": str(log_path) if log_path else None}
+        if module not in MODULES:
+            raise ValueError(f"the zygote forks {', '.join(MODULES)}, not {module}")
+        log = str(log_path) if log_path else None
+        request = {"module": module, "argv": args, "env": env, "log": log}
         with self._cond:  # one request in flight, so the next "pid" reply is this one's
             try:
                 self.proc.stdin.write((json.dumps(request) + "\n").encode())

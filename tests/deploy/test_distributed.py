@@ -585,14 +585,15 @@ def test_a_run_that_cannot_start_fails_before_spawning(tmp_path):
 
 @pytest.mark.timeout(300)
 def test_kill_9_of_the_zygote_leaves_the_result_bit_identical(launch):
-    """The agents forked from the host's zygote stop with it (their parent is gone); each is
-    restarted plainly from its checkpoint, and the run equals the clean in-process run."""
+    """The world server and the agents forked from the host's zygote stop with it (their parent
+    is gone); each is restarted plainly from its checkpoint, and the run equals the clean
+    in-process run."""
     ticks = 150
     at = int(np.random.default_rng().integers(0.2 * ticks, 0.8 * ticks))
     out, summary, err = _kill_during_run(launch, ticks, "25", [(at, ("zygote",))])
     assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
-    agents = ["uav", *(f"ugv-{i}" for i in range(5))]
-    assert summary["restarts_by_agent"] == dict.fromkeys(agents, 1), err
+    forked = ["world", "uav", *(f"ugv-{i}" for i in range(5))]
+    assert summary["restarts_by_agent"] == dict.fromkeys(forked, 1), err
     assert summary["complete"] and summary["deadline_misses"] == 0
     assert "the zygote is gone" in err
     _recorded_whole(out, ticks)
