@@ -216,20 +216,26 @@ def _field_names(cls: type) -> tuple[str, ...]:
     return names
 
 
-def _to_plain(obj: Any) -> Any:
+def _to_plain(obj: Any, shared: dict[int, Any] | None = None) -> Any:
     if type(obj) in _PLAIN:  # the common case first: this runs for every field of every message
         return obj
     if isinstance(obj, np.ndarray):
         return {"__nd__": _pack_array(obj)}
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        if shared is not None and type(obj) is Envelope:
+            plain = shared.get(id(obj))
+            if plain is not None:
+                return plain
         plain = {"__kind__": type(obj).__name__}
         for name in _field_names(type(obj)):
-            plain[name] = _to_plain(getattr(obj, name))
+            plain[name] = _to_plain(getattr(obj, name), shared)
+        if shared is not None and type(obj) is Envelope:
+            shared[id(obj)] = plain
         return plain
     if isinstance(obj, tuple | list):
-        return [_to_plain(v) for v in obj]
+        return [_to_plain(v, shared) for v in obj]
     if isinstance(obj, dict):
-        return {str(k): _to_plain(v) for k, v in obj.items()}
+        return {str(k): _to_plain(v, shared) for k, v in obj.items()}
     if isinstance(obj, np.integer):
         return int(obj)
     if isinstance(obj, np.floating):
@@ -237,9 +243,14 @@ def _to_plain(obj: Any) -> Any:
     return obj
 
 
-def encode(message: Any) -> bytes:
-    """msgpack bytes of a message (a dataclass of this module)."""
-    return msgpack.packb({"v": SCHEMA_VERSION, "m": _to_plain(message)}, use_bin_type=True)
+def encode(message: Any, shared: dict[int, Any] | None = None) -> bytes:
+    """msgpack bytes of a message (a dataclass of this module).
+
+    `shared` lets a batch of messages that carry the same Envelope objects (the world's
+    observations of one tick: a beacon heard by ten robots is in ten inboxes) convert each one
+    once: the caller passes the same dict to each encode and keeps the envelopes alive meanwhile
+    (it is keyed by object id)."""
+    return msgpack.packb({"v": SCHEMA_VERSION, "m": _to_plain(message, shared)}, use_bin_type=True)
 
 
 def decode(payload: bytes, expect: type | None = None, max_bytes: int = DEFAULT_MAX_BYTES) -> Any:

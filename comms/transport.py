@@ -164,8 +164,9 @@ class Sender:
             express=express,
         )
 
-    def send(self, message: Any) -> None:
-        self._pub.put(encode(message))
+    def send(self, message: Any, shared: dict[int, Any] | None = None) -> None:
+        """Encode and send `message` (`shared`: see comms.messages.encode)."""
+        self._pub.put(encode(message, shared))
 
     def put(self, payload: bytes) -> None:
         """Send a message already encoded."""

@@ -148,6 +148,7 @@ class WorldServer:
         self._names = lock.names
         self._commands_in = Receiver(session, keys.all_cmd, Command)
         self._obs_out = {n: Sender(session, keys.obs(n)) for n in self._names}
+        self._shared_tick, self._shared = -1, {}  # see _publish
         self._metrics_out = Sender(session, keys.metrics, express=False)
         self._acks_in = Receiver(session, keys.ack, Ack)
         self.presence = Presence(session, keys, WORLD)
@@ -250,7 +251,10 @@ class WorldServer:
                 self._publish(name)
 
     def _publish(self, name: str) -> None:
-        self._obs_out[name].send(self.lock.observation(name))
+        # One tick's observations share their inboxes' envelopes: each is converted once.
+        if self._shared_tick != self.lock.tick:
+            self._shared_tick, self._shared = self.lock.tick, {}
+        self._obs_out[name].send(self.lock.observation(name), self._shared)
 
     def _changes(self, tick: int) -> list[tuple[str, bool]]:
         """Liveliness changes since the last look; an agent coming up has rejoined."""

@@ -180,3 +180,19 @@ def test_corrupted_observation_decodes_or_is_rejected(position, value):
     payload[position] = value
     with contextlib.suppress(BadMessage):
         decode(bytes(payload), Observation)
+
+
+def test_a_batch_sharing_envelopes_encodes_each_once_and_to_the_same_bytes(monkeypatch):
+    from comms import messages
+
+    beacon = Envelope("ugv-1", 3, Beacon((1, 2), ((0, 4, 5, 2),)))
+    share = Envelope("ugv-2", 3, LatencyShare(np.arange(6, dtype=np.uint8), np.zeros(6, np.int32)))
+    obs = [Observation(f"ugv-{i}", 4, (i, i), (beacon, share)) for i in range(3)]
+    alone = [encode(o) for o in obs]
+    packed = []
+    real = messages._pack_array
+    monkeypatch.setattr(messages, "_pack_array", lambda a: packed.append(a) or real(a))
+    shared: dict = {}
+    assert [encode(o, shared) for o in obs] == alone
+    assert len(packed) == 2  # the share's two arrays, converted for the first observation only
+    assert all(encode(decode(b, Observation)) == b for b in alone)
