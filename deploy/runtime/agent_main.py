@@ -18,6 +18,7 @@ from deploy.runtime.child import (
     add_child_arguments,
     credentials,
     read_scenario,
+    run_main,
     start_child,
 )
 from deploy.scenario.team import Team, build_team, make_agent
@@ -61,4 +62,4 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main, "agent_main"))

@@ -11,7 +11,9 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from agents.base import UAV_NAME, ugv_name
 from comms.secure import Credentials
@@ -24,6 +26,7 @@ PROCESSES_FILE = "processes.json"  # written by the supervisor: who runs now
 READY_FILE = "world.ready"  # written by the world server once it listens
 STATS_FILE = "world.json"  # written by the world server at the end: its timings
 HEARTBEAT_ENV = "VPM_HEARTBEAT"  # the file a child touches to say it is alive
+PROFILE_ENV = "VPM_PROFILE"  # a folder: each child writes its cProfile stats there, NAME.prof
 HEARTBEAT_S = 0.5
 ORPHAN_GRACE_S = 5.0  # an orphan that has not stopped on its own this long after SIGTERM exits
 INCOMPLETE = 4  # coordinator exit code: done, but some ticks never came (a restart would not help)
@@ -105,3 +108,19 @@ def start_child(name: str) -> None:
         os._exit(128 + signal.SIGTERM)
 
     threading.Thread(target=guard, name="orphan-guard", daemon=True).start()
+
+
+def run_main(main: Callable[..., int], name: str, *args: Any, **kwargs: Any) -> int:
+    """`main(*args, **kwargs)`, under cProfile when VPM_PROFILE names a folder: the stats go to
+    FOLDER/`name`-PID.prof (read them with `python -m pstats`), also when main raises."""
+    folder = os.environ.get(PROFILE_ENV)
+    if not folder:
+        return main(*args, **kwargs)
+    import cProfile
+
+    profile = cProfile.Profile()
+    try:
+        return profile.runcall(main, *args, **kwargs)
+    finally:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        profile.dump_stats(str(Path(folder) / f"{name}-{os.getpid()}.prof"))

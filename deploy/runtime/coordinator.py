@@ -45,6 +45,7 @@ from deploy.runtime.child import (
     agent_names,
     credentials,
     read_scenario,
+    run_main,
     start_child,
 )
 from deploy.runtime.summary import make_summary, write_summary
@@ -431,4 +432,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main, "coordinator"))

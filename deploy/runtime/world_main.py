@@ -26,6 +26,7 @@ from deploy.runtime.child import (
     add_child_arguments,
     credentials,
     read_scenario,
+    run_main,
     start_child,
 )
 from deploy.runtime.spec import build_spec
@@ -109,4 +110,4 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main, "world_main"))

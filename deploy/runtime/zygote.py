@@ -32,7 +32,7 @@ import time
 import traceback
 from pathlib import Path
 
-from deploy.runtime.child import cpu_state
+from deploy.runtime.child import cpu_state, run_main
 
 ZYGOTE_ENV = "VPM_ZYGOTE"  # "0": start every process plainly, without a zygote
 READY_TIMEOUT_S = 180.0
@@ -84,7 +84,7 @@ def _child(request: dict, team, fds: tuple[int, ...]) -> int:
     os.environ.update(request.get("env", {}))
     module = importlib.import_module(request["module"])
     try:
-        return module.main(request["argv"], team=team)
+        return run_main(module.main, module.__name__.rsplit(".", 1)[-1], request["argv"], team=team)
     except SystemExit as e:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
     except BaseException:
