@@ -74,9 +74,11 @@ def horizon_sweep(
     planners=PLANNERS,
     ticks: int | None = None,
     extra: list[str] | None = None,
+    seed_start: int = 0,
 ) -> Sweep:
-    """Every (planner, tq, seed) episode of the sweep. The scenario is loaded here and shipped
-    by value (with its map file), so workers need no copy of it; a bad one fails here."""
+    """Every (planner, tq, seed) episode of the sweep, on seeds seed_start .. seed_start + seeds
+    - 1. The scenario is loaded here and shipped by value (with its map file), so workers need
+    no copy of it; a bad one fails here."""
     base_overrides = ["uav.enabled=false", *(extra or [])]
     if ticks is not None:
         base_overrides.append(f"ticks={ticks}")
@@ -86,7 +88,10 @@ def horizon_sweep(
     for planner in planners:
         for tq in tqs:
             with_changes(base, _changes({"planner": planner, "tq": tq, "seed": 0}))  # fail fast
-            jobs += [{"planner": planner, "tq": tq, "seed": seed} for seed in range(seeds)]
+            jobs += [
+                {"planner": planner, "tq": tq, "seed": seed}
+                for seed in range(seed_start, seed_start + seeds)
+            ]
     plugins = tuple(dict.fromkeys(p.partition(":")[0] for p in planners if is_plugin(p)))
     return Sweep(
         name="horizon",
@@ -119,10 +124,11 @@ def run_horizon(
     cluster: str | None = None,
     resume: bool = False,
     connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
+    seed_start: int = 0,
 ) -> list[dict]:
     """Run the sweep (serially, on `workers` local processes, or on the Dask `cluster`), write
     horizon.csv, horizon.png and horizon.md under `out`; returns the CSV's rows."""
-    sweep = horizon_sweep(scenario, seeds, tqs, planners, ticks, extra)
+    sweep = horizon_sweep(scenario, seeds, tqs, planners, ticks, extra, seed_start)
     cluster = None if cluster is None else parse_cluster(cluster)
     backend = Backend(workers, cluster, connect_timeout)
     rows = run_sweep(sweep, Path(out), backend, resume, progress)
@@ -140,7 +146,7 @@ def summarise(rows: list[dict]) -> dict[tuple[str, int], tuple[float, float, int
 def write_outputs(out: Path, rows: list[dict]) -> None:
     """horizon.md and horizon.png from the rows (horizon.csv is the sweep's own)."""
     stats = summarise(rows)
-    (out / "horizon.md").write_text(markdown_table(stats))
+    (out / "horizon.md").write_text(markdown_table(stats, seed_range(rows)))
     plot(stats, out / "horizon.png")
 
 
@@ -150,7 +156,17 @@ def _planners_in(stats) -> list[str]:
     return [p for p in PLANNERS if p in seen] + [p for p in seen if p not in PLANNERS]
 
 
-def markdown_table(stats) -> str:
+def seed_range(rows: list[dict]) -> str:
+    """The seeds the rows ran on, as "K..L" (or a comma list when they are not a range)."""
+    seeds = sorted({int(r["seed"]) for r in rows})
+    if not seeds:
+        return "none"
+    if seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"{seeds[0]}..{seeds[-1]}"
+    return ",".join(map(str, seeds))
+
+
+def markdown_table(stats, seeds: str | None = None) -> str:
     tqs = sorted({tq for _, tq in stats})
     planners = _planners_in(stats)
     head = "| planner | " + " | ".join(f"tq={tq}" for tq in tqs) + " |"
@@ -173,7 +189,9 @@ def markdown_table(stats) -> str:
         lines.append("| gap closed (O-VPM)/(O-T) | " + " | ".join(share) + " |")
     n = max(v[2] for v in stats.values())
     return (
-        f"Average latency (mean ± 95% CI over {n} seeds; lower is better).\n\n"
+        f"Average latency (mean ± 95% CI over {n} seeds"
+        + (f", seeds {seeds}" if seeds else "")
+        + "; lower is better).\n\n"
         + "\n".join(lines)
         + "\n"
     )
@@ -224,6 +242,13 @@ def plot(stats, path: Path) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="paper-ugv", help="scenario (default paper-ugv)")
     parser.add_argument("--seeds", type=int, default=10, help="seeds per point (default 10)")
+    parser.add_argument(
+        "--seed-start",
+        type=int,
+        default=0,
+        metavar="K",
+        help="first seed (default 0): seeds K..K+seeds-1, e.g. ones nothing was tuned on",
+    )
     parser.add_argument("--tq", default=",".join(map(str, TQS)), help="comma list of tq values")
     parser.add_argument("--planners", default=",".join(PLANNERS), help="comma list of planners")
     parser.add_argument("--ticks", type=int, default=None, help="ticks per run (default: T)")
@@ -261,7 +286,9 @@ def main(args: argparse.Namespace) -> int:
     try:
         out, resume = executor.out_from_args(args, Path("runs/horizon"))
         backend = executor.backend_from_args(args, os.cpu_count() or 1)
-        sweep = horizon_sweep(args.scenario, args.seeds, tqs, planners, args.ticks, args.overrides)
+        sweep = horizon_sweep(
+            args.scenario, args.seeds, tqs, planners, args.ticks, args.overrides, args.seed_start
+        )
         rows = run_sweep(sweep, out, backend, resume, progress=not args.no_progress)
     except SweepError as e:
         return executor.report_failure(e, out, "horizon")

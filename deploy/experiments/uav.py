@@ -101,8 +101,9 @@ def tasks(
     policies: tuple[str, ...],
     obstacles: tuple[int, ...],
     ugvs: tuple[int, ...],
+    seed_start: int = 0,
 ) -> list[dict]:
-    """Every episode's key, in uav.csv's order."""
+    """Every episode's key, in uav.csv's order; seeds seed_start .. seed_start + seeds - 1."""
     out = []
     for figure, points in (
         ("fig8", [(o, 4) for o in obstacles]),
@@ -110,7 +111,7 @@ def tasks(
     ):
         for n_obstacles, n_ugvs in points:
             for policy in policies:
-                for seed in range(seeds):
+                for seed in range(seed_start, seed_start + seeds):
                     out.append(
                         {
                             "figure": figure,
@@ -130,6 +131,7 @@ def uav_sweep(
     ugvs: tuple[int, ...] = UGVS,
     episode_ticks: int = 1000,
     checkpoint: str | None = None,
+    seed_start: int = 0,
 ) -> Sweep:
     unknown = set(policies) - set(POLICIES)
     if unknown:
@@ -145,7 +147,7 @@ def uav_sweep(
         name="uav",
         key=KEY,
         values=VALUES,
-        jobs=tasks(seeds, tuple(policies), tuple(obstacles), tuple(ugvs)),
+        jobs=tasks(seeds, tuple(policies), tuple(obstacles), tuple(ugvs), seed_start),
         fn=run_episode,
         shared=shared,
         # What decides an episode besides its key: a resume must share it.
@@ -196,9 +198,10 @@ def plot(summary: dict, policies: tuple[str, ...], png: Path) -> None:
     fig.savefig(png, dpi=120)
 
 
-def markdown(summary: dict, policies: tuple[str, ...], seeds: int) -> str:
+def markdown(summary: dict, policies: tuple[str, ...], seeds: int, seed_start: int = 0) -> str:
     lines = [
-        f"Average episodic reward (mean ± 95% CI over {seeds} episodes; higher is better).",
+        f"Average episodic reward (mean ± 95% CI over {seeds} episodes, seeds {seed_start}.."
+        f"{seed_start + seeds - 1}; higher is better).",
         "",
     ]
     for figure, name in (("fig8", "obstacles (4 UGVs)"), ("fig9", "UGVs (40 obstacles)")):
@@ -228,21 +231,24 @@ def run_uav_experiment(
     cluster: str | None = None,
     resume: bool = False,
     connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
+    seed_start: int = 0,
 ) -> dict:
     """Run every episode (serially, on `workers` local processes, or on the Dask `cluster`),
     write uav.csv, uav.png and uav.md under `out`; returns the summary."""
-    sweep = uav_sweep(seeds, policies, obstacles, ugvs, episode_ticks, checkpoint)
+    sweep = uav_sweep(seeds, policies, obstacles, ugvs, episode_ticks, checkpoint, seed_start)
     cluster = None if cluster is None else parse_cluster(cluster)
     backend = Backend(workers, cluster, connect_timeout)
     rows = run_sweep(sweep, Path(out), backend, resume, progress)
-    return write_outputs(Path(out), rows, tuple(policies), seeds)
+    return write_outputs(Path(out), rows, tuple(policies), seeds, seed_start)
 
 
-def write_outputs(out: Path, rows: list[dict], policies: tuple[str, ...], seeds: int) -> dict:
+def write_outputs(
+    out: Path, rows: list[dict], policies: tuple[str, ...], seeds: int, seed_start: int = 0
+) -> dict:
     """uav.png and uav.md from the rows (uav.csv is the sweep's own); returns the summary."""
     summary = summarise(rows)
     plot(summary, policies, out / "uav.png")
-    (out / "uav.md").write_text(markdown(summary, policies, seeds))
+    (out / "uav.md").write_text(markdown(summary, policies, seeds, seed_start))
     return summary
 
 
@@ -255,6 +261,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--out", type=Path, default=None, help="output folder (runs/experiment-uav)"
     )
     parser.add_argument("--seeds", type=int, default=50, help="episodes per point and policy")
+    parser.add_argument(
+        "--seed-start",
+        type=int,
+        default=0,
+        metavar="K",
+        help="first seed (default 0): seeds K..K+seeds-1, e.g. ones nothing was tuned on",
+    )
     parser.add_argument("--workers", type=int, default=None, help="local worker processes (1)")
     parser.add_argument("--policies", type=lambda s: tuple(s.split(",")), default=POLICIES)
     parser.add_argument("--obstacles", type=_ints, default=OBSTACLES, help="Fig. 8's x values")
@@ -278,12 +291,13 @@ def main(args: argparse.Namespace) -> int:
         out, resume = executor.out_from_args(args, Path("runs/experiment-uav"))
         backend = executor.backend_from_args(args, 1)
         sweep = uav_sweep(
-            args.seeds, args.policies, args.obstacles, args.ugvs, args.ticks, args.checkpoint
-        )
+            args.seeds, args.policies, args.obstacles, args.ugvs, args.ticks, args.checkpoint,
+            args.seed_start,
+        )  # fmt: skip
         rows = run_sweep(sweep, out, backend, resume, progress=not args.no_progress)
     except SweepError as e:
         return executor.report_failure(e, out, "uav")
-    write_outputs(out, rows, tuple(args.policies), args.seeds)
+    write_outputs(out, rows, tuple(args.policies), args.seeds, args.seed_start)
     print((out / "uav.md").read_text())
     return 0
 
