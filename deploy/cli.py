@@ -209,6 +209,24 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     add_fault_argument(parser)
 
 
+def add_live_arguments(parser: argparse.ArgumentParser, option: str = "--connect") -> None:
+    """--view, or `option` URL (a viewer already open): watching the run live."""
+    live = parser.add_mutually_exclusive_group()
+    live.add_argument(
+        "--view",
+        action="store_true",
+        help="watch the run live: open a Rerun viewer and stream the recording to it (run.rrd "
+        "is written as well)",
+    )
+    live.add_argument(
+        option,
+        dest="connect",
+        metavar="URL",
+        help="stream the recording live to a Rerun viewer already open at this gRPC URL, e.g. "
+        "rerun+http://127.0.0.1:9876/proxy",
+    )
+
+
 def _run_arguments(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
     parser.add_argument(
@@ -219,19 +237,7 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         help="the world server's endpoint (default tcp/127.0.0.1:<a free port>)",
     )
-    live = parser.add_mutually_exclusive_group()
-    live.add_argument(
-        "--view",
-        action="store_true",
-        help="watch the run live: open a Rerun viewer and stream the recording to it (run.rrd "
-        "is written as well)",
-    )
-    live.add_argument(
-        "--connect",
-        metavar="URL",
-        help="stream the recording live to a Rerun viewer already open at this gRPC URL, e.g. "
-        "rerun+http://127.0.0.1:9876/proxy",
-    )
+    add_live_arguments(parser)
     parser.add_argument(
         "--resume",
         metavar="DIR",
@@ -481,6 +487,7 @@ def _world_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="seconds to wait for every agent to join (default 600)",
     )
+    add_live_arguments(parser, "--viewer")
     add_secure_arguments(parser)
 
 
@@ -505,8 +512,11 @@ def _world(args: argparse.Namespace) -> int:
         + (f"; running {', '.join(local)} here" if local else ""),
         flush=True,
     )
+    live = _live_url(args)
+    if live:
+        print(f"vpm: streaming the recording to {live}", flush=True)
     summary, code = _distributed(
-        sc, out, args.listen, args, not args.no_progress, local, args.start_timeout
+        sc, out, args.listen, args, not args.no_progress, local, args.start_timeout, live
     )
     if summary is None:
         return code
@@ -655,6 +665,7 @@ def _emulate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--cleanup", action="store_true", help="remove what a killed emulation left, and exit"
     )
+    add_live_arguments(parser)
     add_secure_arguments(parser, listens=False)
 
 
@@ -704,6 +715,7 @@ def _emulate(args: argparse.Namespace) -> int:
             not args.no_progress,
             args.secure,
             args.on_fault,
+            _live_url(args),
         )
         out = _out_dir(args, sc)
         print(

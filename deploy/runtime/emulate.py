@@ -23,6 +23,7 @@ import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from urllib.parse import urlsplit, urlunsplit
 
 from deploy.output.net import NetRecording, merge_into
 from deploy.runtime.certs import default_names, make_certs
@@ -30,6 +31,7 @@ from deploy.runtime.child import agent_names
 from deploy.runtime.faults import Fault, FaultRunner, Operations, check_faults
 from deploy.runtime.local import run_id
 from deploy.runtime.netns import EmulatedNetwork, NetnsError, check_support, leftovers
+from deploy.runtime.relay import Relay
 from deploy.runtime.supervisor import say
 from deploy.scenario.config import Scenario
 
@@ -60,6 +62,7 @@ class EmulateParams:
     progress: bool = True
     secure: Path | None = None  # certificates; made for this run's names if DIR does not exist
     on_fault: str = "wait"  # the world's policy; under "wait" a fault's end comes on a stall
+    live: str | None = None  # a Rerun viewer's gRPC URL on this machine's loopback
 
 
 def host_names(n: int) -> list[str]:
@@ -223,6 +226,9 @@ class Emulation:
         (self.out / "hosts").mkdir(exist_ok=True)
         (self.out / "summary.json").unlink(missing_ok=True)
         previous = signal.signal(signal.SIGTERM, _interrupt)
+        relay = None
+        if self.params.live:
+            relay = Relay(self.net.preexec(WORLD_HOST), _viewer_address(self.params.live))
         try:
             with self.net:
                 say(
@@ -233,7 +239,14 @@ class Emulation:
                 for name, agents in self.placement.items():
                     if agents:
                         say(f"emulate: {name} runs {', '.join(agents)}")
-                self.world = self.net.popen(WORLD_HOST, self.world_argv, stdin=subprocess.DEVNULL)
+                world_argv = self.world_argv
+                if relay is not None:  # the viewer here, through h0's loopback
+                    world_argv = [
+                        *world_argv,
+                        "--viewer",
+                        _relayed(self.params.live, relay.start()),
+                    ]
+                self.world = self.net.popen(WORLD_HOST, world_argv, stdin=subprocess.DEVNULL)
                 self._start_watcher()
                 for name in self.hosts:
                     self._start_host(name)
@@ -248,6 +261,8 @@ class Emulation:
                 traffic = {h.name: self.net.counters(h.name) for h in self.net.hosts}
                 addresses = {h.name: h.address for h in self.net.hosts}
         finally:
+            if relay is not None:
+                relay.close()
             signal.signal(signal.SIGTERM, previous)
         return self._finish(t0, hosts, traffic, addresses)
 
@@ -355,6 +370,24 @@ def emulate(sc: Scenario, scenario_arg: str, overrides: Sequence[str], out: Path
             f"emulate: an earlier emulation left {len(stale)} things behind (vpm emulate --cleanup)"
         )
     return Emulation(sc, scenario_arg, overrides, out, params).run()
+
+
+def _viewer_address(url: str) -> tuple[str, int]:
+    """(host, port) of a viewer's gRPC URL (rerun+http://127.0.0.1:9876/proxy), which must be on
+    this machine's loopback: the emulated hosts reach nothing else."""
+    parts = urlsplit(url.removeprefix("rerun+"))
+    if parts.hostname not in ("127.0.0.1", "localhost") or parts.port is None:
+        raise EmulationError(
+            f"--connect {url}: under vpm emulate the viewer must be on this machine's loopback, "
+            "e.g. rerun+http://127.0.0.1:9876/proxy (the emulated hosts reach nothing else)"
+        )
+    return "127.0.0.1", parts.port
+
+
+def _relayed(url: str, port: int) -> str:
+    """The viewer's URL as h0 sees it: the same path, on the relay's port in h0's loopback."""
+    parts = urlsplit(url.removeprefix("rerun+"))
+    return "rerun+" + urlunsplit(parts._replace(netloc=f"127.0.0.1:{port}"))
 
 
 def _interrupt(signum: int, frame: object) -> None:

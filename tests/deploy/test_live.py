@@ -101,3 +101,22 @@ def test_view_without_a_display_says_what_to_do(tmp_path, monkeypatch, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["run", "--inprocess", "--view", "--ticks", "5", "--out", str(tmp_path)])
     assert exit_info.value.code == 2 and "--connect" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(300)
+def test_an_emulated_run_streams_to_a_viewer_on_this_machine(grpc_server, tmp_path):
+    """The coordinator runs on h0, whose loopback is its own: the stream goes through the relay."""
+    from deploy.runtime import netns
+
+    try:
+        netns.check_support()
+    except netns.NetnsError as e:
+        pytest.skip(str(e))
+    ticks = 40
+    cmd = [sys.executable, "-m", "deploy.cli", "emulate", "paper-ugv", "--hosts", "2", *QUICK,
+           "--ticks", str(ticks), "--out", str(tmp_path / "emu"), "--connect", grpc_server]  # fmt: skip
+    done = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=240,
+                          stdin=subprocess.DEVNULL)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert _rows(_received(grpc_server, tmp_path / "got.rrd")) == ticks
+    assert not netns.leftovers()
