@@ -1,4 +1,4 @@
-"""`vpm bench marl`: the UGV team env (agents/ugv/marl.py) on paper-ugv, random moves: steps/s
+"""`vpm bench marl`: the UGV team env (deploy/marl.py) on paper-ugv, random moves: steps/s
 of the parallel env and of its AEC form, and the time of a reset (a new seed: map, table, world)."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import time
 
 import numpy as np
 
-from agents.ugv.marl import env as aec_env
-from agents.ugv.marl import parallel_env
+from deploy.marl import env as aec_env
+from deploy.marl import parallel_env
 from world.grid import DELTAS
 
 

@@ -25,8 +25,8 @@ the scenario's `ticks`; nothing terminates. Seeds: `reset(seed=s)` runs the scen
 generator from s; a later `reset()` runs the seed that generator draws next. Before any seed the
 generator starts from the scenario's own seed. More: docs/marl.md.
 
-Layering: this module builds a run from a scenario, so it sits above `deploy.scenario` and the
-world's truth, the one module of agents/ that does (docs/design.md's layering lists none).
+It lives in deploy/ because it builds a run from a scenario (deploy.scenario) and reads the
+world's truth for the reward, as the runners do; agents/ imports neither.
 """
 
 from __future__ import annotations

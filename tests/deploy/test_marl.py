@@ -1,4 +1,4 @@
-"""agents/ugv/marl.py: the UGV team env passes PettingZoo's checkers, and what it observes and
+"""deploy/marl.py: the UGV team env passes PettingZoo's checkers, and what it observes and
 rewards is checked against the model's definitions, computed here from the map and the moves."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 
-from agents.ugv.marl import DEFAULT_OVERRIDES, DEFAULT_SCENARIO, env, parallel_env
+from deploy.marl import DEFAULT_OVERRIDES, DEFAULT_SCENARIO, env, parallel_env
 from deploy.output.recorder import UGV_COLOUR
 from deploy.scenario.config import ScenarioError, load_scenario
 from deploy.scenario.team import build_map, start_positions
