@@ -83,6 +83,7 @@ def ugv_params(sc_ugv, latency) -> UGVParams:
             rate=latency.rate,
             l_max=latency.l_max,
             rollout=sc_ugv.rollout,
+            prune=sc_ugv.prune,
         ),
     )
 

@@ -40,6 +40,9 @@ from world.visibility import VisibilityTable, disk_offsets
 
 @dataclass(frozen=True)
 class PlannerParams:
+    """Algorithm 1's parameters. These defaults are the scenario's too ([ugv] in
+    deploy/scenario/config.py takes them from here): one source."""
+
     tp: int = 10
     tq: int = 30
     simulations: int = 10
@@ -47,7 +50,8 @@ class PlannerParams:
     rrt_edge: float = 4.0
     rate: float = 0.02
     l_max: float = 1.0
-    rollout: bool = False  # beyond the paper: add a greedy rollout to every RRT's candidates
+    # Beyond the paper: add a greedy rollout to every RRT's candidates (False: the paper's set).
+    rollout: bool = True
     prune: bool = True  # skip simulated teammates too far to matter (see `interaction_reach`)
 
     def __post_init__(self) -> None:

@@ -20,7 +20,7 @@ def _paper_planner(size: int, obstacles: int, radius: float, ugvs: int, seed: in
     pm = PlannerMap(VisibilityTable.build(occ, radius), 4.0)
     belief = np.repeat(rng.integers(0, pm.n_free, (ugvs, 1)), 10, axis=1)
     belief[1:] = rng.integers(0, pm.n_free, (ugvs - 1, 10))
-    return pm, PlannerParams(tp=10, tq=30), belief, rng
+    return pm, PlannerParams(tp=10, tq=30, rollout=False), belief, rng  # the paper's planner
 
 
 def _us_per_path(pm, params, rng, repeats: int = 20) -> tuple[float, float]:

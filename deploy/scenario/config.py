@@ -16,7 +16,9 @@ from typing import Any
 
 from agents.uav.policies import POLICIES
 from agents.ugv.agent import PLANNERS as VPM_PLANNERS
+from agents.ugv.agent import UGVParams
 from agents.ugv.objective import MAX_TQ
+from agents.ugv.planner import PlannerParams
 from agents.ugv.simple import BASELINES
 from comms.messages import DEFAULT_MAX_BYTES
 from world.maps import MapError, is_ros_map, ros_resolution
@@ -242,20 +244,24 @@ class UGVConfig:
     # The same in metres, on a metric map (instead of the cells key; it then sets that key).
     vis_range_m: float | None = _key(None, _optional(_number(0.0, lo_open=True)))
     comm_range_m: float | None = _key(None, _optional(_number(0.0)))
-    speed: int = _key(1, _integer(1))  # unit moves per tick
-    planner: str = _key("vpm", _planner)  # or a plug-in, "package.module:factory"
-    tp: int = _key(10, _integer(1))  # ticks executed per planning round
-    tq: int = _key(30, _integer(1))  # planned path length (extended horizon), >= tp
-    simulations: int = _key(10, _integer(1))
-    rrt_nodes: int = _key(50, _integer(1))
-    rrt_edge: float = _key(4.0, _number(0.0, lo_open=True))  # RRT max edge length in cells
-    particles: int = _key(10, _integer(1))  # per other UGV
+    speed: int = _key(UGVParams.speed, _integer(1))  # unit moves per tick
+    planner: str = _key(UGVParams.planner, _planner)  # or a plug-in, "package.module:factory"
+    tp: int = _key(PlannerParams.tp, _integer(1))  # ticks executed per planning round
+    tq: int = _key(PlannerParams.tq, _integer(1))  # planned path length (extended horizon), >= tp
+    simulations: int = _key(PlannerParams.simulations, _integer(1))
+    rrt_nodes: int = _key(PlannerParams.rrt_nodes, _integer(1))
+    # RRT max edge length in cells
+    rrt_edge: float = _key(PlannerParams.rrt_edge, _number(0.0, lo_open=True))
+    particles: int = _key(UGVParams.particles, _integer(1))  # per other UGV
     # Beyond the paper: beacons carry the sender's planned cell at the next round start and the
     # freshest position it knows of every teammate, relayed from robot to robot.
-    gossip: bool = _key(True, _boolean)
+    gossip: bool = _key(UGVParams.gossip, _boolean)
     # Beyond the paper: every RRT also offers a greedy rollout (agents/ugv/rrt.py greedy_chain);
     # false is the paper's candidate set exactly.
-    rollout: bool = _key(True, _boolean)
+    rollout: bool = _key(PlannerParams.rollout, _boolean)
+    # Beyond the paper: a simulated teammate sampled too far to see anything this robot could
+    # see within the horizon is not simulated (agents/ugv/planner.py interaction_reach).
+    prune: bool = _key(PlannerParams.prune, _boolean)
     start: str | tuple[tuple[int, int], ...] = _key("random", _ugv_start)
 
 

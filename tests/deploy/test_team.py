@@ -105,3 +105,18 @@ def test_no_ugvs(tmp_path):
     sc = load_scenario(write(tmp_path, MINIMAL + "[ugv]\ncount = 0\n"))
     ugvs, _ = start_positions(sc, build_map(sc))
     assert ugvs.shape == (0, 2)
+
+
+def test_the_planner_keys_default_to_the_planners_own_defaults_and_reach_it():
+    from agents.ugv.agent import UGVParams
+    from agents.ugv.planner import PlannerParams
+    from deploy.scenario.team import build_team, make_agent
+
+    sc = load_scenario("paper-ugv", ["map.rows=20", "map.cols=20", "map.obstacles=2"])
+    planner, defaults = make_agent(build_team(sc), "ugv-0").params, PlannerParams()
+    for key in ("tp", "tq", "simulations", "rrt_nodes", "rrt_edge", "rollout", "prune"):
+        assert getattr(planner.planner_params, key) == getattr(defaults, key), key
+    assert (planner.particles, planner.gossip) == (UGVParams.particles, UGVParams.gossip)
+    off = with_changes(sc, {"ugv.prune": False, "ugv.rollout": False})
+    params = make_agent(build_team(off), "ugv-0").params.planner_params
+    assert params.prune is False and params.rollout is False

@@ -135,7 +135,7 @@ def test_greedy_never_worse_than_staying_put():
     pm = PlannerMap(team.table, 4.0)
     masks = masks_by_cell(pm)
     rng = np.random.default_rng(3)
-    params = PlannerParams(tp=5, tq=15, simulations=4, rrt_nodes=30)
+    params = PlannerParams(tp=5, tq=15, simulations=4, rrt_nodes=30, rollout=False)  # the paper's
     for _ in range(3):
         belief = np.repeat(rng.integers(0, pm.n_free, (5, 1)), 10, axis=1)
         l0 = rng.random(pm.n_free)

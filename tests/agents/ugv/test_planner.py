@@ -282,7 +282,9 @@ def tiny():
 def test_reference_round_chooses_the_path_plan_round_chooses(tiny, seed, n, me):
     pm, masks = tiny
     me %= n
-    params = PlannerParams(tp=3, tq=8, simulations=3, rrt_nodes=8, rrt_edge=3.0, rate=0.1)
+    params = PlannerParams(
+        tp=3, tq=8, simulations=3, rrt_nodes=8, rrt_edge=3.0, rate=0.1, rollout=False
+    )  # the reference has the paper's candidate set
     rng = np.random.default_rng(seed)
     belief = rng.integers(0, pm.n_free, size=(n, 4))
     belief[me] = belief[me, 0]
