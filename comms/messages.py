@@ -219,6 +219,8 @@ def _field_names(cls: type) -> tuple[str, ...]:
 def _to_plain(obj: Any, shared: dict[int, Any] | None = None) -> Any:
     if type(obj) in _PLAIN:  # the common case first: this runs for every field of every message
         return obj
+    if isinstance(obj, tuple | list):  # leaves inline: a beacon's `known` is N tuples of ints
+        return [v if type(v) in _PLAIN else _to_plain(v, shared) for v in obj]
     if isinstance(obj, np.ndarray):
         return {"__nd__": _pack_array(obj)}
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
@@ -232,8 +234,6 @@ def _to_plain(obj: Any, shared: dict[int, Any] | None = None) -> Any:
         if shared is not None and type(obj) is Envelope:
             shared[id(obj)] = plain
         return plain
-    if isinstance(obj, tuple | list):
-        return [_to_plain(v, shared) for v in obj]
     if isinstance(obj, dict):
         return {str(k): _to_plain(v, shared) for k, v in obj.items()}
     if isinstance(obj, np.integer):
