@@ -17,7 +17,7 @@ import numpy as np
 from comms.messages import Command, Envelope, Observation, TickReport
 from comms.radio import Node, RadioParams, RadioStats, deliver
 from world.sim import World
-from world.visibility import visible_mask
+from world.visibility import line_of_sight
 
 
 @dataclass(frozen=True)
@@ -100,8 +100,7 @@ class Lockstep:
         return good
 
     def _line_of_sight(self, a: tuple[int, int], b: tuple[int, int]) -> bool:
-        reach = float(np.hypot(a[0] - b[0], a[1] - b[1]))
-        return bool(visible_mask(self.world.occupancy, a, reach)[b])
+        return line_of_sight(self.world.occupancy, a, b)
 
     def advance(self, commands: Mapping[str, Command | None]) -> TickReport:
         """Apply one tick of commands; returns the world's report of the new tick."""

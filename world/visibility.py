@@ -102,6 +102,30 @@ def _ray_cells(offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ptr, cells
 
 
+@njit(cache=True)
+def _segment_clear(occ: np.ndarray, r0: int, c0: int, dr: int, dc: int) -> bool:
+    """Does the closed segment from cell (r0, c0)'s centre to (r0 + dr, c0 + dc)'s miss every
+    blocked cell but the origin? The same test as S(d)'s, for one segment: only cells in its
+    bounding box can touch it."""
+    for cr in range(min(0, dr), max(0, dr) + 1):
+        for cc in range(min(0, dc), max(0, dc) + 1):
+            blocked = (cr != 0 or cc != 0) and occ[r0 + cr, c0 + cc]
+            if blocked and _segment_touches_cell(dr, dc, cr, cc):
+                return False
+    return True
+
+
+def line_of_sight(occupancy: np.ndarray, a: tuple[int, int], b: tuple[int, int]) -> bool:
+    """Cell b is visible from free cell a at any range: the visibility of docs/design.md for one
+    pair, without building the disk (`visible_mask(occ, a, |ab|)[b]`, at a fraction of the cost)."""
+    occ = _check_grid(occupancy)
+    r0, c0 = _check_origin(occ, a)
+    r1, c1 = int(b[0]), int(b[1])
+    if not (0 <= r1 < occ.shape[0] and 0 <= c1 < occ.shape[1]):
+        raise ValueError(f"cell {b} lies outside the {occ.shape[0]}x{occ.shape[1]} map")
+    return bool(_segment_clear(occ, r0, c0, r1 - r0, c1 - c0))
+
+
 @functools.lru_cache(maxsize=32)
 def _rays(radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     offsets = disk_offsets(radius)

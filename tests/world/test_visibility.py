@@ -14,6 +14,7 @@ from world.maps import load_map, random_map
 from world.visibility import (
     VisibilityTable,
     disk_offsets,
+    line_of_sight,
     reference_visible_mask,
     visible_mask,
 )
@@ -136,6 +137,23 @@ def test_fast_path_matches_reference(case):
     np.testing.assert_array_equal(
         visible_mask(occ, origin, radius), reference_visible_mask(occ, origin, radius)
     )
+
+
+@settings(max_examples=60, deadline=None)
+@given(maps_and_origins())
+def test_line_of_sight_is_the_reference_visibility_at_any_range(case):
+    occ, origin, _ = case
+    far = reference_visible_mask(occ, origin, float(np.hypot(*occ.shape)))  # the whole map
+    for cell in np.ndindex(occ.shape):
+        assert line_of_sight(occ, origin, cell) == bool(far[cell]) or occ[cell], (origin, cell)
+
+
+def test_line_of_sight_checks_its_cells():
+    occ = grid(". . #".replace(" ", "") + " " + "...")
+    with pytest.raises(ValueError):
+        line_of_sight(occ, (0, 2), (1, 1))  # a blocked origin
+    with pytest.raises(ValueError):
+        line_of_sight(occ, (0, 0), (5, 0))  # outside the map
 
 
 @settings(max_examples=25, deadline=None)
