@@ -34,6 +34,7 @@ METRIC_LABELS = (  # (series, legend, colour): plots that share a view get disti
     ("uav_belief_error", "UAV's position belief error (cells)", UAV_COLOUR),
     ("radio/sent", "radio messages sent (per tick)", (120, 120, 120)),
     ("radio/delivered", "radio messages delivered (per tick)", (30, 160, 60)),
+    # Out of range: beyond the disk, or under the log-distance models the link budget not met.
     ("radio/dropped_range", "radio messages dropped, out of range (per tick)", (220, 50, 50)),
     ("radio/dropped_other", "radio messages dropped, other (per tick)", (160, 60, 200)),
     ("planning/max_ms", "planning time, max over agents (ms)", (220, 50, 50)),
