@@ -27,7 +27,7 @@ from comms.keys import Keys
 from comms.messages import BadMessage, TickReport, decode
 from comms.session import open_client
 from deploy.bench import add_run_arguments
-from deploy.runtime.child import PROCESSES_FILE
+from deploy.runtime.child import PROCESSES_FILE, READY_FILE
 from deploy.runtime.distributed import default_endpoint, run_distributed
 from deploy.runtime.local import run_id
 from deploy.scenario.config import Scenario, load_scenario
@@ -105,7 +105,11 @@ class Sampler(threading.Thread):
             self.error = e
 
     def _watch(self) -> None:
-        # The world listens only after the kernels are warmed: keep trying until then.
+        # Connect once the world listens: a client that tried before then retries with a growing
+        # backoff, and could join after a short run is over.
+        while not (self.out / READY_FILE).is_file():
+            if self.stop.wait(0.02):
+                return
         with open_client(self.endpoint, connect_timeout_ms=600_000) as session:
             sub = session.declare_subscriber(
                 Keys(self.run_key).metrics, zenoh.handlers.RingChannel(64)
@@ -122,7 +126,7 @@ class Sampler(threading.Thread):
                             tick = max(tick, decode(newest.payload.to_bytes(), TickReport).tick)
                     now = time.monotonic() - t0
                     self.samples.ticks.append((now, tick))
-                    if now >= next_rss and tick > 0:  # from the first tick on
+                    if now >= next_rss:  # from tick 0: a short run may be over within a second
                         self._sample_rss(now, tick)
                         next_rss = now + self.sample_s
                     self.stop.wait(TICK_POLL_S)
@@ -139,9 +143,11 @@ class Sampler(threading.Thread):
             mb = pss_mb(pid) if self.pss else None
             if mb is not None:
                 pss[name] = mb
-        if rss and tick > 0:
+        # Samples before the warm-up's end count for the peak, not for the figures per tick
+        # (memory_figures).
+        if rss:
             self.samples.rss.append((now, tick, rss))
-        if pss and tick > 0:
+        if pss:
             self.samples.pss.append((now, tick, pss))
 
 

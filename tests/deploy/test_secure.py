@@ -201,7 +201,8 @@ def test_strangers_change_nothing_and_the_observer_only_watches(certs, tmp_path)
     out = tmp_path / "run"
     acl_log = "zenoh::net::routing::interceptor::access_control=trace"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", "run", "--ticks", "80", "--rate", "25", "--secure"]
+        # Long enough to outlast the two refused connections below (up to 3 s each) by far.
+        [sys.executable, "-m", "deploy.cli", "run", "--ticks", "250", "--rate", "25", "--secure"]
         + [str(certs), "--listen", endpoint, "--out", str(out), "--no-progress"],
         env=_env(RUST_LOG=acl_log),
         stdin=subprocess.DEVNULL,
@@ -238,7 +239,7 @@ def test_strangers_change_nothing_and_the_observer_only_watches(certs, tmp_path)
     assert proc.returncode == 0, output[-3000:]
     assert forger.sent > 40
     summary = json.loads((out / "summary.json").read_text())
-    clean = run_inprocess(load_scenario("paper-ugv", ["ticks=80"]), None, False, record=False)
+    clean = run_inprocess(load_scenario("paper-ugv", ["ticks=250"]), None, False, record=False)
     assert summary["latency_per_tick"] == clean["latency_per_tick"]
     assert summary["messages"]["rejected_bad"] == 0  # the forgeries never reached anyone
     for agent in AGENTS:
