@@ -25,6 +25,10 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
 }
 
 
+# The optional extra that installs a module (pyproject.toml).
+_EXTRAS = {"torch": "rl", "gymnasium": "rl", "pettingzoo": "marl"}
+
+
 def add_run_arguments(parser: argparse.ArgumentParser, ticks: int, before: str) -> None:
     """--ticks N and repeated --set KEY=VALUE (as `overrides`): what a benchmark of a whole run
     takes; `before` says which of the benchmark's own settings the --set come after."""
@@ -47,7 +51,17 @@ def main(name: str, args=None) -> int:
         )
         return 2
     module_name, function = BENCHMARKS[name]
-    module = importlib.import_module(module_name)
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as e:  # an optional dependency (torch, pettingzoo) not installed
+        if e.name is None or e.name.split(".")[0] in ("deploy", "agents", "world", "comms"):
+            raise
+        print(
+            f"vpm: error: benchmark {name!r} needs {e.name}, which is not installed "
+            f"(pip install -e '.[{_EXTRAS.get(e.name.split('.')[0], 'dev')}]')",
+            file=sys.stderr,
+        )
+        return 2
     kwargs = {}
     if hasattr(module, "add_arguments"):
         parser = argparse.ArgumentParser(prog=f"vpm bench {name}")

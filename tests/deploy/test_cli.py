@@ -107,3 +107,17 @@ def test_vpm_check_as_a_process():
     )
     assert done.returncode == 0, done.stderr
     assert "paper-ugv" in done.stdout and "50 x 50" in done.stdout
+
+
+def test_a_benchmark_whose_optional_dependency_is_missing_says_which_extra(monkeypatch, capsys):
+    import importlib
+
+    from deploy import bench
+
+    def missing(name):
+        raise ModuleNotFoundError("No module named 'pettingzoo'", name="pettingzoo")
+
+    monkeypatch.setattr(importlib, "import_module", missing)
+    assert bench.main("marl", []) == 2
+    err = capsys.readouterr().err
+    assert "needs pettingzoo" in err and "pip install -e '.[marl]'" in err
