@@ -15,6 +15,7 @@ import argparse
 import contextlib
 import dataclasses
 import json
+import os
 import statistics
 import tempfile
 import threading
@@ -27,7 +28,7 @@ from comms.keys import Keys
 from comms.messages import BadMessage, TickReport, decode
 from comms.session import open_client
 from deploy.bench import add_run_arguments
-from deploy.runtime.child import PROCESSES_FILE, READY_FILE
+from deploy.runtime.child import PROCESSES_FILE, READY_FILE, cpu_state
 from deploy.runtime.distributed import default_endpoint, run_distributed
 from deploy.runtime.local import run_id
 from deploy.scenario.config import Scenario, load_scenario
@@ -80,6 +81,7 @@ class Samples:
     ticks: list[tuple[float, int]] = dataclasses.field(default_factory=list)
     rss: list[tuple[float, int, dict[str, float]]] = dataclasses.field(default_factory=list)
     pss: list[tuple[float, int, dict[str, float]]] = dataclasses.field(default_factory=list)
+    cpu: list[tuple[float, int, dict[str, int]]] = dataclasses.field(default_factory=list)
 
 
 class Sampler(threading.Thread):
@@ -88,12 +90,20 @@ class Sampler(threading.Thread):
     every process in processes.json."""
 
     def __init__(
-        self, out: Path, endpoint: str, run: str, ticks: int, sample_s: float, pss: bool = False
+        self,
+        out: Path,
+        endpoint: str,
+        run: str,
+        ticks: int,
+        sample_s: float,
+        pss: bool = False,
+        cpu: bool = False,
     ) -> None:
         super().__init__(name="soak-sampler", daemon=True)
         self.out, self.endpoint, self.run_key, self.total = out, endpoint, run, ticks
         self.sample_s = sample_s
         self.pss = pss  # also sample PSS (slower to read: the kernel walks the page tables)
+        self.cpu = cpu  # also sample each process's CPU time (clock ticks)
         self.samples = Samples()
         self.stop = threading.Event()
         self.error: BaseException | None = None
@@ -135,7 +145,7 @@ class Sampler(threading.Thread):
 
     def _sample_rss(self, now: float, tick: int) -> None:
         # The supervisor runs in this process: its figure includes the sampler's own memory.
-        rss, pss = {}, {}
+        rss, pss, cpu = {}, {}, {}
         for name, pid in _processes(self.out).items():
             mb = rss_mb(pid)
             if mb is not None:
@@ -143,12 +153,33 @@ class Sampler(threading.Thread):
             mb = pss_mb(pid) if self.pss else None
             if mb is not None:
                 pss[name] = mb
+            used = cpu_state(pid)[1] if self.cpu else None
+            if used is not None:
+                cpu[name] = used
         # Samples before the warm-up's end count for the peak, not for the figures per tick
         # (memory_figures).
         if rss:
             self.samples.rss.append((now, tick, rss))
         if pss:
             self.samples.pss.append((now, tick, pss))
+        if cpu:
+            self.samples.cpu.append((now, tick, cpu))
+
+
+def cpu_ms_per_tick(samples: Samples, ticks: int, lo: float = 0.2, hi: float = 0.9) -> dict:
+    """Each process's CPU time per tick, in ms, between the first sample at or past `lo` of the
+    ticks and the last at or before `hi` (start-up and the end left out); {} without two such
+    samples. A process restarted in between (a new pid, CPU from 0) is left out."""
+    inside = [c for c in samples.cpu if lo * ticks <= c[1] <= hi * ticks]
+    if len(inside) < 2 or inside[-1][1] == inside[0][1]:
+        return {}
+    (_, t0, first), (_, t1, last) = inside[0], inside[-1]
+    hz = os.sysconf("SC_CLK_TCK")
+    return {
+        name: round((last[name] - first[name]) / hz / (t1 - t0) * 1e3, 3)
+        for name in last
+        if name in first and last[name] >= first[name]
+    }
 
 
 def _slope(points: list[tuple[int, float]]) -> float | None:

@@ -8,7 +8,9 @@
   with tiny messages and no world, and plain Zenoh with 16-byte payloads (one publisher and 11
   processes: ~1.0 ms median a tick when first measured on the 2-core development machine; see
   docs/distributed.md, Costs);
-- the start-up time: from the supervisor starting to tick 0's observations going out.
+- the start-up time: from the supervisor starting to tick 0's observations going out;
+- where the overhead goes: each process's CPU time per tick in the 11-process run (from /proc,
+  over 20-90% of its ticks), and their sum: with fewer cores than processes, a tick waits for it.
 """
 
 from __future__ import annotations
@@ -183,6 +185,23 @@ def _echo(endpoint: str, run: str, name: str, ticks: int) -> int:
             link.close()
 
 
+def _cpu_per_tick(sc: Scenario, out: Path) -> dict:
+    """Run `sc` distributed into `out` while sampling every process's CPU time; returns each
+    process's CPU ms per tick (deploy.bench.soak.cpu_ms_per_tick)."""
+    from deploy.bench.soak import Sampler, cpu_ms_per_tick
+    from deploy.runtime.local import run_id
+
+    endpoint = default_endpoint()
+    sampler = Sampler(out, endpoint, run_id(sc, "distributed"), sc.ticks, 0.25, cpu=True)
+    sampler.start()
+    try:
+        run_distributed(sc, out, listen=endpoint, progress=False)
+    finally:
+        sampler.stop.set()
+        sampler.join(10)
+    return cpu_ms_per_tick(sampler.samples, sc.ticks)
+
+
 def _world_ticks(out: Path) -> list[float]:
     return json.loads((out / "world.json").read_text())["tick_s"]
 
@@ -252,7 +271,7 @@ def bench_transport(
         local_tick = statistics.median(inprocess_tick_s(many))
         bare_tick = statistics.median(bare_lockstep_tick_s(11, overhead_ticks))
         raw_tick = statistics.median(raw_lockstep_tick_s(11, overhead_ticks))
-        run_distributed(many, tmp / "many", progress=False)
+        cpu = _cpu_per_tick(many, tmp / "many")
         many_ticks = _world_ticks(tmp / "many")
         # The same with mutual TLS and access control on every link.
         certs = tmp / "certs"
@@ -278,6 +297,10 @@ def bench_transport(
         "distributed_tick_ms": round(1e3 * dist_tick, 3),
         "distributed_tick_p90_ms": round(1e3 * statistics.quantiles(many_ticks, n=10)[-1], 3),
         "overhead_ms_11_processes": round(1e3 * (dist_tick - local_tick), 3),
+        # Where the overhead goes: each process's CPU a tick (ticks 20%-90% of the run), and
+        # their sum, which on a machine with fewer cores than processes is what a tick waits for.
+        "cpu_ms_per_tick_by_process": cpu,
+        "cpu_ms_per_tick_total": round(sum(cpu.values()), 3) if cpu else None,
         "secure_tick_ms": round(1e3 * secure_tick, 3),
         "secure_extra_ms": round(1e3 * (secure_tick - dist_tick), 3),
         "bare_lockstep_ms": round(1e3 * bare_tick, 3),

@@ -543,6 +543,7 @@ def test_bench_transport_smoke():
         "raw_zenoh_lockstep_ms",
     ):
         assert isinstance(figures[key], float), key
+    assert isinstance(figures["cpu_ms_per_tick_by_process"], dict)  # empty if too short to tell
     json.dumps(figures)
 
 

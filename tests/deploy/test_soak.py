@@ -12,7 +12,14 @@ import pytest
 from launching import kill_run, vpm_command
 
 from comms.session import free_port
-from deploy.bench.soak import Samples, _slope, memory_figures, rss_mb, wall_figures
+from deploy.bench.soak import (
+    Samples,
+    _slope,
+    cpu_ms_per_tick,
+    memory_figures,
+    rss_mb,
+    wall_figures,
+)
 
 TICKS = 3000
 # Generous: keeping every report cost the coordinator 40-100 MB per 1000 ticks; now every process
@@ -78,6 +85,15 @@ def test_figures_from_samples():
     assert wall["wall_ms_per_tick_start"] == pytest.approx(10.0)
     assert wall["wall_ms_per_tick_end"] == pytest.approx(10.0)
     assert _slope([(1, 5.0)]) is None
+
+
+def test_cpu_per_tick_from_samples_leaves_out_the_ends_and_restarts():
+    hz = os.sysconf("SC_CLK_TCK")
+    # "w" uses 2 ms of CPU a tick throughout; "a" was restarted (its count fell): left out.
+    cpu = [(0.1 * i, 10 * i, {"w": int(0.002 * hz * 10 * i), "a": 1000 - i}) for i in range(101)]
+    figures = cpu_ms_per_tick(Samples(cpu=cpu), 1000)
+    assert set(figures) == {"w"} and figures["w"] == pytest.approx(2.0, rel=0.05)
+    assert cpu_ms_per_tick(Samples(cpu=cpu[:1]), 1000) == {}
 
 
 def test_rss_of_this_process_and_of_none():
