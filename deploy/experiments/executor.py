@@ -103,6 +103,17 @@ def parse_cluster(text: str) -> str:
     )
 
 
+def add_seed_start_argument(parser: argparse.ArgumentParser) -> None:
+    """--seed-start K: the sweep's seeds are K .. K + seeds - 1."""
+    parser.add_argument(
+        "--seed-start",
+        type=int,
+        default=0,
+        metavar="K",
+        help="first seed (default 0): seeds K..K+seeds-1, e.g. ones nothing was tuned on",
+    )
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options every sweep shares: --cluster, --connect-timeout and --resume."""
     parser.add_argument(

@@ -242,13 +242,7 @@ def plot(stats, path: Path) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="paper-ugv", help="scenario (default paper-ugv)")
     parser.add_argument("--seeds", type=int, default=10, help="seeds per point (default 10)")
-    parser.add_argument(
-        "--seed-start",
-        type=int,
-        default=0,
-        metavar="K",
-        help="first seed (default 0): seeds K..K+seeds-1, e.g. ones nothing was tuned on",
-    )
+    executor.add_seed_start_argument(parser)
     parser.add_argument("--tq", default=",".join(map(str, TQS)), help="comma list of tq values")
     parser.add_argument("--planners", default=",".join(PLANNERS), help="comma list of planners")
     parser.add_argument("--ticks", type=int, default=None, help="ticks per run (default: T)")

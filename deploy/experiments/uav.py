@@ -261,13 +261,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--out", type=Path, default=None, help="output folder (runs/experiment-uav)"
     )
     parser.add_argument("--seeds", type=int, default=50, help="episodes per point and policy")
-    parser.add_argument(
-        "--seed-start",
-        type=int,
-        default=0,
-        metavar="K",
-        help="first seed (default 0): seeds K..K+seeds-1, e.g. ones nothing was tuned on",
-    )
+    executor.add_seed_start_argument(parser)
     parser.add_argument("--workers", type=int, default=None, help="local worker processes (1)")
     parser.add_argument("--policies", type=lambda s: tuple(s.split(",")), default=POLICIES)
     parser.add_argument("--obstacles", type=_ints, default=OBSTACLES, help="Fig. 8's x values")
