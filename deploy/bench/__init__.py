@@ -25,8 +25,8 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
 }
 
 
-# The optional extra that installs a module (pyproject.toml).
-_EXTRAS = {"torch": "rl", "gymnasium": "rl", "pettingzoo": "marl"}
+# The optional extra (pyproject.toml) a benchmark needs, or that installs a module.
+_EXTRAS = {"marl": "marl", "uav": "rl", "torch": "rl", "gymnasium": "rl", "pettingzoo": "marl"}
 
 
 def add_run_arguments(parser: argparse.ArgumentParser, ticks: int, before: str) -> None:
@@ -56,9 +56,10 @@ def main(name: str, args=None) -> int:
     except ModuleNotFoundError as e:  # an optional dependency (torch, pettingzoo) not installed
         if e.name is None or e.name.split(".")[0] in ("deploy", "agents", "world", "comms"):
             raise
+        extra = _EXTRAS.get(name) or _EXTRAS.get(e.name.split(".")[0], "dev")
         print(
             f"vpm: error: benchmark {name!r} needs {e.name}, which is not installed "
-            f"(pip install -e '.[{_EXTRAS.get(e.name.split('.')[0], 'dev')}]')",
+            f"(pip install -e '.[{extra}]')",
             file=sys.stderr,
         )
         return 2

@@ -115,9 +115,9 @@ def test_a_benchmark_whose_optional_dependency_is_missing_says_which_extra(monke
     from deploy import bench
 
     def missing(name):
-        raise ModuleNotFoundError("No module named 'pettingzoo'", name="pettingzoo")
+        raise ModuleNotFoundError("No module named 'gymnasium'", name="gymnasium")
 
     monkeypatch.setattr(importlib, "import_module", missing)
-    assert bench.main("marl", []) == 2
+    assert bench.main("marl", []) == 2  # the benchmark's extra, not the module's (rl)
     err = capsys.readouterr().err
-    assert "needs pettingzoo" in err and "pip install -e '.[marl]'" in err
+    assert "needs gymnasium" in err and "pip install -e '.[marl]'" in err
