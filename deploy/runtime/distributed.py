@@ -12,6 +12,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from agents.base import UAV_NAME, ugv_name
 from comms.keys import COORDINATOR, WORLD
 from comms.session import endpoint_address, free_port, loopback_endpoint
 from deploy.runtime.certs import check_team
@@ -20,6 +21,7 @@ from deploy.runtime.local import run_id, run_inprocess
 from deploy.runtime.supervisor import RUN_FILE, Supervisor, SupervisorError, SupervisorParams
 from deploy.runtime.zygote import zygote_enabled
 from deploy.scenario.config import Scenario, ScenarioError, with_changes
+from deploy.scenario.plugins import is_plugin
 from deploy.scenario.team import build_team, make_agent
 from world.maps import MapError
 
@@ -32,8 +34,10 @@ def default_endpoint() -> str:
 
 
 def warm_kernels(sc: Scenario, progress: bool = True) -> float:
-    """Build the run's agents here, once, before anything starts, so that a scenario whose agents
-    cannot be built (a plug-in that fails, a bad checkpoint) fails at once, in one line. Without
+    """Build here, before anything starts, the agents that may fail to build (a plug-in planner,
+    the UAV with its policy's checkpoint), so that such a scenario fails at once, in one line;
+    the built-in planners cannot fail on a valid scenario, and a VPM planner's tables at 250x250
+    take 0.6 s to build for nothing. Without
     a zygote (deploy/runtime/zygote.py: VPM_ZYGOTE=0), also compile (or load from numba's
     cache) every kernel the processes will use: on a fresh install, seven processes compiling
     the same kernels at once on two cores took longer than the start-up timeout; one tick
@@ -42,8 +46,10 @@ def warm_kernels(sc: Scenario, progress: bool = True) -> float:
     t0 = time.perf_counter()
     try:
         if zygote_enabled():
-            team = build_team(sc)
-            for name in dict.fromkeys(team.names[:1] + team.names[-1:]):  # a UGV and the UAV
+            names = [ugv_name(0)] if sc.ugv.count and is_plugin(sc.ugv.planner) else []
+            names += [UAV_NAME] if sc.uav.enabled else []
+            team = build_team(sc) if names else None
+            for name in names:
                 make_agent(team, name)
         else:
             if progress:

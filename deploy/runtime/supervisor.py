@@ -155,7 +155,6 @@ class ProcessGroup:
             except ZygoteError as e:
                 say(f"{e}; starting the agents without it")
                 self._zygote_failed = True
-            self._write_processes()
         if self.zygote is not None and not self.zygote.alive:
             if not self._zygote_failed:
                 say("the zygote is gone; starting the agents without it from now on")
