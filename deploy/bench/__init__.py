@@ -25,14 +25,19 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
 }
 
 
-# The optional extra (pyproject.toml) a benchmark needs, or that installs a module.
-_EXTRAS = {"marl": "marl", "uav": "rl", "torch": "rl", "gymnasium": "rl", "pettingzoo": "marl"}
+# The optional extra (pyproject.toml) a benchmark needs; the others need none but dev's tools.
+_EXTRAS = {"marl": "marl", "uav": "rl"}
 
 
 def add_run_arguments(parser: argparse.ArgumentParser, ticks: int, before: str) -> None:
     """--ticks N and repeated --set KEY=VALUE (as `overrides`): what a benchmark of a whole run
     takes; `before` says which of the benchmark's own settings the --set come after."""
     parser.add_argument("--ticks", type=int, default=ticks, metavar="N", help="ticks to run")
+    add_set_argument(parser, before)
+
+
+def add_set_argument(parser: argparse.ArgumentParser, before: str) -> None:
+    """Repeated --set KEY=VALUE (as `overrides`), applied after `before`, the benchmark's own."""
     parser.add_argument(
         "--set",
         dest="overrides",
@@ -56,10 +61,9 @@ def main(name: str, args=None) -> int:
     except ModuleNotFoundError as e:  # an optional dependency (torch, pettingzoo) not installed
         if e.name is None or e.name.split(".")[0] in ("deploy", "agents", "world", "comms"):
             raise
-        extra = _EXTRAS.get(name) or _EXTRAS.get(e.name.split(".")[0], "dev")
         print(
             f"vpm: error: benchmark {name!r} needs {e.name}, which is not installed "
-            f"(pip install -e '.[{extra}]')",
+            f"(pip install -e '.[{_EXTRAS.get(name, 'dev')}]')",
             file=sys.stderr,
         )
         return 2

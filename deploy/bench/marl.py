@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 
+from deploy.bench import add_set_argument
 from deploy.marl import env as aec_env
 from deploy.marl import parallel_env
 from world.grid import DELTAS
@@ -78,11 +79,4 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=5_000, help="team steps (ticks) to time")
     parser.add_argument("--resets", type=int, default=50, help="resets to time, each a new seed")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scenario key (after uav.enabled=false); repeatable",
-    )
+    add_set_argument(parser, "uav.enabled=false")
