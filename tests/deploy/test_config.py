@@ -154,6 +154,21 @@ ERRORS = [
     ("[ugv]\nstart = [[1, -2]]\ncount = 1\n", "ugv.start", "list of [row, col] cells"),
     ('[ugv]\nstart = "everywhere"\n', "ugv.start", '"random"'),
     ("ugv = 3\n", "ugv", "expected a table, got 3"),
+    # metric maps
+    ('[map]\ncrop = "known"\n', "map.crop", "needs map.file"),
+    ('[map]\ncrop = "all"\nfile = "m.map"\n', "map.crop", 'one of "known"'),
+    ('[map]\nfile = "m.map"\ncrop_margin_m = 1\n', "map.crop_margin_m", "only allowed"),
+    ("[map]\ncell_m = 0\n", "map.cell_m", "expected a number > 0"),
+    ("[map]\ncell_m = 1\n[uav]\nfov_m = 0.4\n", "uav.fov_m", "at least half a cell"),
+    ('[map]\nfile = "gone.yaml"\n', "map.file", "cannot read the map's resolution"),
+    # the log-distance radio
+    ("[radio]\nsigma_db = -1\n", "radio.sigma_db", "expected a number >= 0"),
+    ("[radio]\nexponent = 0\n", "radio.exponent", "expected a number > 0"),
+    ('[radio]\ntx_power_dbm = "high"\n', "radio.tx_power_dbm", "expected a finite number"),
+    ("[radio]\nsensitivity_dbm = inf\n", "radio.sensitivity_dbm", "a finite number"),
+    ("[radio]\nd0_m = 0\n", "radio.d0_m", "expected a number > 0"),
+    ("[radio]\nwatts = 1\n", "radio.watts", "unknown key"),
+    ("[map]\ncell_m = 1\n[radio]\ncell_m = 2\n", "radio.cell_m", "not allowed on a metric map"),
 ]
 
 
@@ -340,23 +355,6 @@ def test_cell_m_gives_a_map_without_a_scale_its_size(tmp_path):
     assert sc.ugv.comm_range == 8.0
 
 
-@pytest.mark.parametrize(
-    ("body", "key", "expected"),
-    [
-        ('[map]\ncrop = "known"\n', "map.crop", "needs map.file"),
-        ('[map]\ncrop = "all"\nfile = "m.map"\n', "map.crop", 'one of "known"'),
-        ('[map]\nfile = "m.map"\ncrop_margin_m = 1\n', "map.crop_margin_m", "only allowed"),
-        ("[map]\ncell_m = 0\n", "map.cell_m", "expected a number > 0"),
-        ("[map]\ncell_m = 1\n[uav]\nfov_m = 0.4\n", "uav.fov_m", "at least half a cell"),
-        ('[map]\nfile = "gone.yaml"\n', "map.file", "cannot read the map's resolution"),
-    ],
-)
-def test_metric_map_errors_name_the_key(tmp_path, body, key, expected):
-    message = error_of(write(tmp_path, MINIMAL + body))
-    assert message.startswith(f"x.toml: {key}"), message
-    assert expected in message, message
-
-
 # --- the log-distance radio -----------------------------------------------------------------------
 
 
@@ -377,21 +375,3 @@ def test_log_distance_keys_reach_the_radio(tmp_path):
     # On a metric map the radio measures in the map's cells.
     on_map = metric(tmp_path, 'cell_m = 0.25\n[radio]\nmodel = "log_distance"\n')
     assert radio_params(on_map).log_distance.cell_m == 0.25
-
-
-@pytest.mark.parametrize(
-    ("body", "key", "expected"),
-    [
-        ("[radio]\nsigma_db = -1\n", "radio.sigma_db", "expected a number >= 0"),
-        ("[radio]\nexponent = 0\n", "radio.exponent", "expected a number > 0"),
-        ('[radio]\ntx_power_dbm = "high"\n', "radio.tx_power_dbm", "expected a finite number"),
-        ("[radio]\nsensitivity_dbm = inf\n", "radio.sensitivity_dbm", "a finite number"),
-        ("[radio]\nd0_m = 0\n", "radio.d0_m", "expected a number > 0"),
-        ("[radio]\nwatts = 1\n", "radio.watts", "unknown key"),
-        ("[map]\ncell_m = 1\n[radio]\ncell_m = 2\n", "radio.cell_m", "not allowed on a metric map"),
-    ],
-)
-def test_radio_errors_name_the_key(tmp_path, body, key, expected):
-    message = error_of(write(tmp_path, MINIMAL + body))
-    assert message.startswith(f"x.toml: {key}"), message
-    assert expected in message, message
