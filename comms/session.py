@@ -19,6 +19,7 @@ import ipaddress
 import json
 import os
 import socket
+import time
 from collections.abc import Sequence
 
 import zenoh
@@ -46,6 +47,18 @@ def free_port(host: str = LOOPBACK) -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def wait_listening(port: int, timeout_s: float, host: str = LOOPBACK) -> bool:
+    """Whether something listens on TCP `port` within `timeout_s` (tried every 0.1 s)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            if s.connect_ex((host, port)) == 0:
+                return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.1)
 
 
 class EndpointError(ValueError):

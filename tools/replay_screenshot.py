@@ -15,7 +15,6 @@ import contextlib
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -25,7 +24,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import quote
 
-from comms.session import free_port
+from comms.session import free_port, wait_listening
 
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM_FLAGS = [
@@ -43,13 +42,8 @@ CHROMIUM_FLAGS = [
 
 
 def _wait_port(port: int, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.2)
-    raise SystemExit(f"the viewer's server did not come up on port {port}")
+    if not wait_listening(port, timeout):
+        raise SystemExit(f"the viewer's server did not come up on port {port}")
 
 
 def _holding_page(web_port: int, recording: Path, hold_s: float) -> ThreadingHTTPServer:

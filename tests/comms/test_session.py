@@ -16,6 +16,7 @@ from comms.session import (
     open_client,
     open_router,
     open_session,
+    wait_listening,
 )
 
 
@@ -85,3 +86,13 @@ def test_two_peers_on_explicit_endpoints():
 def test_client_without_router_fails_fast():
     with pytest.raises(Exception):  # noqa: B017  (zenoh raises its own ZError)
         open_client(loopback_endpoint(free_port()), connect_timeout_ms=300)
+
+
+def test_wait_listening_sees_a_listener_and_gives_up_on_none():
+    import socket
+
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen(1)
+        assert wait_listening(server.getsockname()[1], 2.0)
+    assert not wait_listening(free_port(), 0.3)
