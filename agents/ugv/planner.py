@@ -30,10 +30,11 @@ from agents.ugv.rrt import (
     build_rrt,
     distinct_candidates,
     greedy_chain,
+    greedy_chain_in,
     rrt_tree_paths,
     with_chain,
 )
-from agents.ugv.tree import tree_gains
+from agents.ugv.tree import tree_gains, tree_gains_in, walk_state
 from world.errors import ParamError
 from world.visibility import VisibilityTable, disk_offsets
 
@@ -184,6 +185,9 @@ def _simulate_one(
     since = np.full(n_free, -1, dtype=np.int64)
     base = np.zeros(n_free, dtype=np.uint64)
     base_cost = l0_cost.copy()
+    # Scratch for every teammate's rollout and tree walk, each left as it was found.
+    seen_at = np.full(n_free, -1, dtype=np.int64)
+    walk_since, walk_seen, walk_cur = walk_state(n_free, 1)
     skipped = 0
     for j in order:
         if _too_far(x, j, me, free_rc, reach2):
@@ -195,12 +199,14 @@ def _simulate_one(
             rrt.reach,
         )  # fmt: skip
         if rollout:
-            chain = greedy_chain(x[j], tq, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx)
+            chain = greedy_chain_in(
+                x[j], tq, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx, seen_at
+            )
             nodes, parent = with_chain(nodes, parent, chain)
         paths, length = rrt_tree_paths(nodes, parent, tq, free_rc, grid_index)
-        gains = tree_gains(
+        gains = tree_gains_in(
             nodes, parent, paths, length, sight, base.reshape(1, n_free),
-            base_cost.reshape(1, n_free), h,
+            base_cost.reshape(1, n_free), h, walk_since, walk_seen, walk_cur,
         )  # fmt: skip
         best = paths[np.argmax(gains)]  # the first of equals: staying put (0) wins ties
         positions[j] = best

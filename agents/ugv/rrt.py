@@ -161,8 +161,26 @@ def greedy_chain(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis
     4-neighbour whose view then holds the most believed latency (`l0` grown by `rate`; a cell
     seen earlier in the rollout counts only what it regrew since), ties to the first of north,
     south, east, west. It stops where standing still would see as much. Returns table rows."""
-    rows, cols = grid_index.shape
     seen_at = np.full(l0.shape[0], -1, dtype=np.int64)
+    return greedy_chain_in(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx,
+                           seen_at)  # fmt: skip
+
+
+@njit(cache=True)
+def greedy_chain_in(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx, seen_at):
+    """greedy_chain with its scratch `seen_at` (n_free,) passed in, all -1, and left so."""
+    chain = _greedy_chain(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx,
+                          seen_at)  # fmt: skip
+    for k in range(-1, chain.shape[0]):  # only the cells the chain saw were marked
+        here = root if k < 0 else chain[k]
+        for q in range(vis_ptr[here], vis_ptr[here + 1]):
+            seen_at[vis_idx[q]] = -1
+    return chain
+
+
+@njit(cache=True)
+def _greedy_chain(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx, seen_at):
+    rows, cols = grid_index.shape
     for q in range(vis_ptr[root], vis_ptr[root + 1]):
         seen_at[vis_idx[q]] = 0
     chain = np.empty(steps, dtype=np.int64)

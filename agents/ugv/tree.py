@@ -110,18 +110,13 @@ def _candidate_gain(
 
 
 @njit(cache=True)
-def _walk_state(n_free, sims, cap):
-    """The walk's state at the root, before the root's view opens, and an empty undo log of
-    `cap` entries: (since, seen, cur, total, log_cell, log_seen, log_since, log_cur)."""
+def walk_state(n_free, sims):
+    """The walk's per-cell state at the root, before the root's view opens: (since, seen, cur).
+    tree_gains_in leaves it so again, so one state serves every walk of a simulation."""
     since = np.full(n_free, -1, dtype=np.int64)  # tick a cell in view came into view, else -1
     seen = np.zeros(n_free, dtype=np.uint64)  # ticks seen so far, by cells now out of view
     cur = np.zeros((sims, n_free))  # each cell's current gain per simulation
-    total = np.zeros(sims)  # the gain banked by the cells out of view, per simulation
-    log_cell = np.empty(cap, dtype=np.int64)
-    log_seen = np.empty(cap, dtype=np.uint64)
-    log_since = np.empty(cap, dtype=np.int64)
-    log_cur = np.empty((cap, sims))
-    return since, seen, cur, total, log_cell, log_seen, log_since, log_cur
+    return since, seen, cur
 
 
 @njit(cache=True)
@@ -137,16 +132,29 @@ def tree_gains(
 ) -> np.ndarray:
     """Mean over the S rows of `bases` (each with its base_costs row in `costs`) of every node's
     candidate gain (n,)."""
+    since, seen, cur = walk_state(bases.shape[1], bases.shape[0])
+    return tree_gains_in(nodes, parent, paths, length, sight, bases, costs, h, since, seen, cur)
+
+
+@njit(cache=True)
+def tree_gains_in(nodes, parent, paths, length, sight, bases, costs, h, since, seen, cur):
+    """tree_gains in a state from walk_state, left as it was found: the walk touches only the
+    cells its paths see, so a map-sized state is not made (about 1.3 MB at 250x250) for each
+    simulated teammate."""
     free_rc, vis_ptr, vis_idx = sight.free_rc, sight.vis_ptr, sight.vis_idx
     step_ptr, step_idx = sight.step_ptr, sight.step_idx
     prefix, tq, rate, l_max, sat = h.prefix, h.tq, h.rate, h.l_max, h.sat
     n = nodes.shape[0]
-    sims, n_free = bases.shape
+    sims = bases.shape[0]
     root = nodes[0]
     child_ptr, children = _children(parent)
 
     cap = tq * 2 * sight.max_step + 1  # a path logs two lists a step, for at most tq steps
-    since, seen, cur, total, log_cell, log_seen, log_since, log_cur = _walk_state(n_free, sims, cap)
+    total = np.zeros(sims)  # the gain banked by the cells out of view, per simulation
+    log_cell = np.empty(cap, dtype=np.int64)
+    log_seen = np.empty(cap, dtype=np.uint64)
+    log_since = np.empty(cap, dtype=np.int64)
+    log_cur = np.empty((cap, sims))
     for q in range(vis_ptr[root], vis_ptr[root + 1]):
         since[vis_idx[q]] = 0
     top = 0
@@ -190,4 +198,6 @@ def tree_gains(
         top = _undo(top, saved_top[node], seen, since, cur, log_cell, log_seen, log_since, log_cur)
         total[:] = saved_total[node]
         depth -= 1
+    for q in range(vis_ptr[root], vis_ptr[root + 1]):  # the state as it was found
+        since[vis_idx[q]] = -1
     return gains

@@ -7,7 +7,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.ugv.planner import PlannerMap, PlannerParams, grow_rrt
-from agents.ugv.rrt import build_rrt, edge_walk, greedy_chain, rrt_tree_paths, with_chain
+from agents.ugv.rrt import (
+    build_rrt,
+    edge_walk,
+    greedy_chain,
+    greedy_chain_in,
+    rrt_tree_paths,
+    with_chain,
+)
 from world.maps import random_map
 from world.visibility import VisibilityTable, reference_visible_mask
 
@@ -93,6 +100,11 @@ def test_greedy_chain_matches_its_definition(seed, steps, rate):
                          vis_ptr, vis_idx)  # fmt: skip
     expected = _reference_chain(table, pm.free_rc, pm.free_index_grid, root, steps, l0, rate, 1.0)
     assert chain.tolist() == expected
+    # With its scratch reused: the same chain, and the scratch left as it was found.
+    seen_at = np.full(pm.n_free, -1, dtype=np.int64)
+    again = greedy_chain_in(root, steps, l0, rate, 1.0, pm.free_rc, pm.free_index_grid,
+                            vis_ptr, vis_idx, seen_at)  # fmt: skip
+    assert again.tolist() == expected and (seen_at == -1).all()
     cells = pm.free_rc[np.concatenate([[root], chain])]
     assert (np.abs(np.diff(cells, axis=0)).sum(axis=1) == 1).all()  # unit moves, never a stay
     nodes, parent = build_rrt(root, rng.integers(0, pm.n_free, 400), 20, 4.0, pm.free_rc,

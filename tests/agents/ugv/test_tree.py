@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from agents.ugv.objective import Horizon, base_costs, path_gain, path_visits
 from agents.ugv.planner import PlannerMap, PlannerParams, grow_tree
-from agents.ugv.tree import tree_gains
+from agents.ugv.tree import tree_gains, tree_gains_in, walk_state
 from world.maps import random_map
 from world.visibility import VisibilityTable
 
@@ -44,6 +44,12 @@ def test_tree_gains_equal_path_gains(pm, seed, tq, sims, rate):
     params = PlannerParams(tp=1, tq=tq, rollout=True)  # the greedy rollout hangs from the root
     nodes, parent, paths, length = grow_tree(pm, int(rng.integers(pm.n_free)), params, rng, l0)
     got = tree_gains(nodes, parent, paths, length, pm.lists, bases, costs, h)
+    # In a reused state the gains are the same, and the state is left as it was found.
+    state = walk_state(pm.n_free, sims)
+    again = tree_gains_in(nodes, parent, paths, length, pm.lists, bases, costs, h, *state)
+    assert (again == got).all()
+    fresh = walk_state(pm.n_free, sims)
+    assert all((a == b).all() for a, b in zip(state, fresh, strict=True))
     for q, path in enumerate(paths):
         expected = np.mean(
             [
