@@ -5,6 +5,7 @@ telemetry and logs them, nothing more. The default blueprint is in deploy/output
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -41,6 +42,11 @@ METRIC_LABELS = (  # (series, legend, colour): plots that share a view get disti
     ("planning/mean_ms", "planning time, mean over agents (ms)", (40, 90, 255)),
 )
 TRAIL_TICKS = 50  # the default of record.trail_ticks
+# The scalar series are sent as columns, this many ticks or seconds at a time, whichever comes
+# first (and at every flush, rotate and close): one rr.log per series and tick was the largest
+# part of a small run's recording cost. A live viewer's plots are at most this far behind.
+SERIES_BATCH = 64
+SERIES_S = 0.5
 
 
 def latency_image(latency_q: np.ndarray, occupancy: np.ndarray) -> np.ndarray:
@@ -115,6 +121,9 @@ class Recorder:
         self._trails: dict[int | str, list[np.ndarray]] = {}
         self._last: dict[str, bytes] = {}  # what each entity showed when last logged
         self._radio: list[int] | None = None  # the radio totals of the last report logged
+        self._series: dict[str, tuple[list[int], list[float]]] = {}  # not yet sent: ticks, values
+        self._series_ticks = 0  # ticks logged since the series were last sent, and when
+        self._series_at = time.monotonic()
         self.rec = rr.RecordingStream("vpm", recording_id=run_id)
         self._sink(self.path)
         self.rec.send_blueprint(blueprint(l_max))
@@ -127,7 +136,7 @@ class Recorder:
 
         The same stream is pointed at the new file (the old one is complete when this returns):
         a new RecordingStream per segment kept about 3 MB of the last one alive, each time."""
-        self.rec.flush()
+        self.flush()
         self.path = Path(path)
         self._sink(self.path)
         self._log_static()
@@ -147,7 +156,27 @@ class Recorder:
 
     def flush(self) -> None:
         """Wait until everything logged is in the file."""
+        self._send_series()
         self.rec.flush()
+
+    def _scalar(self, entity: str, tick: int, value: float) -> None:
+        ticks, values = self._series.setdefault(entity, ([], []))
+        ticks.append(tick)
+        values.append(value)
+
+    def _send_series(self) -> None:
+        """Send the scalar series kept since the last time, one column per series."""
+        for entity, (ticks, values) in self._series.items():
+            if ticks:
+                self.rec.send_columns(
+                    entity,
+                    indexes=[rr.TimeColumn("tick", sequence=ticks)],
+                    columns=rr.Scalars.columns(scalars=values),
+                )
+                ticks.clear()
+                values.clear()
+        self._series_ticks = 0
+        self._series_at = time.monotonic()
 
     @classmethod
     def for_scenario(
@@ -226,25 +255,29 @@ class Recorder:
                 rec.log("comms/links", rr.LineStrips2D.from_fields(strips=strips))
         elif self._changed("comms/links", np.zeros(0)):
             rec.log("comms/links", rr.Clear(recursive=False))
-        rec.log("metrics/avg_latency", rr.Scalars(report.avg_latency))
+        tick = report.tick
+        self._scalar("metrics/avg_latency", tick, report.avg_latency)
         totals = [getattr(report, what) for what in RADIO]
         before = self._radio if self._radio is not None else [0] * len(RADIO)
         for what, now, then in zip(RADIO, totals, before, strict=True):
-            rec.log(f"metrics/radio/{what}", rr.Scalars(now - then))
+            self._scalar(f"metrics/radio/{what}", tick, now - then)
         self._radio = totals
         plan = [t.plan_s for t in telemetry]
         if plan:
-            rec.log("metrics/planning/max_ms", rr.Scalars(1e3 * max(plan)))
-            rec.log("metrics/planning/mean_ms", rr.Scalars(1e3 * sum(plan) / len(plan)))
+            self._scalar("metrics/planning/max_ms", tick, 1e3 * max(plan))
+            self._scalar("metrics/planning/mean_ms", tick, 1e3 * sum(plan) / len(plan))
         for key, group in (
             ("belief_error", [t for t in telemetry if ugv_index(t.agent) is not None]),
             ("uav_belief_error", [t for t in telemetry if t.agent == UAV_NAME]),
         ):
             errors = [e for e in (belief_error(t, report.ugv_positions) for t in group) if e >= 0]
             if errors:
-                rec.log(f"metrics/{key}", rr.Scalars(float(np.mean(errors))))
+                self._scalar(f"metrics/{key}", tick, float(np.mean(errors)))
         for t in telemetry:
             self._log_telemetry(t)
+        self._series_ticks += 1
+        if self._series_ticks >= SERIES_BATCH or time.monotonic() - self._series_at > SERIES_S:
+            self._send_series()
 
     def _changed(self, entity: str, data: np.ndarray) -> bool:
         """Whether `data` differs from what `entity` last showed (and remember it). Rerun shows
@@ -317,5 +350,5 @@ class Recorder:
             self.rec.log("uav/heatmap", rr.Image(heat, draw_order=-0.5))
 
     def close(self) -> None:
-        self.rec.flush()
+        self.flush()
         self.rec.disconnect()
