@@ -13,9 +13,9 @@ from comms.messages import Beacon, Command, Detections, Envelope, Observation, T
 
 
 class UAVAgent:
-    # Read-only knowledge a fresh build holds too (the map, a trained policy's weights): not
-    # copied into checkpoints.
-    checkpoint_static = ("occupancy", "policy.agent", "policy._actor")
+    # Read-only knowledge a fresh build holds too (the map and its free cells, a trained policy's
+    # weights): not copied into checkpoints.
+    checkpoint_static = ("occupancy", "lpf.free", "policy.agent", "policy._actor")
 
     def __init__(
         self,

@@ -14,6 +14,15 @@ needs to be atomic: a checkpoint torn by a crash, or damaged later, is detected 
 generation is used. A checkpoint records the run's instance id: one left by an earlier run into the
 same folder is never taken for this run's.
 
+A large array (at least BASE_MIN_BYTES, such as a UGV's latency belief at 250x250, 430 KB) is
+not pickled whole each tick: it is written once into a base file, under a name never used before
+that holds the content's CRC-32, and each checkpoint holds only the reference and the items that
+differ from it (compared bit for bit, so a -0.0 or a NaN comes back exactly). When they come to
+more than 1/BASE_DIFF_MAX of the array, a new base is written. A base is written whole under a
+temporary name and then renamed, before any checkpoint refers to it, and it is checked against its
+name when loaded; bases no generation refers to any more are removed. At 40 UGVs on 250x250 a
+UGV's checkpoint went from 1.1 MB (whose SHA-256 was most of a save's 1.1 ms) to about 20-100 KB.
+
 Beside its checkpoint the world keeps a ReportLog: every report the coordinator has not yet
 acknowledged, appended as it goes out, so that a restarted world (or a whole run resumed) can send
 them again to a coordinator that lost them.
@@ -25,7 +34,9 @@ import hashlib
 import importlib
 import io
 import logging
+import os
 import pickle
+import secrets
 import struct
 import zlib
 from collections.abc import Iterator
@@ -33,6 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from numba.core.registry import CPUDispatcher as Dispatcher
 
 from comms.messages import BadMessage, Command, TickReport, decode, encode
@@ -42,6 +54,9 @@ log = logging.getLogger(__name__)
 MAGIC = b"VPMCKPT1"
 HEADER = len(MAGIC) + 32  # the magic, then the body's SHA-256
 CHECKPOINTS_DIR = "checkpoints"
+BASE_MIN_BYTES = 1 << 16  # arrays this large are kept as a base file plus the items changed
+BASE_DIFF_MAX = 16  # a new base once more than 1/16 of an array's items differ from its base
+_BASE = "base"  # the first item of a based array's persistent id
 
 
 def _resolve(obj: Any, path: str) -> Any:
@@ -93,25 +108,125 @@ def _kernel(name: str) -> Any:
     return obj
 
 
+def _bits(a: np.ndarray) -> np.ndarray | None:
+    """A large C-contiguous numeric array's items as unsigned integers of the same size, flat
+    (a view: compared as bits), or None for an array kept in the pickle as it is."""
+    if (
+        type(a) is not np.ndarray
+        or a.nbytes < BASE_MIN_BYTES
+        or a.dtype.kind not in "biuf"
+        or a.dtype.itemsize not in (1, 2, 4, 8)
+        or not a.flags.c_contiguous
+    ):
+        return None
+    return a.reshape(-1).view(f"u{a.dtype.itemsize}")
+
+
+class _Bases:
+    """One store's base files: the newest base of each large array (by the order the pickler
+    meets them, which is the same save after save while the agent's structure is), and which
+    files each checkpoint generation refers to."""
+
+    def __init__(self, directory: Path, name: str) -> None:
+        self.directory = directory
+        self.name = name
+        self.newest: dict[int, tuple[str, np.ndarray]] = {}  # ordinal -> (file, its items)
+        for tmp in directory.glob(f".{name}.*.base.tmp"):  # a write cut off by a crash
+            tmp.unlink(missing_ok=True)
+        # Until a generation is written by this process, any base on disk may be its.
+        on_disk = {p.name for p in directory.glob(f"{name}.*.base")}
+        self.referenced: list[set[str]] = [set(on_disk), set(on_disk)]
+
+    def reference(self, ordinal: int, a: np.ndarray, bits: np.ndarray, used: set[str]) -> tuple:
+        """The persistent id of array `a` (`bits`: _bits(a)): a base file and the items that
+        differ from it, the base written first if it is new."""
+        have = self.newest.get(ordinal)
+        if have is not None and have[1].shape == bits.shape and have[1].dtype == bits.dtype:
+            changed = np.flatnonzero(have[1] != bits)
+            if len(changed) * BASE_DIFF_MAX <= len(bits):
+                used.add(have[0])
+                items = bits[changed].tobytes()
+                return (_BASE, ordinal, have[0], a.dtype.str, a.shape, changed.tobytes(), items)
+        items = bits.copy()  # the agent changes its arrays in place
+        # A name never used before (a restarted process never reuses one), with the CRC-32 of
+        # the content, against which the file is checked when loaded.
+        file = f"{self.name}.{secrets.token_hex(8)}-{zlib.crc32(items):08x}.base"
+        tmp = self.directory / f".{file}.tmp"
+        tmp.write_bytes(memoryview(items))
+        os.replace(tmp, self.directory / file)  # whole or not at all, before it is referred to
+        self.newest[ordinal] = (file, items)
+        used.add(file)
+        return (_BASE, ordinal, file, a.dtype.str, a.shape, b"", b"")
+
+    def load(self, file: str, dtype: np.dtype) -> np.ndarray:
+        """A base file's items (unsigned, flat), checked against the CRC-32 in its name."""
+        if not (file.startswith(f"{self.name}.") and file.endswith(".base")) or "/" in file:
+            raise pickle.UnpicklingError(f"checkpoint refers to a foreign base {file!r}")
+        try:
+            data = (self.directory / file).read_bytes()
+        except FileNotFoundError:
+            raise pickle.UnpicklingError(f"base {file} is missing") from None
+        if not file.endswith(f"-{zlib.crc32(data):08x}.base"):
+            raise pickle.UnpicklingError(f"base {file} is damaged")
+        return np.frombuffer(data, dtype=f"u{dtype.itemsize}")
+
+    def saved(self, generation: int, used: set[str]) -> None:
+        """Generation `generation` now refers to `used`: remove the bases no generation needs."""
+        stale = self.referenced[generation] - used - self.referenced[generation ^ 1]
+        self.referenced[generation] = used
+        for file in stale:
+            (self.directory / file).unlink(missing_ok=True)
+            self.newest = {k: v for k, v in self.newest.items() if v[0] != file}
+
+
 class _Pickler(pickle.Pickler):
-    def __init__(self, file: io.BytesIO, refs: dict[int, str]) -> None:
+    def __init__(self, file: io.BytesIO, refs: dict[int, str], bases: _Bases | None) -> None:
         super().__init__(file, protocol=5)
         self._refs = refs
+        self._bases = bases
+        self._based: dict[int, tuple] = {}  # id -> persistent id, of the arrays based this save
+        self.used: set[str] = set()  # the base files this save refers to
 
-    def persistent_id(self, obj: Any) -> str | None:
+    def persistent_id(self, obj: Any) -> Any:
         ref = self._refs.get(id(obj))
-        if ref is None and (kernel := _kernel_name(obj)) is not None:
+        if ref is None and type(obj) is np.ndarray and self._bases is not None:
+            ref = self._based.get(id(obj))  # met again: the same array, restored as one
+            if ref is None and (bits := _bits(obj)) is not None:
+                ordinal = len(self._based)
+                ref = self._based[id(obj)] = self._bases.reference(ordinal, obj, bits, self.used)
+        elif ref is None and (kernel := _kernel_name(obj)) is not None:
             ref = self._refs[id(obj)] = f"kernel.{kernel}"  # a module-level object: id is stable
         return ref
 
 
 class _Unpickler(pickle.Unpickler):
-    def __init__(self, file: io.BytesIO, fresh: Any, team_objects: tuple) -> None:
+    def __init__(
+        self, file: io.BytesIO, fresh: Any, team_objects: tuple, bases: _Bases | None = None
+    ) -> None:
         super().__init__(file)
         self._fresh = fresh
         self._team = team_objects
+        self._bases = bases
+        self._based: dict[int, np.ndarray] = {}  # ordinal -> the array rebuilt
+        self.newest: dict[int, tuple[str, np.ndarray]] = {}  # ordinal -> (base file, its items)
 
-    def persistent_load(self, ref: str) -> Any:
+    def _rebuild(self, ref: tuple) -> np.ndarray:
+        _, ordinal, file, dtype, shape, changed, items = ref
+        if ordinal in self._based:
+            return self._based[ordinal]
+        if self._bases is None:
+            raise pickle.UnpicklingError("checkpoint refers to a base, but none are kept here")
+        dtype = np.dtype(dtype)
+        base = self._bases.load(file, dtype)
+        bits = base.copy()
+        bits[np.frombuffer(changed, dtype=np.int64)] = np.frombuffer(items, dtype=bits.dtype)
+        self.newest[ordinal] = (file, base)
+        out = self._based[ordinal] = bits.view(dtype).reshape(shape)
+        return out
+
+    def persistent_load(self, ref: Any) -> Any:
+        if isinstance(ref, tuple) and ref and ref[0] == _BASE:
+            return self._rebuild(ref)
         kind, _, rest = ref.partition(".")
         if kind == "kernel":
             return _kernel(rest)
@@ -140,6 +255,8 @@ class CheckpointStore:
         self._generation = 0
         self._files: list = [None, None]
         self.directory.mkdir(parents=True, exist_ok=True)
+        self._bases = _Bases(self.directory, name)
+        self._bases_of: dict[Path, dict] = {}  # each checkpoint read: its arrays' bases
 
     def _path(self, generation: int) -> Path:
         return self.directory / f"{self.name}.{generation}.ckpt"
@@ -150,7 +267,8 @@ class CheckpointStore:
             self._refs = static_objects(agent, self.team_objects)
         buf = io.BytesIO()
         answer = None if command is None else encode(command)
-        _Pickler(buf, self._refs).dump((self.instance, tick, answer, agent))
+        pickler = _Pickler(buf, self._refs, self._bases)
+        pickler.dump((self.instance, tick, answer, agent))
         body = buf.getvalue()
         data = MAGIC + hashlib.sha256(body).digest() + body
         # Overwritten in place, no rename: a write torn by a crash fails its checksum, and the
@@ -162,6 +280,7 @@ class CheckpointStore:
         f.write(data)
         f.truncate()
         f.flush()
+        self._bases.saved(self._generation, pickler.used)
         self._generation ^= 1
 
     def _read(self, path: Path, fresh: Any) -> Restored | None:
@@ -176,15 +295,15 @@ class CheckpointStore:
         ):
             log.warning("checkpoint %s is damaged (truncated or corrupt): not used", path)
             return None
+        unpickler = _Unpickler(io.BytesIO(body), fresh, self.team_objects, self._bases)
         try:
-            instance, tick, command, agent = _Unpickler(
-                io.BytesIO(body), fresh, self.team_objects
-            ).load()
-        except Exception as e:  # a checkpoint of another version of the code, say
+            instance, tick, command, agent = unpickler.load()
+        except Exception as e:  # a checkpoint of another version of the code, a lost base
             log.warning("checkpoint %s cannot be loaded (%s): not used", path, e)
             return None
         if instance != self.instance:
             return None  # an earlier run's
+        self._bases_of[path] = unpickler.newest
         return Restored(agent, tick, None if command is None else decode(command, Command))
 
     def load(self, fresh: Any) -> Restored | None:
@@ -194,7 +313,9 @@ class CheckpointStore:
         if not found:
             return None
         generation, best = max(found, key=lambda item: item[1].tick)
-        # The next save overwrites the other generation, never the one just loaded.
+        # The next save overwrites the other generation, never the one just loaded, and diffs
+        # its arrays against the bases the loaded one refers to.
+        self._bases.newest = self._bases_of[self._path(generation)]
         self._generation = generation ^ 1
         return best
 

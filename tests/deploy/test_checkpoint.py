@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from agents.process import run_agent
-from comms.messages import Command, Observation
-from deploy.runtime.checkpoint import CheckpointStore, agent_references
+from comms.messages import Command, Observation, encode
+from deploy.runtime import checkpoint
+from deploy.runtime.checkpoint import CheckpointStore, agent_references, world_references
 from deploy.scenario.config import load_scenario
 from deploy.scenario.team import build_team, make_agent, make_lockstep
 
@@ -29,8 +31,12 @@ def _drive(agents: dict, lock, ticks: range) -> list:
     return out
 
 
-@pytest.mark.parametrize("name", ["ugv-1", "uav"])
-def test_a_restored_agent_steps_exactly_as_the_original(tmp_path, name):
+@pytest.mark.parametrize(
+    ("name", "based"), [("ugv-1", False), ("uav", False), ("ugv-1", True), ("uav", True)]
+)
+def test_a_restored_agent_steps_exactly_as_the_original(tmp_path, monkeypatch, name, based):
+    if based:  # every array of more than 64 bytes kept as a base plus its changes
+        monkeypatch.setattr(checkpoint, "BASE_MIN_BYTES", 64)
     team = _team()
     lock = make_lockstep(team)
     agents = {n: make_agent(team, n) for n in team.names}
@@ -190,3 +196,99 @@ def test_report_log_keeps_what_is_not_acked_across_a_restart(tmp_path):
     resumed.append(_report(31))
     assert [r.tick for r in resumed.unacked()] == [31]
     resumed.close()
+
+
+# --- large arrays: a base file plus the items that changed --------------------------------------
+
+
+class Belief:
+    """State with large arrays, one of them held twice."""
+
+    def __init__(self, n: int) -> None:
+        self.values = np.linspace(0.0, 1.0, n)
+        self.stamps = np.zeros(n, dtype=np.int32)
+        self.same = self.values
+        self.small = np.arange(5)
+
+
+def _bits(a: np.ndarray) -> bytes:
+    return a.tobytes()
+
+
+def test_large_arrays_come_back_bit_for_bit_from_a_base_and_their_changes(tmp_path):
+    n = 20_000  # 160 KB of float64: kept as a base
+    state = Belief(n)
+    store = CheckpointStore(tmp_path, "ugv-0", "run-1")
+    rng = np.random.default_rng(3)
+    for tick in range(40):
+        cells = rng.integers(0, n, 50)
+        state.values[cells] = rng.random(50)
+        state.stamps[cells] = tick
+        state.values[7] = -0.0 if tick % 2 else 0.0  # equal as floats, not as bits
+        state.values[8] = np.nan
+        store.save(state, tick)
+        got = CheckpointStore(tmp_path, "ugv-0", "run-1").load(Belief(n))
+        assert got.tick == tick
+        for name in ("values", "stamps", "small"):
+            assert _bits(getattr(got.agent, name)) == _bits(getattr(state, name)), (tick, name)
+        assert got.agent.same is got.agent.values  # one array, as it was
+        assert got.agent.values.flags.writeable
+    # Each checkpoint holds the changes only; bases come anew when the changes grow, and those
+    # no generation refers to are gone.
+    assert max(p.stat().st_size for p in tmp_path.glob("*.ckpt")) < 60_000
+    assert 2 <= len(list(tmp_path.glob("*.base"))) <= 6
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_a_restarted_store_goes_on_from_the_bases_it_loaded(tmp_path):
+    n = 20_000
+    state = Belief(n)
+    first = CheckpointStore(tmp_path, "ugv-0", "run-1")
+    for tick in range(3):
+        state.values[tick] = 5.0
+        first.save(state, tick)
+    bases = set(tmp_path.glob("*.base"))
+    second = CheckpointStore(tmp_path, "ugv-0", "run-1")  # the process restarted
+    restored = second.load(Belief(n)).agent
+    restored.values[10] = 6.0
+    second.save(restored, 3)
+    second.save(restored, 4)
+    assert set(tmp_path.glob("*.base")) == bases  # diffed against what it loaded: no new base
+    got = CheckpointStore(tmp_path, "ugv-0", "run-1").load(Belief(n))
+    assert got.tick == 4 and _bits(got.agent.values) == _bits(restored.values)
+
+
+def test_a_damaged_base_makes_its_checkpoint_unusable(tmp_path, caplog):
+    n = 20_000
+    state = Belief(n)
+    store = CheckpointStore(tmp_path, "ugv-0", "run-1")
+    store.save(state, 1)
+    state.values[:] = 2.0  # every item changed: a new base for tick 2
+    store.save(state, 2)
+    newest = max(tmp_path.glob("*.base"), key=lambda p: p.stat().st_mtime_ns)
+    data = bytearray(newest.read_bytes())
+    data[100] ^= 1
+    newest.write_bytes(bytes(data))
+    got = CheckpointStore(tmp_path, "ugv-0", "run-1").load(Belief(n))
+    assert got.tick == 1 and (got.agent.values == np.linspace(0.0, 1.0, n)).all()
+    assert "damaged" in caplog.text
+
+
+def test_a_restored_world_with_based_arrays_goes_on_exactly(tmp_path, monkeypatch):
+    monkeypatch.setattr(checkpoint, "BASE_MIN_BYTES", 64)  # the latency field's arrays, too
+    team = _team()
+    lock = make_lockstep(team)
+    agents = {n: make_agent(team, n) for n in team.names}
+    store = CheckpointStore(tmp_path, "world", "run-1", world_references(team, lock))
+    for _ in range(15):
+        _drive(agents, lock, range(1))
+        store.save(lock, lock.tick)
+    assert list(tmp_path.glob("world.*.base"))
+    team2 = _team()
+    fresh = make_lockstep(team2)
+    restored = CheckpointStore(tmp_path, "world", "run-1", world_references(team2, fresh))
+    twin = restored.load(fresh).agent
+    for _ in range(10):
+        commands = {n: a.step(lock.observation(n)) for n, a in agents.items()}
+        assert all(encode(lock.observation(n)) == encode(twin.observation(n)) for n in agents)
+        assert encode(lock.advance(commands)) == encode(twin.advance(commands))
