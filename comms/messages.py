@@ -362,16 +362,55 @@ def _triples(v: Any, what: str) -> tuple[tuple[int, int, int], ...]:
     return tuple(out)
 
 
-def _beacon(r: dict) -> Beacon:
+_UGV_MAX, _CELL_MAX, _INT_MAX = 1 << 16, 1 << 20, 2**62
+
+
+def _known_plain(v: Any) -> tuple[tuple[int, int, int, int], ...] | None:
+    """Beacon.known when it is plainly well formed (a list of at most 1024 [ugv, row, col, tick]
+    of ints in range), checked in one pass; None for anything else, which _known checks item by
+    item to say what is wrong. A 40-UGV team's beacons carry 40 each: the checks one call per
+    int were most of decoding an observation."""
+    if type(v) is not list or len(v) > 1024:
+        return None
+    out = []
+    for item in v:
+        if type(item) is not list or len(item) != 4:
+            return None
+        who, row, col, tick = item
+        if not (
+            type(who) is int
+            and type(row) is int
+            and type(col) is int
+            and type(tick) is int
+            and 0 <= who <= _UGV_MAX
+            and 0 <= row <= _CELL_MAX
+            and 0 <= col <= _CELL_MAX
+            and 0 <= tick <= _INT_MAX
+        ):
+            return None
+        out.append((who, row, col, tick))
+    return tuple(out)
+
+
+def _known(v: Any) -> tuple[tuple[int, int, int, int], ...]:
+    """Beacon.known, item by item (the reference for _known_plain)."""
     known = []
-    for item in _list(r.get("known", []), "Beacon.known", 1024):
+    for item in _list(v, "Beacon.known", 1024):
         item = _list(item, "Beacon.known", 4)
         if len(item) != 4:
             raise BadMessage("Beacon.known: expected [ugv, row, col, tick]")
-        who = _int(item[0], "Beacon.known", 0, 1 << 16)
+        who = _int(item[0], "Beacon.known", 0, _UGV_MAX)
         row, col = _cell(item[1:3], "Beacon.known")
         known.append((who, row, col, _int(item[3], "Beacon.known", 0)))
-    return Beacon(_cell(r.get("position"), "Beacon.position"), tuple(known))
+    return tuple(known)
+
+
+def _beacon(r: dict) -> Beacon:
+    raw = r.get("known", [])
+    known = _known_plain(raw)
+    if known is None:
+        known = _known(raw)
+    return Beacon(_cell(r.get("position"), "Beacon.position"), known)
 
 
 def _latency_share(r: dict) -> LatencyShare:

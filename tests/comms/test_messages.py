@@ -196,3 +196,40 @@ def test_a_batch_sharing_envelopes_encodes_each_once_and_to_the_same_bytes(monke
     assert [encode(o, shared) for o in obs] == alone
     assert len(packed) == 2  # the share's two arrays, converted for the first observation only
     assert all(encode(decode(b, Observation)) == b for b in alone)
+
+
+_KNOWN_ITEM = st.one_of(
+    st.integers(-2, 1 << 21),
+    st.sampled_from([True, False, 1.0, None, "3", 2**62, 2**62 + 1, (1 << 16) + 1]),
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    st.one_of(
+        st.lists(st.lists(st.integers(0, 1 << 20), min_size=4, max_size=4), max_size=6),
+        st.lists(st.lists(_KNOWN_ITEM, min_size=3, max_size=5), max_size=4),
+        st.sampled_from([None, 5, "x", [[1, 2, 3, 4]] * 1025]),
+    )
+)
+def test_beacon_known_one_pass_agrees_with_the_checks_item_by_item(known):
+    """The one-pass check of a beacon's `known` either gives what the item-by-item checks give,
+    or leaves the payload to them; decoding accepts and refuses exactly what they do."""
+    from comms import messages
+
+    try:
+        expected = messages._known(known)
+    except BadMessage as e:
+        expected = e
+    fast = messages._known_plain(known)
+    if fast is not None:
+        assert fast == expected
+    payload = msgpack.packb(
+        {"v": 1, "m": {"__kind__": "Beacon", "position": [1, 2], "known": known}}
+    )
+    if isinstance(expected, BadMessage):
+        with pytest.raises(BadMessage) as refused:
+            decode(payload)
+        assert str(refused.value) == str(expected)
+    else:
+        assert decode(payload).known == expected
