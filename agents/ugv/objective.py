@@ -23,7 +23,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from world.sight import Sight, step_direction
 from world.visibility import trailing_zeros
@@ -36,12 +36,12 @@ _STEPS = ((-1, 0), (1, 0), (0, 1), (0, -1))
 # --- Horizon tables and a cell's cost -----------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def horizon_tables(l0: np.ndarray, tq: int, rate: float, l_max: float) -> np.ndarray:
     """prefix[c, k]: cell c's summed latency over ticks 1..k if unseen, from l0[c], tick by tick
-    as latency grows."""
+    as latency grows. Rows are independent: the same for any number of threads."""
     prefix = np.zeros((l0.shape[0], tq + 1))
-    for c in range(l0.shape[0]):
+    for c in prange(l0.shape[0]):
         v, total = l0[c], 0.0
         for k in range(1, tq + 1):
             v = min(l_max, v + rate)
@@ -155,6 +155,18 @@ def base_costs(base: np.ndarray, h: Horizon) -> np.ndarray:
     out = np.empty(base.shape[0])
     for c in range(base.shape[0]):
         out[c] = cell_cost(base[c], c, h.prefix, h.tq, h.rate, h.l_max, h.sat)
+    return out
+
+
+@njit(cache=True, parallel=True)
+def base_costs_all(bases: np.ndarray, h: Horizon) -> np.ndarray:
+    """base_costs of every row of `bases` (S, n_free), the cells shared out among threads (each
+    cost is computed alone, so the result does not depend on their number)."""
+    sims, n_free = bases.shape
+    out = np.empty((sims, n_free))
+    for c in prange(n_free):
+        for s in range(sims):
+            out[s, c] = cell_cost(bases[s, c], c, h.prefix, h.tq, h.rate, h.l_max, h.sat)
     return out
 
 

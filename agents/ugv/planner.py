@@ -22,7 +22,7 @@ from agents.ugv.objective import (
     Sight,
     SightArrays,
     add_path,
-    base_costs,
+    base_costs_all,
     latency_after,
     or_path,
 )
@@ -292,11 +292,13 @@ def simulate_pruned(
     )
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _latency_after_all(bases, l0, ticks, rate, l_max) -> np.ndarray:
+    """Each cell's mean over the simulations; cells in parallel, each summed in simulation order
+    (so the same sums for any number of threads)."""
     out = np.zeros(l0.shape[0])
-    for s in range(bases.shape[0]):
-        for c in range(l0.shape[0]):
+    for c in prange(l0.shape[0]):
+        for s in range(bases.shape[0]):
             out[c] += latency_after(bases[s, c], l0[c], ticks, rate, l_max)
     return out / bases.shape[0]
 
@@ -328,7 +330,7 @@ def find_best_path(
     """The robot's own RRT from its true position; the path of length tq that lowers the
     objective most on average over the simulations. Returns (positions (tq,), mean gain)."""
     nodes, parent, paths, length = grow_tree(pm, root, params, rng, l0)
-    costs = np.stack([base_costs(b, horizon) for b in bases])
+    costs = base_costs_all(bases, horizon)
     gains = tree_gains(nodes, parent, paths, length, pm.lists, bases, costs, horizon)
     best = int(np.argmax(gains))  # the first of equals: staying put (0) wins ties
     return paths[best], float(gains[best])

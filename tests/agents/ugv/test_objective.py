@@ -11,6 +11,7 @@ from agents.ugv.objective import (
     Horizon,
     Sight,
     base_costs,
+    base_costs_all,
     cell_cost,
     horizon_tables,
     path_gain,
@@ -108,3 +109,31 @@ def test_gain_is_the_objective_drop(sight, seed, tq, rate):
     )
     assert gain == pytest.approx(expected, abs=1e-7)
     assert gain >= -1e-12
+
+
+def test_parallel_tables_are_the_same_for_any_thread_count():
+    """The horizon tables, a round's base costs and its expected latency are computed with
+    threads: each item alone, so one thread and two give the same bits."""
+    import numba
+
+    from agents.ugv.planner import _latency_after_all
+
+    rng = np.random.default_rng(4)
+    l0 = rng.random(3000)
+    bases = rng.integers(0, 2**20, size=(5, 3000)).astype(np.uint64)
+    got = []
+    for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+        numba.set_num_threads(threads)
+        try:
+            h = Horizon.build(l0, 20, 0.02, 1.0)
+            got.append(
+                (h.prefix, base_costs_all(bases, h), _latency_after_all(bases, l0, 7, 0.02, 1.0))
+            )
+        finally:
+            numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    for a, b in zip(*got, strict=True):
+        assert a.tobytes() == b.tobytes()
+    h = Horizon.build(l0, 20, 0.02, 1.0)
+    assert (
+        base_costs_all(bases, h).tobytes() == np.stack([base_costs(b, h) for b in bases]).tobytes()
+    )
