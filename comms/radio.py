@@ -130,20 +130,31 @@ def deliver(
     links: list[tuple[str, str]] = []
     link = _Links(tick, params, index, line_of_sight)
     for sender in nodes:
-        for env in outboxes.get(sender.name, ()):
-            receivers = [n for n in nodes if n.name != sender.name]
-            if env.to is not None:
-                receivers = [n for n in receivers if n.name == env.to]
+        outbox = outboxes.get(sender.name, ())
+        if not outbox:
+            continue
+        others = [n for n in nodes if n.name != sender.name]
+        in_reach: list[Node] | None = None  # of a broadcast: the others it reaches, in order
+        for env in outbox:
+            if env.to is None:
+                receivers = others
+                if in_reach is None:
+                    in_reach = link.reach(sender, others)
+                hearing = in_reach
+            else:
+                receivers = [n for n in others if n.name == env.to]
                 if not receivers:
                     stats.sent += 1
                     stats.dropped_other += 1
                     continue
+                hearing = [n for n in receivers if link.holds(sender, n)]
+            stats.sent += len(receivers)
+            stats.dropped_range += len(receivers) - len(hearing)
+            if not hearing:
+                continue  # no need to know its size: nobody in reach
             too_big = len(encode(env)) > params.max_message_bytes
-            for receiver in receivers:
-                stats.sent += 1
-                if not link.holds(sender, receiver):
-                    stats.dropped_range += 1
-                elif too_big or not link.survives(sender, receiver):
+            for receiver in hearing:
+                if too_big or not link.survives(sender, receiver):
                     stats.dropped_other += 1
                 else:
                     stats.delivered += 1
@@ -166,6 +177,19 @@ class _Links:
         self._holds: dict[tuple[str, str], bool] = {}
         self._survives: dict[tuple[str, str], bool] = {}
         self._sight: dict[frozenset[tuple[int, int]], bool] = {}
+
+    def reach(self, sender: Node, others: Sequence[Node]) -> list[Node]:
+        """The nodes of `others` for which `holds(sender, node)`, in order (under the disk model
+        one pass, without a lookup a pair: a tick of 40 UGVs asks 1600 pairs)."""
+        if self.params.log_distance is not None:
+            return [n for n in others if self.holds(sender, n)]
+        (r, c), reach2 = sender.position, sender.comm_range * sender.comm_range
+        return [
+            n
+            for n in others
+            if (r - n.position[0]) * (r - n.position[0]) + (c - n.position[1]) * (c - n.position[1])
+            <= reach2
+        ]
 
     def holds(self, sender: Node, receiver: Node) -> bool:
         """In range (disk) or the link budget met (log-distance)."""

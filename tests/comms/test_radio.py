@@ -5,9 +5,11 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from comms.messages import Beacon, Envelope
-from comms.radio import LogDistance, Node, RadioParams, deliver, shadowing_db
+from comms.messages import Beacon, Envelope, encode
+from comms.radio import LogDistance, Node, RadioParams, _Links, deliver, shadowing_db
 
 
 def nodes():
@@ -127,3 +129,60 @@ def test_the_obstacle_variant_drops_a_link_through_a_wall_that_the_plain_one_kee
     calls.clear()
     assert deliver(near, out, 7, RadioParams(log_distance=walled), wall).stats.delivered == 1
     assert calls == []
+
+
+def _deliver_by_definition(nodes, outboxes, tick, params, line_of_sight=None):
+    """Each message, each receiver, one by one: the definition `deliver` must keep."""
+    links = _Links(tick, params, {n.name: i for i, n in enumerate(nodes)}, line_of_sight)
+    inboxes = {n.name: [] for n in nodes}
+    counts = {"sent": 0, "delivered": 0, "dropped_range": 0, "dropped_other": 0}
+    pairs = []
+    for sender in nodes:
+        for env in outboxes.get(sender.name, ()):
+            receivers = [n for n in nodes if n.name != sender.name]
+            if env.to is not None:
+                receivers = [n for n in receivers if n.name == env.to]
+                if not receivers:
+                    counts["sent"] += 1
+                    counts["dropped_other"] += 1
+                    continue
+            too_big = len(encode(env)) > params.max_message_bytes
+            for receiver in receivers:
+                counts["sent"] += 1
+                if not links.holds(sender, receiver):
+                    counts["dropped_range"] += 1
+                elif too_big or not links.survives(sender, receiver):
+                    counts["dropped_other"] += 1
+                else:
+                    counts["delivered"] += 1
+                    inboxes[receiver.name].append(env)
+                    pairs.append((sender.name, receiver.name))
+    return {k: tuple(v) for k, v in inboxes.items()}, counts, tuple(pairs)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    positions=st.lists(st.tuples(st.integers(0, 12), st.integers(0, 12)), min_size=1, max_size=7),
+    ranges=st.lists(st.sampled_from([0.0, 2.5, 4.0, 5.0, 9.0]), min_size=7, max_size=7),
+    sends=st.lists(
+        st.tuples(st.integers(0, 6), st.one_of(st.none(), st.integers(0, 7)), st.booleans()),
+        max_size=12,
+    ),
+    loss=st.sampled_from([0.0, 0.3]),
+    model=st.sampled_from([None, "log_distance"]),
+)
+def test_deliver_keeps_the_per_message_definition(positions, ranges, sends, loss, model):
+    nodes = [Node(f"n{i}", p, ranges[i]) for i, p in enumerate(positions)]
+    outboxes: dict[str, list[Envelope]] = {}
+    for who, to, big in sends:
+        sender = nodes[who % len(nodes)].name
+        body = Beacon((0, 0), tuple((k, 1, 1, 1) for k in range(40 if big else 1)))
+        outboxes.setdefault(sender, []).append(
+            Envelope(sender, 3, body, None if to is None else f"n{to}")
+        )
+    ld = LogDistance(sigma_db=4.0, sensitivity_dbm=-45.0) if model else None  # bites at ~6 cells
+    params = RadioParams(loss=loss, seed=5, max_message_bytes=300, log_distance=ld)
+    got = deliver(nodes, outboxes, 3, params)
+    inboxes, counts, pairs = _deliver_by_definition(nodes, outboxes, 3, params)
+    assert got.inboxes == inboxes and got.links == pairs
+    assert dataclasses.asdict(got.stats) == counts
