@@ -42,6 +42,13 @@ SCALE_SET = (
     "ugv.comm_range=10",
 )
 DEFAULT_TICKS = 60
+# The goals these figures are held to (docs/distributed.md, Costs).
+TARGETS = {
+    "inprocess_ticks_s": 10.0,
+    "distributed_ticks_s": 5.0,
+    "distributed_startup_s": 5.0,
+    "agent_rss_mb_peak_max": 150.0,
+}
 WORLD_PROFILE_TICKS = 10
 TOP = 6  # the world's costliest functions listed
 
@@ -141,6 +148,7 @@ def bench_scale(ticks: int = DEFAULT_TICKS, overrides: list[str] | None = None) 
         ),
         "zygote_prepare_s": dist.get("zygote_prepare_s"),
         **world,
+        "targets": TARGETS,
     }
 
 

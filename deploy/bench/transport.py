@@ -38,7 +38,8 @@ from deploy.scenario.config import Scenario, load_scenario, with_changes
 from deploy.scenario.team import build_team, make_agent, make_lockstep
 
 BARE_LOCKSTEP_MS = 1.0  # plain-Zenoh bare lockstep, first measured on the 2-core dev machine
-TARGETS = {"wall_ratio": 1.5, "overhead_ms_11_processes": 2.0, "startup_s": 5.0}
+# The goals these figures are held to (docs/distributed.md, Costs); the start-up is paper-ugv's.
+TARGETS = {"wall_ratio": 1.3, "overhead_ms_11_processes": 2.0, "startup_s": 1.5}
 
 
 def _planner_available(sc: Scenario) -> Scenario:
