@@ -62,6 +62,9 @@ STOP_GRACE_S = 3.0  # SIGTERM, then SIGKILL after this long
 # deadlock): it is killed and restarted from its checkpoint. Generous, since a long numba kernel
 # holds the GIL, and the heart beats from a Python thread.
 HANG_S = 10.0
+# How often each child's heart is looked at (a stat and a read of /proc): at 43 processes, every
+# 50 ms turn was about 2% of a core for a verdict that takes HANG_S.
+HEART_CHECK_S = 0.25
 START_GRACE_S = 120.0  # the same before the first beat: imports on a loaded machine take time
 COORDINATOR_FINISH_S = 600.0  # the recorder may lag the ticks; it has every report queued
 RUN_FILE = "run.json"
@@ -95,6 +98,7 @@ class Child:
     exits: list[int] = field(default_factory=list)
     started_at: float = 0.0
     cpu: tuple[int, float] = (-1, 0.0)  # (CPU ticks of its process, when they last grew)
+    heart_checked: float = 0.0  # when its heart was last looked at
 
 
 def _failed(child: Child, what: str) -> SupervisorError:
@@ -262,7 +266,9 @@ class ProcessGroup:
             return
         rc = child.proc.poll()
         if rc is None:
-            self._check_heart(child, now)
+            if now - child.heart_checked >= HEART_CHECK_S:
+                child.heart_checked = now
+                self._check_heart(child, now)
             return
         if rc == 0:
             return
