@@ -283,11 +283,13 @@ def _pids(out: Path) -> dict[str, int]:
     return {p["name"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
 
 
-def _kill_during_run(launch, ticks: int, rate: str, kills: list[tuple[int, tuple[str, ...]]]):
-    """A QUICK run of `ticks` at `rate` in which, at each (tick, names) of `kills`, those
-    processes are killed with SIGKILL (one killed before, once its restart is up); returns the
-    run's folder, its summary and the supervisor's stderr."""
-    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}"), "--rate", rate)
+def _kill_during_run(
+    launch, ticks: int, rate: str, kills: list[tuple[int, tuple[str, ...]]], extra: tuple = ()
+):
+    """A QUICK run of `ticks` at `rate` (and the `extra` sets) in which, at each (tick, names)
+    of `kills`, those processes are killed with SIGKILL (one killed before, once its restart is
+    up); returns the run's folder, its summary and the supervisor's stderr."""
+    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}", *extra), "--rate", rate)
     killed: dict[str, int] = {}
     with _connect(endpoint, out) as session:
         tap = Tap(session, "vpm/*/metrics")
@@ -342,6 +344,22 @@ def test_kill_9_of_the_world_or_the_coordinator_loses_nothing(launch, name, tick
     if name == "world":
         assert "resumed the world from its checkpoint" in (out / "logs" / "world.log").read_text()
     _recorded_whole(out, ticks)
+
+
+@pytest.mark.timeout(300)
+def test_kill_9_of_the_world_restores_its_based_arrays_exactly(launch):
+    """On a 110x110 map the world's latency field holds arrays of more than 64 KB, which its
+    checkpoints keep as base files plus the items changed (deploy/runtime/checkpoint.py): killed
+    at a random tick, the world resumes from them, and the result is the clean run's."""
+    ticks, big = 80, ("map.rows=110", "map.cols=110", "map.obstacles=40")
+    at = int(np.random.default_rng().integers(0.3 * ticks, 0.7 * ticks))
+    out, summary, err = _kill_during_run(launch, ticks, "25", [(at, ("world",))], big)
+    assert list((out / "checkpoints").glob("world.*.base")), "the world's arrays were not based"
+    expected = _inprocess(*QUICK, f"ticks={ticks}", *big)["latency_per_tick"]
+    assert summary["latency_per_tick"] == expected
+    assert summary["restarts_by_agent"] == {"world": 1}, err
+    assert summary["complete"] and summary["deadline_misses"] == 0
+    assert "resumed the world from its checkpoint" in (out / "logs" / "world.log").read_text()
 
 
 @pytest.mark.timeout(300)
