@@ -42,29 +42,28 @@ TARGET_MB_PER_1000_TICKS = 1.0
 SAMPLES_FILE = "soak.json"  # (seconds, tick) and (seconds, tick, {process: MB}) as sampled  # issue 14: growth of any process after warm-up
 
 
-def rss_mb(pid: int) -> float | None:
-    """Resident memory of `pid` in MB (VmRSS), None when it is gone."""
+def _proc_mb(path: str, field: str) -> float | None:
+    """The kB figure on the `field` line of a /proc file, in MB; None when the file cannot be
+    read (the process is gone) or has no such line."""
     try:
-        with open(f"/proc/{pid}/status") as f:
+        with open(path) as f:
             for line in f:
-                if line.startswith("VmRSS:"):
+                if line.startswith(field):
                     return int(line.split()[1]) / 1024
     except (OSError, ValueError):
         return None
-    return None  # a zombie has no VmRSS
+    return None
+
+
+def rss_mb(pid: int) -> float | None:
+    """Resident memory of `pid` in MB (VmRSS), None when it is gone (a zombie has no VmRSS)."""
+    return _proc_mb(f"/proc/{pid}/status", "VmRSS:")
 
 
 def pss_mb(pid: int) -> float | None:
     """Proportional set size of `pid` in MB: its private pages plus its share of the pages it
     shares (with the zygote it was forked from, say), None when it is gone."""
-    try:
-        with open(f"/proc/{pid}/smaps_rollup") as f:
-            for line in f:
-                if line.startswith("Pss:"):
-                    return int(line.split()[1]) / 1024
-    except (OSError, ValueError):
-        return None
-    return None
+    return _proc_mb(f"/proc/{pid}/smaps_rollup", "Pss:")
 
 
 def _processes(out: Path) -> dict[str, int]:
