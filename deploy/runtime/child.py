@@ -64,6 +64,14 @@ def credentials(args: argparse.Namespace, name: str) -> Credentials | None:
     return Credentials(args.secure, name) if args.secure else None
 
 
+def log_tail(path: Path, lines: int = 3) -> str | None:
+    """The last `lines` lines of a child's log, joined by " | " for an error message; None when
+    there is no log file."""
+    if not path.is_file():
+        return None
+    return " | ".join(path.read_text(errors="replace").strip().splitlines()[-lines:])
+
+
 def cpu_state(pid: int) -> tuple[str | None, int | None]:
     """(state letter, user + system CPU ticks) of `pid` from /proc; (None, None) where there is
     no /proc or the process is gone."""

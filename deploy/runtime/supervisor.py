@@ -47,6 +47,7 @@ from deploy.runtime.child import (
     STATS_FILE,
     agent_names,
     cpu_state,
+    log_tail,
     write_scenario,
 )
 from deploy.runtime.zygote import MODULES as ZYGOTE_MODULES
@@ -108,9 +109,9 @@ def _failed(child: Child, what: str) -> SupervisorError:
     path = child.log_path
     if path is None:
         return SupervisorError(text + "; see its output above")
-    if path.is_file():
-        tail = path.read_text(errors="replace").strip().splitlines()[-3:]
-        text += ": " + " | ".join(tail)
+    tail = log_tail(path)
+    if tail is not None:
+        text += ": " + tail
     return SupervisorError(f"{text} (log: {path})")
 
 

@@ -32,7 +32,7 @@ import time
 import traceback
 from pathlib import Path
 
-from deploy.runtime.child import cpu_state, run_main
+from deploy.runtime.child import cpu_state, log_tail, run_main
 
 ZYGOTE_ENV = "VPM_ZYGOTE"  # "0": start every process plainly, without a zygote
 READY_TIMEOUT_S = 180.0
@@ -297,10 +297,8 @@ class Zygote:
                 self._cond.wait(min(left, POLL_S))
 
     def _tail(self) -> str:
-        if not self.log_path.is_file():
-            return "(no log)"
-        lines = self.log_path.read_text(errors="replace").strip().splitlines()[-3:]
-        return " | ".join(lines) + f" (log: {self.log_path})"
+        tail = log_tail(self.log_path)
+        return "(no log)" if tail is None else f"{tail} (log: {self.log_path})"
 
 
 def main(argv: list[str] | None = None) -> int:
