@@ -37,12 +37,11 @@ def warm_kernels(sc: Scenario, progress: bool = True) -> float:
     """Build here, before anything starts, the agents that may fail to build (a plug-in planner,
     the UAV with its policy's checkpoint), so that such a scenario fails at once, in one line;
     the built-in planners cannot fail on a valid scenario, and a VPM planner's tables at 250x250
-    take 0.6 s to build for nothing. Without
-    a zygote (deploy/runtime/zygote.py: VPM_ZYGOTE=0), also compile (or load from numba's
-    cache) every kernel the processes will use: on a fresh install, seven processes compiling
-    the same kernels at once on two cores took longer than the start-up timeout; one tick
-    in-process walks every code path. With one, the zygote loads them once for its children.
-    Returns the seconds it took."""
+    take 0.6 s to build for nothing. Without a zygote (deploy/runtime/zygote.py: VPM_ZYGOTE=0),
+    also compile (or load from numba's cache) every kernel the processes will use: on a fresh
+    install, seven processes compiling the same kernels at once on two cores took longer than
+    the start-up timeout; one tick in-process walks every code path. With one, the zygote loads
+    them once for its children. Returns the seconds it took."""
     t0 = time.perf_counter()
     try:
         if zygote_enabled():

@@ -211,10 +211,6 @@ class Belief:
         self.small = np.arange(5)
 
 
-def _bits(a: np.ndarray) -> bytes:
-    return a.tobytes()
-
-
 def test_large_arrays_come_back_bit_for_bit_from_a_base_and_their_changes(tmp_path):
     n = 20_000  # 160 KB of float64: kept as a base
     state = Belief(n)
@@ -230,7 +226,10 @@ def test_large_arrays_come_back_bit_for_bit_from_a_base_and_their_changes(tmp_pa
         got = CheckpointStore(tmp_path, "ugv-0", "run-1").load(Belief(n))
         assert got.tick == tick
         for name in ("values", "stamps", "small"):
-            assert _bits(getattr(got.agent, name)) == _bits(getattr(state, name)), (tick, name)
+            assert getattr(got.agent, name).tobytes() == getattr(state, name).tobytes(), (
+                tick,
+                name,
+            )
         assert got.agent.same is got.agent.values  # one array, as it was
         assert got.agent.values.flags.writeable
     # Each checkpoint holds the changes only; bases come anew when the changes grow, and those
@@ -255,7 +254,7 @@ def test_a_restarted_store_goes_on_from_the_bases_it_loaded(tmp_path):
     second.save(restored, 4)
     assert set(tmp_path.glob("*.base")) == bases  # diffed against what it loaded: no new base
     got = CheckpointStore(tmp_path, "ugv-0", "run-1").load(Belief(n))
-    assert got.tick == 4 and _bits(got.agent.values) == _bits(restored.values)
+    assert got.tick == 4 and got.agent.values.tobytes() == restored.values.tobytes()
 
 
 def test_a_damaged_base_makes_its_checkpoint_unusable(tmp_path, caplog):
