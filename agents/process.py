@@ -6,8 +6,8 @@ agent and the link. A fresh process (a restart) takes whatever tick the world is
 takes only newer ticks, and never one past the end of the run, so a forged far-future observation
 cannot derail it.
 
-With a checkpoint store, the agent's state and its command are saved after every step and before
-the command is sent; a process restarted from them resumes at the step it last took, and answers
+With a checkpoint store, every step is saved (the observation logged, or the whole state) before
+its command is sent; a process restarted from them resumes at the step it last took, and answers
 the world asking again for that tick with the same command: it never steps twice.
 
 The run is over when the world sends the observation of tick `ticks` (one past the last), or when
@@ -32,9 +32,9 @@ WORLD_LOST = 3  # exit code: the world went away mid-run and did not come back
 
 
 class Store(Protocol):
-    """Where the agent's state goes after each step (deploy.runtime.checkpoint.CheckpointStore)."""
+    """Where each step goes before its command is sent (deploy.runtime.checkpoint.StepStore)."""
 
-    def save(self, agent: Agent, tick: int, command: Command) -> None: ...
+    def save(self, agent: Agent, obs: Observation, command: Command) -> None: ...
 
 
 class Link(Protocol):
@@ -101,7 +101,7 @@ def run_agent(
             answered = agent.step(obs)
             last = obs.tick
             if store is not None:
-                store.save(agent, last, answered)  # before it is sent: exactly once
+                store.save(agent, obs, answered)  # before it is sent: exactly once
             again = True
         if again:
             link.send_command(answered)

@@ -1,6 +1,15 @@
-"""Checkpoints: an agent's whole state and the command it is about to send, saved after every
-step and before the command goes out, so a restarted process resumes exactly there; and the
-world's lockstep after every tick, before that tick's report and the next observations go out.
+"""Checkpoints: an agent's state, so a restarted process resumes exactly at the step it last took;
+and the world's lockstep after every tick, before that tick's report and the next observations go
+out.
+
+An agent (StepStore) saves its whole state every FULL_EVERY steps or FULL_S seconds, whichever
+comes first, and in between appends each step's observation and command to a write-ahead log, before
+the command goes out. A restart loads the newest whole state and steps the agent again through the
+observations logged after it: a step is a deterministic function of the state and the observation,
+so this arrives at exactly the state and the command the agent had (a replayed command that differs
+from the logged one is an error, not a guess). A log append costs a few microseconds where a whole
+save of a UGV costs 0.3 ms on paper-ugv and 1.2 ms at 40 UGVs on 250x250, five to seven times its
+step.
 
 A checkpoint is the agent object pickled, except for read-only knowledge that a fresh build of the
 same agent already holds (the map, its visibility table, a trained policy's weights): those are
@@ -38,6 +47,7 @@ import os
 import pickle
 import secrets
 import struct
+import time
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -47,11 +57,11 @@ from typing import Any
 import numpy as np
 from numba.core.registry import CPUDispatcher as Dispatcher
 
-from comms.messages import BadMessage, Command, TickReport, decode, encode
+from comms.messages import BadMessage, Command, Observation, TickReport, decode, encode
 
 log = logging.getLogger(__name__)
 
-MAGIC = b"VPMCKPT1"
+MAGIC = b"VPMCKPT2"
 HEADER = len(MAGIC) + 32  # the magic, then the body's SHA-256
 CHECKPOINTS_DIR = "checkpoints"
 BASE_MIN_BYTES = 1 << 16  # arrays this large are kept as a base file plus the items changed
@@ -241,6 +251,8 @@ class Restored:
     agent: Any
     tick: int  # the last tick the agent stepped
     command: Command | None  # what it answered then (sent again if the world asks again)
+    generation: int = 0  # the file it came from
+    token: str | None = None  # what the save was given: a StepStore's name for its log
 
 
 class CheckpointStore:
@@ -261,14 +273,17 @@ class CheckpointStore:
     def _path(self, generation: int) -> Path:
         return self.directory / f"{self.name}.{generation}.ckpt"
 
-    def save(self, agent: Any, tick: int, command: Command | None = None) -> None:
-        """Save `agent` (any state: the world saves its lockstep) as of `tick`."""
+    def save(
+        self, agent: Any, tick: int, command: Command | None = None, token: str | None = None
+    ) -> int:
+        """Save `agent` (any state: the world saves its lockstep) as of `tick`, with `token`
+        returned by the load; returns the generation written."""
         if self._refs is None:
             self._refs = static_objects(agent, self.team_objects)
         buf = io.BytesIO()
         answer = None if command is None else encode(command)
         pickler = _Pickler(buf, self._refs, self._bases)
-        pickler.dump((self.instance, tick, answer, agent))
+        pickler.dump((self.instance, tick, answer, agent, token))
         body = buf.getvalue()
         data = MAGIC + hashlib.sha256(body).digest() + body
         # Overwritten in place, no rename: a write torn by a crash fails its checksum, and the
@@ -282,8 +297,10 @@ class CheckpointStore:
         f.flush()
         self._bases.saved(self._generation, pickler.used)
         self._generation ^= 1
+        return self._generation ^ 1
 
-    def _read(self, path: Path, fresh: Any) -> Restored | None:
+    def _read(self, generation: int, fresh: Any) -> Restored | None:
+        path = self._path(generation)
         try:
             data = path.read_bytes()
         except FileNotFoundError:
@@ -297,22 +314,24 @@ class CheckpointStore:
             return None
         unpickler = _Unpickler(io.BytesIO(body), fresh, self.team_objects, self._bases)
         try:
-            instance, tick, command, agent = unpickler.load()
+            instance, tick, command, agent, token = unpickler.load()
         except Exception as e:  # a checkpoint of another version of the code, a lost base
             log.warning("checkpoint %s cannot be loaded (%s): not used", path, e)
             return None
         if instance != self.instance:
             return None  # an earlier run's
         self._bases_of[path] = unpickler.newest
-        return Restored(agent, tick, None if command is None else decode(command, Command))
+        answer = None if command is None else decode(command, Command)
+        return Restored(agent, tick, answer, generation, token)
 
     def load(self, fresh: Any) -> Restored | None:
         """The newest usable checkpoint of this run (None: start fresh); `fresh` is a newly built
         agent whose read-only knowledge the checkpoint's references are re-attached from."""
-        found = [(g, r) for g in (0, 1) if (r := self._read(self._path(g), fresh)) is not None]
+        found = [r for g in (0, 1) if (r := self._read(g, fresh)) is not None]
         if not found:
             return None
-        generation, best = max(found, key=lambda item: item[1].tick)
+        best = max(found, key=lambda r: r.tick)
+        generation = best.generation
         # The next save overwrites the other generation, never the one just loaded, and diffs
         # its arrays against the bases the loaded one refers to.
         self._bases.newest = self._bases_of[self._path(generation)]
@@ -413,3 +432,107 @@ class ReportLog:
         if self._out is not None:
             self._out.close()
             self._out = None
+
+
+FULL_EVERY = 32  # an agent's whole state is saved every this many steps ...
+FULL_S = 2.0  # ... or once this long has passed since the last (which bounds a restart's replay)
+_STEP = struct.Struct("<qI")  # a logged step: its tick, the observation's length
+
+
+class ReplayError(RuntimeError):
+    """Stepping a restored agent again through its log gave another command than it sent."""
+
+
+class StepStore:
+    """An agent process's checkpoints: `save` after each step, before the command goes out;
+    `load` at start.
+
+    The whole state goes to a CheckpointStore every `every` steps or `every_s` seconds; each step
+    in between appends its observation and command to the log of the generation last written,
+    `{name}.{generation}.steps` (length- and CRC-framed, like the report log). A log starts with
+    a header naming the checkpoint it follows (a random token saved in that checkpoint), written
+    after the checkpoint: a log that names another (one left by an earlier save or an earlier run)
+    holds nothing for it. A record torn by a crash ends the log; its command was never sent."""
+
+    def __init__(
+        self,
+        directory: Path,
+        name: str,
+        instance: str,
+        team_objects: tuple = (),
+        every: int = FULL_EVERY,
+        every_s: float = FULL_S,
+    ) -> None:
+        self.checkpoints = CheckpointStore(directory, name, instance, team_objects)
+        self.every = every
+        self.every_s = every_s
+        self._log = None
+        self._since = every  # steps logged since the last whole save: the first step saves one
+        self._full_at = 0.0
+
+    def _log_path(self, generation: int) -> Path:
+        return self.checkpoints.directory / f"{self.checkpoints.name}.{generation}.steps"
+
+    def save(self, agent: Any, obs: Observation, command: Command) -> None:
+        """Save the step `agent` took on `obs`, answering `command`: logged, or a whole save."""
+        now = time.monotonic()
+        if self._since + 1 >= self.every or now - self._full_at >= self.every_s:
+            self._save_full(agent, obs.tick, command)
+            return
+        body = encode(obs)
+        record = _STEP.pack(obs.tick, len(body)) + body + encode(command)
+        self._log.write(_RECORD.pack(len(record), zlib.crc32(record)) + record)
+        self._log.flush()
+        self._since += 1
+
+    def _save_full(self, agent: Any, tick: int, command: Command) -> None:
+        token = secrets.token_hex(8)
+        generation = self.checkpoints.save(agent, tick, command, token)
+        if self._log is not None:
+            self._log.close()
+        self._log = open(self._log_path(generation), "wb")  # noqa: SIM115
+        header = token.encode()
+        self._log.write(_RECORD.pack(len(header), zlib.crc32(header)) + header)
+        self._log.flush()
+        self._since = 0
+        self._full_at = time.monotonic()
+
+    def _logged(self, restored: Restored) -> Iterator[tuple[int, bytes, bytes]]:
+        """(tick, observation, command) of each step logged after `restored`, in order."""
+        try:
+            data = self._log_path(restored.generation).read_bytes()
+        except FileNotFoundError:
+            return
+        records = _records(data)
+        header = next(records, (0, b""))[1]
+        if restored.token is None or header != restored.token.encode():
+            return  # the log of another save: the checkpoint is the newest state
+        for _, record in records:
+            tick, size = _STEP.unpack_from(record)
+            at = _STEP.size
+            yield tick, record[at : at + size], record[at + size :]
+
+    def load(self, fresh: Any) -> Restored | None:
+        """The state after the last step this process took in this run (None: start fresh);
+        `fresh` is a newly built agent (see CheckpointStore.load)."""
+        restored = self.checkpoints.load(fresh)
+        if restored is None:
+            return None
+        agent, tick, command = restored.agent, restored.tick, restored.command
+        replayed = 0
+        for logged_tick, obs, answer in self._logged(restored):
+            command = agent.step(decode(obs, Observation))
+            if encode(command) != answer:
+                raise ReplayError(
+                    f"{self.checkpoints.name} stepped again through tick {logged_tick} answers "
+                    "otherwise than it did: the agent's step is not a function of its state and "
+                    "observation"
+                )
+            tick = logged_tick
+            replayed += 1
+        if replayed:
+            log.info("stepped %d logged observations again, to tick %d", replayed, tick)
+        # A whole save now, into the other generation: the log starts afresh after it, and the
+        # generation just loaded (with its log) stays as it is until the save after that.
+        self._save_full(agent, tick, command)
+        return Restored(agent, tick, command)

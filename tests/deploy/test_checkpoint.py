@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 
 from agents.process import run_agent
 from comms.messages import Command, Observation, encode
 from deploy.runtime import checkpoint
-from deploy.runtime.checkpoint import CheckpointStore, agent_references, world_references
+from deploy.runtime.checkpoint import (
+    CheckpointStore,
+    ReplayError,
+    StepStore,
+    agent_references,
+    world_references,
+)
 from deploy.scenario.config import load_scenario
 from deploy.scenario.team import build_team, make_agent, make_lockstep
 
@@ -31,24 +39,41 @@ def _drive(agents: dict, lock, ticks: range) -> list:
     return out
 
 
+def _save_steps(store, agents: dict, lock, name: str, ticks: int) -> list:
+    """Step the whole team in lockstep, saving `name`'s every step; returns the commands."""
+    out = []
+    for _ in range(ticks):
+        observations = {n: lock.observation(n) for n in agents}
+        commands = {n: a.step(observations[n]) for n, a in agents.items()}
+        store.save(agents[name], observations[name], commands[name])
+        lock.advance(commands)
+        out.append(commands)
+    return out
+
+
 @pytest.mark.parametrize(
-    ("name", "based"), [("ugv-1", False), ("uav", False), ("ugv-1", True), ("uav", True)]
+    ("name", "based", "every"),
+    [("ugv-1", False, 1), ("uav", False, 1), ("ugv-1", True, 7), ("uav", True, 7)],
 )
-def test_a_restored_agent_steps_exactly_as_the_original(tmp_path, monkeypatch, name, based):
+def test_a_restored_agent_steps_exactly_as_the_original(
+    tmp_path, monkeypatch, caplog, name, based, every
+):
     if based:  # every array of more than 64 bytes kept as a base plus its changes
         monkeypatch.setattr(checkpoint, "BASE_MIN_BYTES", 64)
     team = _team()
     lock = make_lockstep(team)
     agents = {n: make_agent(team, n) for n in team.names}
-    store = CheckpointStore(tmp_path, name, "run-1", _shared(team))
-    for commands in _drive(agents, lock, range(25)):
-        store.save(agents[name], lock.tick - 1, commands[name])
-    # A new process: a fresh team and agent, then the checkpoint.
+    store = StepStore(tmp_path, name, "run-1", _shared(team), every=every, every_s=1e9)
+    commands = _save_steps(store, agents, lock, name, 25)[-1]
+    # A new process: a fresh team and agent, then the checkpoint (whole at ticks 0, 7, 14, 21
+    # when every=7; ticks 22-24 stepped again from its log).
     team2 = _team()
     fresh = make_agent(team2, name)
-    restored = CheckpointStore(tmp_path, name, "run-1", _shared(team2)).load(fresh)
+    caplog.set_level(logging.INFO)
+    restored = StepStore(tmp_path, name, "run-1", _shared(team2), every=every).load(fresh)
     assert restored is not None and restored.tick == 24
     assert restored.command == commands[name]
+    assert ("stepped 3 logged observations again" in caplog.text) == (every == 7)
     # The original goes on; a replay of the same team from the start, with the restored agent
     # swapped in at tick 25, must give the same commands.
     later = _drive(agents, lock, range(10))
@@ -139,8 +164,8 @@ def test_asked_again_it_answers_the_same_and_never_steps_twice():
     saved = []
 
     class Store:
-        def save(self, agent, tick, command):
-            saved.append((tick, command))
+        def save(self, agent, obs, command):
+            saved.append((obs.tick, command))
 
     obs = [Observation("a", t, (0, 0)) for t in range(10)]
     agent = Counting()
@@ -291,3 +316,102 @@ def test_a_restored_world_with_based_arrays_goes_on_exactly(tmp_path, monkeypatc
         commands = {n: a.step(lock.observation(n)) for n, a in agents.items()}
         assert all(encode(lock.observation(n)) == encode(twin.observation(n)) for n in agents)
         assert encode(lock.advance(commands)) == encode(twin.advance(commands))
+
+
+# --- an agent's steps: a whole save every few, the observations logged in between ------------------
+
+
+class Tally:
+    """An agent whose command depends on every observation it has stepped."""
+
+    name = "a"
+
+    def __init__(self) -> None:
+        self.total = 0
+
+    def step(self, obs: Observation) -> Command:
+        self.total = (self.total * 31 + obs.position[0] + 7 * obs.tick) % 1_000_003
+        return Command("a", obs.tick, (self.total % 5,))
+
+
+def _tally_run(store: StepStore, ticks: range) -> Tally:
+    agent = Tally()
+    for t in ticks:
+        store.save(
+            agent, Observation("a", t, (t % 4, 0)), agent.step(Observation("a", t, (t % 4, 0)))
+        )
+    return agent
+
+
+def test_every_kill_point_restores_the_state_of_the_last_step(tmp_path):
+    """Whole saves at ticks 0, 5, 10, ...: a process killed after any step comes back with
+    exactly the state and the command of that step."""
+    for last in range(23):
+        folder = tmp_path / str(last)
+        agent = _tally_run(StepStore(folder, "a", "r", every=5, every_s=1e9), range(last + 1))
+        restored = StepStore(folder, "a", "r", every=5).load(Tally())
+        assert (restored.tick, restored.agent.total) == (last, agent.total)
+        assert restored.command == Command("a", last, (agent.total % 5,))
+
+
+def test_a_torn_log_record_is_a_step_whose_command_was_never_sent(tmp_path):
+    agent = _tally_run(StepStore(tmp_path, "a", "r", every=10, every_s=1e9), range(8))
+    log_file = max(tmp_path.glob("a.*.steps"), key=lambda p: p.stat().st_mtime_ns)
+    log_file.write_bytes(log_file.read_bytes()[:-3])  # the crash came in the last append
+    restored = StepStore(tmp_path, "a", "r", every=10).load(Tally())
+    assert restored.tick == 6
+    twin = _tally_run(StepStore(tmp_path / "twin", "a", "r"), range(7))
+    assert restored.agent.total == twin.total != agent.total
+
+
+def test_a_log_that_follows_another_checkpoint_is_not_replayed(tmp_path):
+    """A crash between a whole save and the start of its log leaves the log of an earlier save
+    (or an earlier run) beside it: its records are not this checkpoint's."""
+    _tally_run(StepStore(tmp_path / "old", "a", "r", every=100, every_s=1e9), range(20))
+    store = StepStore(tmp_path, "a", "r", every=100, every_s=1e9)
+    agent = _tally_run(store, range(1))  # one whole save, at tick 0, into generation 0
+    stale = (tmp_path / "old" / "a.0.steps").read_bytes()  # ticks 1-19, after another tick 0
+    (tmp_path / "a.0.steps").write_bytes(stale)
+    restored = StepStore(tmp_path, "a", "r").load(Tally())
+    assert (restored.tick, restored.agent.total) == (0, agent.total)
+
+
+def test_a_restart_goes_on_logging_and_restores_again(tmp_path):
+    store = StepStore(tmp_path, "a", "r", every=6, every_s=1e9)
+    _tally_run(store, range(9))
+    second = StepStore(tmp_path, "a", "r", every=6, every_s=1e9)
+    restored = second.load(Tally())
+    agent = restored.agent
+    for t in range(9, 16):
+        obs = Observation("a", t, (t % 4, 0))
+        second.save(agent, obs, agent.step(obs))
+    third = StepStore(tmp_path, "a", "r").load(Tally())
+    assert (third.tick, third.agent.total) == (
+        15,
+        _tally_run(StepStore(tmp_path / "t", "a", "r"), range(16)).total,
+    )
+
+
+class Drifting(Tally):
+    """Not a function of its state and observations: a replay cannot come out the same."""
+
+    calls = 0
+
+    def step(self, obs: Observation) -> Command:
+        Drifting.calls += 1
+        return Command("a", obs.tick, (Drifting.calls % 5,))
+
+
+def test_a_replay_that_answers_otherwise_is_an_error(tmp_path):
+    store = StepStore(tmp_path, "a", "r", every=10, every_s=1e9)
+    agent = Drifting()
+    for t in range(4):
+        obs = Observation("a", t, (0, 0))
+        store.save(agent, obs, agent.step(obs))
+    with pytest.raises(ReplayError, match="through tick 1"):
+        StepStore(tmp_path, "a", "r").load(Drifting())
+
+
+def test_with_no_time_between_whole_saves_nothing_is_logged(tmp_path):
+    _tally_run(StepStore(tmp_path, "a", "r", every=100, every_s=0.0), range(5))
+    assert {p.stat().st_size for p in tmp_path.glob("a.*.steps")} == {8 + 16}  # a header only
