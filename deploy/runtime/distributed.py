@@ -35,9 +35,9 @@ def default_endpoint() -> str:
 
 def warm_kernels(sc: Scenario, progress: bool = True) -> float:
     """Build here, before anything starts, the agents that may fail to build (a plug-in planner,
-    the UAV with its policy's checkpoint), so that such a scenario fails at once, in one line;
-    the built-in planners cannot fail on a valid scenario, and a VPM planner's tables at 250x250
-    take 0.6 s to build for nothing. Without a zygote (deploy/runtime/zygote.py: VPM_ZYGOTE=0),
+    the UAV with a PPO policy, which loads its checkpoint), so that such a scenario fails at once,
+    in one line; the built-in planners and the other UAV policies cannot fail on a valid scenario,
+    and building the team for them took 0.25-0.3 s of every run's wall time for nothing. Without a zygote (deploy/runtime/zygote.py: VPM_ZYGOTE=0),
     also compile (or load from numba's cache) every kernel the processes will use: on a fresh
     install, seven processes compiling the same kernels at once on two cores took longer than
     the start-up timeout; one tick in-process walks every code path. With one, the zygote loads
@@ -46,7 +46,7 @@ def warm_kernels(sc: Scenario, progress: bool = True) -> float:
     try:
         if zygote_enabled():
             names = [ugv_name(0)] if sc.ugv.count and is_plugin(sc.ugv.planner) else []
-            names += [UAV_NAME] if sc.uav.enabled else []
+            names += [UAV_NAME] if sc.uav.enabled and sc.uav.policy == "ppo" else []
             team = build_team(sc) if names else None
             for name in names:
                 make_agent(team, name)
