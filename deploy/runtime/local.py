@@ -12,7 +12,6 @@ from pathlib import Path
 from tqdm import tqdm
 
 from comms.messages import Command, Observation, decode, encode
-from deploy.output.recorder import Recorder
 from deploy.runtime.summary import make_summary, write_summary
 from deploy.scenario.config import Scenario
 from deploy.scenario.team import build_team, make_agent, make_lockstep
@@ -31,6 +30,10 @@ def run_inprocess(
 ) -> dict:
     """Run a scenario to the end in this process; write run.rrd and summary.json to `out_dir`
     (and stream the recording to the viewer at gRPC URL `live`, if given)."""
+    # Imported here: a distributed run's supervisor imports this module but never records, and
+    # importing Rerun took 0.3-0.4 s of its start.
+    from deploy.output.recorder import Recorder
+
     t0 = time.perf_counter()
     team = build_team(sc)
     lock = make_lockstep(team)
