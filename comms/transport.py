@@ -119,6 +119,11 @@ class Receiver:
 
     def recv(self, timeout: float | None) -> tuple[str, Any] | None:
         """The next valid (key, message), waiting up to `timeout` seconds (None: forever)."""
+        got = self.recv_payload(timeout)
+        return None if got is None else (got[0], got[1])
+
+    def recv_payload(self, timeout: float | None) -> tuple[str, Any, bytes] | None:
+        """`recv`, with the bytes the message was decoded from."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             left = None if deadline is None else max(0.0, deadline - time.monotonic())
@@ -127,7 +132,7 @@ class Receiver:
                 return None
             message = self.decode(*item)
             if message is not None:
-                return item[0], message
+                return item[0], message, item[1]
 
     def decode(self, key: str, payload: bytes | None) -> Any:
         """The message in `payload`, or None after counting and logging why it is bad (None:

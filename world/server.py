@@ -114,6 +114,16 @@ class ServerStats:
         self.tick_s_last.append(seconds)
 
 
+def advance(state: tuple, commands: dict[str, Command]) -> tuple:
+    """One tick of a world's state (lockstep, stats, last report): the lockstep advanced by
+    `commands`, and its report, which counts the server's rejections too. A restarted world
+    steps its restored state again through the ticks it logged with this."""
+    lock, stats, _ = state
+    report = lock.advance(commands)
+    report = dataclasses.replace(report, rejected_bad=report.rejected_bad + stats.rejected)
+    return lock, stats, report
+
+
 class WorldServer:
     def __init__(
         self,
@@ -121,12 +131,14 @@ class WorldServer:
         session: Any,
         keys: Keys,
         params: ServerParams,
-        checkpoint: Callable[[int, tuple], None] | None = None,
+        checkpoint: Callable[[int, tuple, list[tuple[str, bytes]]], None] | None = None,
         resumed: tuple[ServerStats, TickReport | None] | None = None,
         journal: Journal | None = None,
     ) -> None:
         """`session`: an open session from comms.session (the run's router). `checkpoint(tick,
-        state)` is called after every tick, before its report goes out; `resumed` is the stats
+        state, commands)` is called after every tick, before its report goes out, with the
+        tick's commands as they came (agent, payload), which `advance` steps a restored `state`
+        again with (deploy.runtime.checkpoint.WorldStore); `resumed` is the stats
         and last report of a checkpoint `lock` was restored from, and `journal` holds the
         reports not yet acknowledged (kept on disk, deploy.runtime.checkpoint.ReportLog, for a
         world that may be restarted)."""
@@ -169,16 +181,14 @@ class WorldServer:
             started = time.perf_counter()
             if not self.stats.first_tick_at:
                 self.stats.first_tick_at = time.time()
-            commands = self._collect()
-            report = self.lock.advance(commands)
+            commands, payloads = self._collect()
             self.stats.rejected = (
                 self._rejected_before + self._commands_in.rejected + self._acks_in.rejected
             )
-            report = dataclasses.replace(
-                report, rejected_bad=report.rejected_bad + self.stats.rejected
-            )
+            state = advance((self.lock, self.stats.for_checkpoint(), None), commands)
+            report = state[2]
             if self._checkpoint is not None:
-                self._checkpoint(self.lock.tick, (self.lock, self.stats.for_checkpoint(), report))
+                self._checkpoint(self.lock.tick, state, payloads)
             self.journal.append(report)
             self._metrics_out.send(report)
             self.stats.add_tick(time.perf_counter() - started)
@@ -262,8 +272,9 @@ class WorldServer:
         self.stats.rejoined += [(n, tick) for n, up in changes if up and n in self._obs_out]
         return changes
 
-    def _collect(self) -> dict[str, Command]:
-        """This tick's commands: publish every live agent's observation, then gather answers.
+    def _collect(self) -> tuple[dict[str, Command], list[tuple[str, bytes]]]:
+        """This tick's commands, and each one's (agent, payload) in the order they came: publish
+        every live agent's observation, then gather answers.
 
         Under the `skip` fault policy an agent that is down is not waited for: its command is a
         miss. Under `wait` (the default) the simulated clock pauses for it: the world waits for
@@ -285,6 +296,7 @@ class WorldServer:
             elif wait:
                 due[name] = now + self.params.fault_timeout_s
         commands: dict[str, Command] = {}
+        payloads: list[tuple[str, bytes]] = []
         while due:
             now = time.monotonic()
             changes = self._changes(tick)
@@ -307,10 +319,10 @@ class WorldServer:
                     log.warning("no command from %s for tick %d: it stays", name, tick)
             if not due:
                 break
-            got = self._commands_in.recv(min(max(0.0, min(due.values()) - now), 0.05))
+            got = self._commands_in.recv_payload(min(max(0.0, min(due.values()) - now), 0.05))
             if got is None:
                 continue
-            key, cmd = got
+            key, cmd, payload = got
             name = self.keys.last_chunk(key)
             if cmd.tick < tick:
                 self.stats.late += 1
@@ -318,8 +330,9 @@ class WorldServer:
                 self._commands_in.reject(key, f"command for tick {cmd.tick} at tick {tick}")
             else:
                 commands[name] = cmd
+                payloads.append((name, payload))
                 due.pop(name, None)
-        return commands
+        return commands, payloads
 
     def close(self) -> None:
         self.presence.close()

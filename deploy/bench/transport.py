@@ -207,13 +207,16 @@ def _world_ticks(out: Path) -> list[float]:
     return json.loads((out / "world.json").read_text())["tick_s"]
 
 
-def checkpoint_ms(sc: Scenario, ticks: int = 30, saves: int = 200) -> dict:
-    """Milliseconds to save one checkpoint, per process kind, after `ticks` ticks of the run; for
-    the world also the report log's append (`world_report_log`: the world pays both a tick)."""
-    from comms.messages import Command as Cmd
+def checkpoint_ms(sc: Scenario, ticks: int = 30, saves: int = 320) -> dict:
+    """Milliseconds a tick's checkpoint costs, per process kind, after `ticks` ticks of the run:
+    on average over `saves` ticks (a step logged, and a whole save every FULL_EVERY), and of a
+    whole save alone (`{name}_whole`, `{name}_bytes`); for the world also the report log's append
+    (`world_report_log`: the world pays both a tick)."""
     from deploy.runtime.checkpoint import (
         CheckpointStore,
         ReportLog,
+        StepStore,
+        WorldStore,
         agent_references,
         world_references,
     )
@@ -223,27 +226,46 @@ def checkpoint_ms(sc: Scenario, ticks: int = 30, saves: int = 200) -> dict:
     lock = make_lockstep(team)
     agents = {n: make_agent(team, n) for n in team.names}
     for _ in range(ticks):
-        report = lock.advance({n: a.step(lock.observation(n)) for n, a in agents.items()})
+        commands = {n: a.step(lock.observation(n)) for n, a in agents.items()}
+        report = lock.advance(commands)
+    payloads = [(n, encode(c)) for n, c in commands.items()]
+    world_state = (lock, ServerStats(), report)
     out = {}
-    with tempfile.TemporaryDirectory(prefix="vpm-ckpt-") as tmp:
-        world = CheckpointStore(Path(tmp), "world", "bench", world_references(team, lock))
-        shared = agent_references(team)
-        cases = {"world": (world, (lock, ServerStats(), report), None)}
-        for name in ("ugv-0", "uav"):
-            if name in agents:
-                store = CheckpointStore(Path(tmp), name, "bench", shared)
-                cases[name] = (store, agents[name], Cmd(name, ticks, (0,)))
-        for name, (store, state, command) in cases.items():
-            t0 = time.perf_counter()
-            for i in range(saves):
-                store.save(state, i, command)
-            out[name] = round((time.perf_counter() - t0) / saves * 1e3, 3)
-            out[f"{name}_bytes"] = max(p.stat().st_size for p in Path(tmp).glob(f"{name}.*.ckpt"))
-        journal = ReportLog(Path(tmp) / "reports")
+
+    def timed(save) -> float:
         t0 = time.perf_counter()
         for i in range(saves):
-            journal.append(dataclasses.replace(report, tick=i + 1))
-        out["world_report_log"] = round((time.perf_counter() - t0) / saves * 1e3, 3)
+            save(i)
+        return round((time.perf_counter() - t0) / saves * 1e3, 3)
+
+    with tempfile.TemporaryDirectory(prefix="vpm-ckpt-") as tmp:
+        tmp = Path(tmp)
+        world_refs, shared = world_references(team, lock), agent_references(team)
+        world = WorldStore(tmp / "logged", "world", "bench", world_refs, every_s=1e9)
+        out["world"] = timed(lambda i: world.save(i, world_state, payloads))
+        whole = CheckpointStore(tmp / "whole", "world", "bench", world_refs)
+        out["world_whole"] = timed(lambda i: whole.save(world_state, i))
+        out["world_bytes"] = max(p.stat().st_size for p in (tmp / "whole").glob("world.*.ckpt"))
+
+        def agent_figures(name: str) -> None:
+            agent, obs = agents[name], lock.observation(name)
+            steps = StepStore(tmp / "logged", name, "bench", shared, every_s=1e9)
+            command = Command(name, ticks, (0,))
+            out[name] = timed(
+                lambda i: steps.save(agent, dataclasses.replace(obs, tick=i), command)
+            )
+            whole = CheckpointStore(tmp / "whole", name, "bench", shared)
+            out[f"{name}_whole"] = timed(lambda i: whole.save(agent, i, command))
+            files = (tmp / "whole").glob(f"{name}.*.ckpt")
+            out[f"{name}_bytes"] = max(p.stat().st_size for p in files)
+
+        for name in ("ugv-0", "uav"):
+            if name in agents:
+                agent_figures(name)
+        journal = ReportLog(tmp / "reports")
+        out["world_report_log"] = timed(
+            lambda i: journal.append(dataclasses.replace(report, tick=i + 1))
+        )
         journal.close()
     return out
 

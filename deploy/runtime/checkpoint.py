@@ -58,6 +58,7 @@ import numpy as np
 from numba.core.registry import CPUDispatcher as Dispatcher
 
 from comms.messages import BadMessage, Command, Observation, TickReport, decode, encode
+from world.server import advance
 
 log = logging.getLogger(__name__)
 
@@ -434,25 +435,27 @@ class ReportLog:
             self._out = None
 
 
-FULL_EVERY = 32  # an agent's whole state is saved every this many steps ...
+FULL_EVERY = 32  # a process's whole state is saved every this many steps ...
 FULL_S = 2.0  # ... or once this long has passed since the last (which bounds a restart's replay)
-_STEP = struct.Struct("<qI")  # a logged step: its tick, the observation's length
+_STEP = struct.Struct("<qI")  # a logged step: its tick, then the length of its first part
 
 
 class ReplayError(RuntimeError):
-    """Stepping a restored agent again through its log gave another command than it sent."""
+    """Stepping restored state again through its log gave another answer than the one sent."""
 
 
-class StepStore:
-    """An agent process's checkpoints: `save` after each step, before the command goes out;
-    `load` at start.
+class LoggedStore:
+    """A process's checkpoints as whole saves and a write-ahead log of steps: `save` after each
+    step, before anything of it goes out; `load` at start.
 
     The whole state goes to a CheckpointStore every `every` steps or `every_s` seconds; each step
-    in between appends its observation and command to the log of the generation last written,
-    `{name}.{generation}.steps` (length- and CRC-framed, like the report log). A log starts with
-    a header naming the checkpoint it follows (a random token saved in that checkpoint), written
-    after the checkpoint: a log that names another (one left by an earlier save or an earlier run)
-    holds nothing for it. A record torn by a crash ends the log; its command was never sent."""
+    in between appends a record (what the step took in, as bytes) to the log of the generation
+    last written, `{name}.{generation}.steps` (length- and CRC-framed, like the report log).
+    A log starts with a header naming the checkpoint it follows (a random token saved in that
+    checkpoint), written after the checkpoint: a log that names another (one left by an earlier
+    save or an earlier run) holds nothing for it. A record torn by a crash ends the log; nothing
+    of its step had gone out. `load` takes the newest whole state and hands it, record by
+    record, to `replay`, which steps it again."""
 
     def __init__(
         self,
@@ -473,32 +476,33 @@ class StepStore:
     def _log_path(self, generation: int) -> Path:
         return self.checkpoints.directory / f"{self.checkpoints.name}.{generation}.steps"
 
-    def save(self, agent: Any, obs: Observation, command: Command) -> None:
-        """Save the step `agent` took on `obs`, answering `command`: logged, or a whole save."""
-        now = time.monotonic()
-        if self._since + 1 >= self.every or now - self._full_at >= self.every_s:
-            self._save_full(agent, obs.tick, command)
+    def save_step(
+        self, state: Any, tick: int, record: bytes, command: Command | None = None
+    ) -> None:
+        """Save the step of `tick` that left `state` (and answered `command`): its `record`
+        appended to the log, or, when one is due, the whole state."""
+        if self._since + 1 >= self.every or time.monotonic() - self._full_at >= self.every_s:
+            self._save_full(state, tick, command)
             return
-        body = encode(obs)
-        record = _STEP.pack(obs.tick, len(body)) + body + encode(command)
-        self._log.write(_RECORD.pack(len(record), zlib.crc32(record)) + record)
-        self._log.flush()
+        self._write(_STEP.pack(tick, len(record)) + record)
         self._since += 1
 
-    def _save_full(self, agent: Any, tick: int, command: Command) -> None:
+    def _write(self, body: bytes) -> None:
+        self._log.write(_RECORD.pack(len(body), zlib.crc32(body)) + body)
+        self._log.flush()
+
+    def _save_full(self, state: Any, tick: int, command: Command | None) -> None:
         token = secrets.token_hex(8)
-        generation = self.checkpoints.save(agent, tick, command, token)
+        generation = self.checkpoints.save(state, tick, command, token)
         if self._log is not None:
             self._log.close()
         self._log = open(self._log_path(generation), "wb")  # noqa: SIM115
-        header = token.encode()
-        self._log.write(_RECORD.pack(len(header), zlib.crc32(header)) + header)
-        self._log.flush()
+        self._write(token.encode())
         self._since = 0
         self._full_at = time.monotonic()
 
-    def _logged(self, restored: Restored) -> Iterator[tuple[int, bytes, bytes]]:
-        """(tick, observation, command) of each step logged after `restored`, in order."""
+    def _logged(self, restored: Restored) -> Iterator[tuple[int, bytes]]:
+        """(tick, record) of each step logged after `restored`, in order."""
         try:
             data = self._log_path(restored.generation).read_bytes()
         except FileNotFoundError:
@@ -507,32 +511,71 @@ class StepStore:
         header = next(records, (0, b""))[1]
         if restored.token is None or header != restored.token.encode():
             return  # the log of another save: the checkpoint is the newest state
-        for _, record in records:
-            tick, size = _STEP.unpack_from(record)
-            at = _STEP.size
-            yield tick, record[at : at + size], record[at + size :]
+        for _, body in records:
+            tick, size = _STEP.unpack_from(body)
+            yield tick, body[_STEP.size : _STEP.size + size]
 
-    def load(self, fresh: Any) -> Restored | None:
+    def load_replaying(self, fresh: Any, replay: Any) -> Restored | None:
         """The state after the last step this process took in this run (None: start fresh);
-        `fresh` is a newly built agent (see CheckpointStore.load)."""
+        `fresh` is newly built (see CheckpointStore.load), and `replay(state, tick, record)`
+        steps restored state again, returning it and the command it answered (or None)."""
         restored = self.checkpoints.load(fresh)
         if restored is None:
             return None
-        agent, tick, command = restored.agent, restored.tick, restored.command
+        state, tick, command = restored.agent, restored.tick, restored.command
         replayed = 0
-        for logged_tick, obs, answer in self._logged(restored):
-            command = agent.step(decode(obs, Observation))
-            if encode(command) != answer:
-                raise ReplayError(
-                    f"{self.checkpoints.name} stepped again through tick {logged_tick} answers "
-                    "otherwise than it did: the agent's step is not a function of its state and "
-                    "observation"
-                )
+        for logged_tick, record in self._logged(restored):
+            state, command = replay(state, logged_tick, record)
             tick = logged_tick
             replayed += 1
         if replayed:
-            log.info("stepped %d logged observations again, to tick %d", replayed, tick)
+            log.info("stepped %d logged ticks again, to tick %d", replayed, tick)
         # A whole save now, into the other generation: the log starts afresh after it, and the
         # generation just loaded (with its log) stays as it is until the save after that.
-        self._save_full(agent, tick, command)
-        return Restored(agent, tick, command)
+        self._save_full(state, tick, command)
+        return Restored(state, tick, command)
+
+
+class StepStore(LoggedStore):
+    """An agent's checkpoints: each step's observation and command logged, the whole agent
+    every FULL_EVERY steps. A restart steps the restored agent again through the logged
+    observations; an agent's step is a function of its state and observation, so it arrives at
+    exactly the state and command it had, and a command that comes out otherwise raises."""
+
+    def save(self, agent: Any, obs: Observation, command: Command) -> None:
+        body = encode(obs)
+        record = struct.pack("<I", len(body)) + body + encode(command)
+        self.save_step(agent, obs.tick, record, command)
+
+    def load(self, fresh: Any) -> Restored | None:
+        return self.load_replaying(fresh, self._replay)
+
+    def _replay(self, agent: Any, tick: int, record: bytes) -> tuple[Any, Command]:
+        (size,) = struct.unpack_from("<I", record)
+        obs, answer = record[4 : 4 + size], record[4 + size :]
+        command = agent.step(decode(obs, Observation))
+        if encode(command) != answer:
+            raise ReplayError(
+                f"{self.checkpoints.name} stepped again through tick {tick} answers otherwise "
+                "than it did: the agent's step is not a function of its state and observation"
+            )
+        return agent, command
+
+
+class WorldStore(LoggedStore):
+    """The world's checkpoints: each tick's commands (the bytes as they came) and the server's
+    counters logged, the whole lockstep every FULL_EVERY ticks; the state saved is world.server's
+    (lockstep, stats, report). A restart advances the restored lockstep again through the logged
+    commands (world.server.advance), which is deterministic."""
+
+    def save(self, tick: int, state: tuple, commands: list[tuple[str, bytes]]) -> None:
+        self.save_step(state, tick, pickle.dumps((commands, state[1]), protocol=5))
+
+    def load(self, fresh: Any) -> Restored | None:
+        return self.load_replaying(fresh, self._replay)
+
+    @staticmethod
+    def _replay(state: tuple, tick: int, record: bytes) -> tuple[tuple, None]:
+        payloads, stats = pickle.loads(record)
+        commands = {name: decode(payload, Command) for name, payload in payloads}
+        return advance((state[0], stats, None), commands), None

@@ -16,8 +16,8 @@ from comms.transport import SpecServer
 from deploy.runtime.certs import read_names
 from deploy.runtime.checkpoint import (
     CHECKPOINTS_DIR,
-    CheckpointStore,
     ReportLog,
+    WorldStore,
     world_references,
 )
 from deploy.runtime.child import (
@@ -51,9 +51,9 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
     if team is None or team.scenario != sc:
         team = build_team(sc)
     lock = make_lockstep(team)
-    # After every tick the lockstep is saved (the map and its table are references, not copies);
-    # a restarted world goes on from the last good one.
-    store = CheckpointStore(
+    # After every tick the lockstep is saved, whole or as the tick's commands logged (the map and
+    # its table are references, not copies); a restarted world goes on from the last good one.
+    store = WorldStore(
         args.out / CHECKPOINTS_DIR, "world", args.instance, world_references(team, lock)
     )
     resumed = None
@@ -79,8 +79,7 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
     spec = build_spec(sc, args.run, args.instance)
     with session:
         specs = SpecServer(session, keys, spec)
-        save = lambda tick, state: store.save(state, tick)  # noqa: E731
-        server = WorldServer(lock, session, keys, params, save, resumed, journal)
+        server = WorldServer(lock, session, keys, params, store.save, resumed, journal)
         (args.out / READY_FILE).write_text(args.endpoint + "\n")
         log.info("up: listening on %s; run spec %s", args.endpoint, spec.digest)
         try:

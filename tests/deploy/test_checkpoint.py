@@ -14,11 +14,13 @@ from deploy.runtime.checkpoint import (
     CheckpointStore,
     ReplayError,
     StepStore,
+    WorldStore,
     agent_references,
     world_references,
 )
 from deploy.scenario.config import load_scenario
 from deploy.scenario.team import build_team, make_agent, make_lockstep
+from world.server import ServerStats, advance
 
 
 def _team(*sets: str):
@@ -73,7 +75,7 @@ def test_a_restored_agent_steps_exactly_as_the_original(
     restored = StepStore(tmp_path, name, "run-1", _shared(team2), every=every).load(fresh)
     assert restored is not None and restored.tick == 24
     assert restored.command == commands[name]
-    assert ("stepped 3 logged observations again" in caplog.text) == (every == 7)
+    assert ("stepped 3 logged ticks again" in caplog.text) == (every == 7)
     # The original goes on; a replay of the same team from the start, with the restored agent
     # swapped in at tick 25, must give the same commands.
     later = _drive(agents, lock, range(10))
@@ -415,3 +417,29 @@ def test_a_replay_that_answers_otherwise_is_an_error(tmp_path):
 def test_with_no_time_between_whole_saves_nothing_is_logged(tmp_path):
     _tally_run(StepStore(tmp_path, "a", "r", every=100, every_s=0.0), range(5))
     assert {p.stat().st_size for p in tmp_path.glob("a.*.steps")} == {8 + 16}  # a header only
+
+
+def test_a_restored_world_advances_again_through_its_logged_commands(tmp_path, caplog):
+    """Whole saves after ticks 1, 6 and 11; ticks 12 and 13 come back from their commands."""
+    team = _team()
+    lock = make_lockstep(team)
+    agents = {n: make_agent(team, n) for n in team.names}
+    store = WorldStore(tmp_path, "world", "run-1", world_references(team, lock), 5, 1e9)
+    stats = ServerStats()
+    for t in range(13):
+        commands = {n: a.step(lock.observation(n)) for n, a in agents.items()}
+        stats.rejected = t  # the server's counters move too
+        state = advance((lock, stats.for_checkpoint(), None), commands)
+        store.save(lock.tick, state, [(n, encode(c)) for n, c in commands.items()])
+    team2 = _team()
+    fresh = make_lockstep(team2)
+    caplog.set_level(logging.INFO)
+    restored = WorldStore(tmp_path, "world", "run-1", world_references(team2, fresh)).load(fresh)
+    twin, twin_stats, twin_report = restored.agent
+    assert "stepped 2 logged ticks again, to tick 13" in caplog.text
+    assert restored.tick == twin.tick == 13 and twin_stats.rejected == 12
+    assert encode(twin_report) == encode(state[2])
+    for _ in range(10):
+        commands = {n: a.step(lock.observation(n)) for n, a in agents.items()}
+        assert all(encode(lock.observation(n)) == encode(twin.observation(n)) for n in agents)
+        assert encode(lock.advance(commands)) == encode(twin.advance(commands))
