@@ -115,6 +115,10 @@ def make_config(
         conf.insert_json5("connect/timeout_ms", json.dumps(connect_timeout_ms))
         retry = {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 2}
         conf.insert_json5("connect/retry", json.dumps(RETRY if mode == "router" else retry))
+    if mode != "client":
+        # How long open() waits for scouting to find other nodes (500 ms by default): with
+        # scouting off there are none to find, and it was a third of a run's start-up.
+        conf.insert_json5("scouting/delay", "0")
     if mode == "router":
         conf.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
         conf.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVE))

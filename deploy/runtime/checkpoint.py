@@ -1,15 +1,16 @@
-"""Checkpoints: an agent's state, so a restarted process resumes exactly at the step it last took;
-and the world's lockstep after every tick, before that tick's report and the next observations go
-out.
+"""Checkpoints: an agent's state and the world's, so a restarted process resumes exactly at the
+step it last took, before anything of a step goes out (an agent's command; the world's report and
+next observations).
 
-An agent (StepStore) saves its whole state every FULL_EVERY steps or FULL_S seconds, whichever
-comes first, and in between appends each step's observation and command to a write-ahead log, before
-the command goes out. A restart loads the newest whole state and steps the agent again through the
-observations logged after it: a step is a deterministic function of the state and the observation,
-so this arrives at exactly the state and the command the agent had (a replayed command that differs
-from the logged one is an error, not a guess). A log append costs a few microseconds where a whole
-save of a UGV costs 0.3 ms on paper-ugv and 1.2 ms at 40 UGVs on 250x250, five to seven times its
-step.
+Both keep a whole save every FULL_EVERY steps or FULL_S seconds, whichever comes first, and in
+between a write-ahead log of what each step took in (LoggedStore): an agent (StepStore) logs its
+observation and the command it answered, the world (WorldStore) the commands of the tick as they
+came and its counters. A restart loads the newest whole save and steps it again through what was
+logged after it. A step is a deterministic function of the state and what it took in, so this
+arrives at exactly the state the process had (an agent whose replayed command differs from the
+logged one raises: it is an error, not a guess). On paper-ugv a logged step costs 0.04 ms where a
+whole save costs 0.26 ms for a UGV (five times its step) and 0.36 ms for the world; at 40 UGVs on
+250x250 a UGV's whole save is 1.2 ms.
 
 A checkpoint is the agent object pickled, except for read-only knowledge that a fresh build of the
 same agent already holds (the map, its visibility table, a trained policy's weights): those are
