@@ -4,6 +4,7 @@ telemetry and logs them, nothing more. The default blueprint is in deploy/output
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from collections.abc import Sequence
@@ -19,6 +20,8 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 import rerun as rr  # noqa: E402  (after the analytics opt-out)
 
 from deploy.output.layout import blueprint  # noqa: E402
+
+log = logging.getLogger(__name__)
 
 UGV_COLOUR = (40, 90, 255)
 UAV_COLOUR = (255, 200, 0)
@@ -47,6 +50,7 @@ TRAIL_TICKS = 50  # the default of record.trail_ticks
 # part of a small run's recording cost. A live viewer's plots are at most this far behind.
 SERIES_BATCH = 64
 SERIES_S = 0.5
+CLOSE_FLUSH_S = 10.0  # how long closing waits for the sinks to take what was logged
 
 
 def latency_image(latency_q: np.ndarray, occupancy: np.ndarray) -> np.ndarray:
@@ -351,4 +355,11 @@ class Recorder:
 
     def close(self) -> None:
         self.flush()
+        # Wait until what was logged is in the files and with the viewer: the coordinator ends
+        # without the interpreter's teardown (deploy.runtime.child.exit_now). A viewer that is
+        # gone is not waited for long.
+        try:
+            self.rec.flush(timeout_sec=CLOSE_FLUSH_S)
+        except Exception as e:  # rerun raises on the timeout
+            log.warning("the recording was not flushed within %g s: %s", CLOSE_FLUSH_S, e)
         self.rec.disconnect()

@@ -132,3 +132,15 @@ def run_main(main: Callable[..., int], name: str, *args: Any, **kwargs: Any) -> 
     finally:
         Path(folder).mkdir(parents=True, exist_ok=True)
         profile.dump_stats(str(Path(folder) / f"{name}-{os.getpid()}.prof"))
+
+
+def exit_now(rc: int) -> None:
+    """End this process with `rc` once its logs and output are flushed, without the interpreter's
+    teardown: collecting a heap of numba kernels, Rerun and a built team took the zygote 0.27 s
+    and the coordinator about 0.2 s at the end of every run, each waited for by its supervisor.
+    For a process whose work is done and written (files closed, sessions closed)."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(rc)

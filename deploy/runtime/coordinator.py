@@ -44,6 +44,7 @@ from deploy.runtime.child import (
     add_child_arguments,
     agent_names,
     credentials,
+    exit_now,
     read_scenario,
     run_main,
     start_child,
@@ -432,4 +433,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(run_main(main, "coordinator"))
+    exit_now(run_main(main, "coordinator"))

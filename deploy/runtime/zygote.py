@@ -32,7 +32,7 @@ import time
 import traceback
 from pathlib import Path
 
-from deploy.runtime.child import cpu_state, log_tail, run_main
+from deploy.runtime.child import cpu_state, exit_now, log_tail, run_main
 
 ZYGOTE_ENV = "VPM_ZYGOTE"  # "0": start every process plainly, without a zygote
 READY_TIMEOUT_S = 180.0
@@ -309,4 +309,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())
