@@ -12,7 +12,7 @@ from agents.process import run_agent
 from comms.keys import Keys
 from comms.session import open_client
 from comms.transport import AgentLink
-from deploy.runtime.checkpoint import StepStore, agent_references
+from deploy.runtime.checkpoint import FULL_EVERY, StepStore, agent_references
 from deploy.runtime.child import (
     CONNECT_TIMEOUT_MS,
     add_child_arguments,
@@ -43,7 +43,10 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
     agent = make_agent(team, args.name)
     store, resume = None, None
     if args.checkpoints is not None:
-        store = StepStore(args.checkpoints, args.name, args.instance, agent_references(team))
+        # A plug-in whose step is not a function of its state and observation (see README, Your
+        # own planner) asks to be saved whole every step, since its log could not be replayed.
+        every = getattr(agent, "checkpoint_every", FULL_EVERY)
+        store = StepStore(args.checkpoints, args.name, args.instance, agent_references(team), every)
         restored = store.load(agent)
         if restored is not None:
             agent, resume = restored.agent, (restored.tick, restored.command)

@@ -14,8 +14,8 @@ whole save costs 0.26 ms for a UGV (five times its step) and 0.36 ms for the wor
 
 A checkpoint is the agent object pickled, except for read-only knowledge that a fresh build of the
 same agent already holds (the map, its visibility table, a trained policy's weights): those are
-written as references and re-attached from the fresh agent on load, which keeps a checkpoint of a
-VPM UGV at about 25 KB. What is read-only: the team's map objects, and the attribute paths an agent
+written as references and re-attached from the fresh agent on load, which keeps a whole save of a
+VPM UGV at about 40 KB on paper-ugv. What is read-only: the team's map objects, and the attribute paths an agent
 class lists in `checkpoint_static` (e.g. `("pm",)`). A plug-in that lists none is pickled whole,
 which is correct and only slower.
 
@@ -25,7 +25,7 @@ generation is used. A checkpoint records the run's instance id: one left by an e
 same folder is never taken for this run's.
 
 A large array (at least BASE_MIN_BYTES, such as a UGV's latency belief at 250x250, 430 KB) is
-not pickled whole each tick: it is written once into a base file, under a name never used before
+not pickled whole in each save: it is written once into a base file, under a name never used before
 that holds the content's CRC-32, and each checkpoint holds only the reference and the items that
 differ from it (compared bit for bit, so a -0.0 or a NaN comes back exactly). When they come to
 more than 1/BASE_DIFF_MAX of the array, a new base is written. A base is written whole under a
@@ -50,7 +50,7 @@ import secrets
 import struct
 import time
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -254,11 +254,13 @@ class Restored:
     tick: int  # the last tick the agent stepped
     command: Command | None  # what it answered then (sent again if the world asks again)
     generation: int = 0  # the file it came from
-    token: str | None = None  # what the save was given: a StepStore's name for its log
+    token: str | None = None  # what the save was given: a LoggedStore's name for its log
+    serial: int = 0  # this store's saves counted: of two at the same tick, the later one
 
 
 class CheckpointStore:
-    """The checkpoints of one agent process: `save` after each step, `load` at start."""
+    """One process's whole saves, in two generations: `save` writes the state, `load` (at start)
+    reads the newest good one. A LoggedStore decides when to save whole and logs the rest."""
 
     def __init__(self, directory: Path, name: str, instance: str, team_objects: tuple = ()) -> None:
         self.directory = Path(directory)
@@ -267,6 +269,7 @@ class CheckpointStore:
         self.team_objects = team_objects
         self._refs: dict[int, str] | None = None
         self._generation = 0
+        self._serial = 0
         self._files: list = [None, None]
         self.directory.mkdir(parents=True, exist_ok=True)
         self._bases = _Bases(self.directory, name)
@@ -285,7 +288,10 @@ class CheckpointStore:
         buf = io.BytesIO()
         answer = None if command is None else encode(command)
         pickler = _Pickler(buf, self._refs, self._bases)
-        pickler.dump((self.instance, tick, answer, agent, token))
+        # Two saves may hold the same tick (a restart saves what it loaded again): the serial,
+        # counted across restarts, says which is the later.
+        self._serial += 1
+        pickler.dump((self.instance, tick, self._serial, answer, agent, token))
         body = buf.getvalue()
         data = MAGIC + hashlib.sha256(body).digest() + body
         # Overwritten in place, no rename: a write torn by a crash fails its checksum, and the
@@ -308,6 +314,9 @@ class CheckpointStore:
         except FileNotFoundError:
             return None
         body = data[HEADER:]
+        if data[: len(MAGIC) - 1] == MAGIC[:-1] and data[: len(MAGIC)] != MAGIC:
+            log.warning("checkpoint %s is of another version of vpm: not used", path)
+            return None
         if (
             data[: len(MAGIC)] != MAGIC
             or hashlib.sha256(body).digest() != data[len(MAGIC) : HEADER]
@@ -316,7 +325,7 @@ class CheckpointStore:
             return None
         unpickler = _Unpickler(io.BytesIO(body), fresh, self.team_objects, self._bases)
         try:
-            instance, tick, command, agent, token = unpickler.load()
+            instance, tick, serial, command, agent, token = unpickler.load()
         except Exception as e:  # a checkpoint of another version of the code, a lost base
             log.warning("checkpoint %s cannot be loaded (%s): not used", path, e)
             return None
@@ -324,7 +333,7 @@ class CheckpointStore:
             return None  # an earlier run's
         self._bases_of[path] = unpickler.newest
         answer = None if command is None else decode(command, Command)
-        return Restored(agent, tick, answer, generation, token)
+        return Restored(agent, tick, answer, generation, token, serial)
 
     def load(self, fresh: Any) -> Restored | None:
         """The newest usable checkpoint of this run (None: start fresh); `fresh` is a newly built
@@ -332,8 +341,9 @@ class CheckpointStore:
         found = [r for g in (0, 1) if (r := self._read(g, fresh)) is not None]
         if not found:
             return None
-        best = max(found, key=lambda r: r.tick)
+        best = max(found, key=lambda r: (r.tick, r.serial))
         generation = best.generation
+        self._serial = best.serial
         # The next save overwrites the other generation, never the one just loaded, and diffs
         # its arrays against the bases the loaded one refers to.
         self._bases.newest = self._bases_of[self._path(generation)]
@@ -438,7 +448,7 @@ class ReportLog:
 
 FULL_EVERY = 32  # a process's whole state is saved every this many steps ...
 FULL_S = 2.0  # ... or once this long has passed since the last (which bounds a restart's replay)
-_STEP = struct.Struct("<qI")  # a logged step: its tick, then the length of its first part
+_STEP = struct.Struct("<q")  # a logged step's tick, before its record
 
 
 class ReplayError(RuntimeError):
@@ -485,7 +495,7 @@ class LoggedStore:
         if self._since + 1 >= self.every or time.monotonic() - self._full_at >= self.every_s:
             self._save_full(state, tick, command)
             return
-        self._write(_STEP.pack(tick, len(record)) + record)
+        self._write(_STEP.pack(tick) + record)
         self._since += 1
 
     def _write(self, body: bytes) -> None:
@@ -513,10 +523,12 @@ class LoggedStore:
         if restored.token is None or header != restored.token.encode():
             return  # the log of another save: the checkpoint is the newest state
         for _, body in records:
-            tick, size = _STEP.unpack_from(body)
-            yield tick, body[_STEP.size : _STEP.size + size]
+            (tick,) = _STEP.unpack_from(body)
+            yield tick, body[_STEP.size :]
 
-    def load_replaying(self, fresh: Any, replay: Any) -> Restored | None:
+    def load_replaying(
+        self, fresh: Any, replay: Callable[[Any, int, bytes], tuple[Any, Command | None]]
+    ) -> Restored | None:
         """The state after the last step this process took in this run (None: start fresh);
         `fresh` is newly built (see CheckpointStore.load), and `replay(state, tick, record)`
         steps restored state again, returning it and the command it answered (or None)."""
@@ -579,4 +591,7 @@ class WorldStore(LoggedStore):
     def _replay(state: tuple, tick: int, record: bytes) -> tuple[tuple, None]:
         payloads, stats = pickle.loads(record)
         commands = {name: decode(payload, Command) for name, payload in payloads}
-        return advance((state[0], stats, None), commands), None
+        state = advance((state[0], stats, None), commands)
+        if state[0].tick != tick:
+            raise ReplayError(f"the world stepped again to tick {state[0].tick}, not {tick}")
+        return state, None

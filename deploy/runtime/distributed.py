@@ -37,11 +37,12 @@ def warm_kernels(sc: Scenario, progress: bool = True) -> float:
     """Build here, before anything starts, the agents that may fail to build (a plug-in planner,
     the UAV with a PPO policy, which loads its checkpoint), so that such a scenario fails at once,
     in one line; the built-in planners and the other UAV policies cannot fail on a valid scenario,
-    and building the team for them took 0.25-0.3 s of every run's wall time for nothing. Without a zygote (deploy/runtime/zygote.py: VPM_ZYGOTE=0),
-    also compile (or load from numba's cache) every kernel the processes will use: on a fresh
-    install, seven processes compiling the same kernels at once on two cores took longer than
-    the start-up timeout; one tick in-process walks every code path. With one, the zygote loads
-    them once for its children. Returns the seconds it took."""
+    and building the team for them took 0.25-0.3 s of every run's wall time for nothing. Without
+    a zygote (deploy/runtime/zygote.py: VPM_ZYGOTE=0), also compile (or load from numba's cache)
+    every kernel the processes will use: on a fresh install, seven processes compiling the same
+    kernels at once on two cores took longer than the start-up timeout; one tick in-process walks
+    every code path. With one, the zygote loads them once for its children. Returns the seconds
+    it took."""
     t0 = time.perf_counter()
     try:
         if zygote_enabled():

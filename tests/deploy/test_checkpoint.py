@@ -443,3 +443,25 @@ def test_a_restored_world_advances_again_through_its_logged_commands(tmp_path, c
         commands = {n: a.step(lock.observation(n)) for n, a in agents.items()}
         assert all(encode(lock.observation(n)) == encode(twin.observation(n)) for n in agents)
         assert encode(lock.advance(commands)) == encode(twin.advance(commands))
+
+
+def test_two_restarts_in_a_row_go_on_from_the_later_of_two_saves_at_one_tick(tmp_path):
+    """A restart saves what it loaded again, into the other generation, at the same tick: the
+    next restart must take that save (whose log has the steps since), not the first."""
+    _tally_run(StepStore(tmp_path, "a", "r", every=5, every_s=1e9), range(1))
+    second = StepStore(tmp_path, "a", "r", every=5, every_s=1e9)
+    restored = second.load(Tally())  # tick 0, saved again
+    agent = restored.agent
+    for t in range(1, 4):
+        obs = Observation("a", t, (t % 4, 0))
+        second.save(agent, obs, agent.step(obs))
+    third = StepStore(tmp_path, "a", "r").load(Tally())
+    assert (third.tick, third.agent.total) == (3, agent.total)
+
+
+def test_a_checkpoint_of_another_version_is_said_to_be_so(tmp_path, caplog):
+    _tally_run(StepStore(tmp_path, "a", "r"), range(1))
+    for path in tmp_path.glob("a.*.ckpt"):
+        path.write_bytes(b"VPMCKPT1" + path.read_bytes()[8:])
+    assert StepStore(tmp_path, "a", "r").load(Tally()) is None
+    assert "of another version of vpm" in caplog.text
