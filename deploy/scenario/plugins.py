@@ -5,6 +5,11 @@ returning an agent (`name`, `step(observation) -> command`, `telemetry()`); a cl
 `__init__` takes those two arguments is one. It is imported by name in every process that runs
 an agent, so it must be importable there too: an installed package, or a module or package in the
 working directory (distributed runs start their processes in the directory `vpm` was started in).
+
+A restarted agent process is stepped again through the observations logged since its last whole
+save (deploy.runtime.checkpoint.StepStore), so `step` must be a function of the agent's state and
+the observation, and `telemetry()` must leave the state alone; an agent that cannot promise it
+sets the class attribute `checkpoint_every = 1` and is saved whole after every step.
 """
 
 from __future__ import annotations
