@@ -40,9 +40,10 @@ _STEPS = ((-1, 0), (1, 0), (0, 1), (0, -1))
 def horizon_tables(l0: np.ndarray, tq: int, rate: float, l_max: float) -> np.ndarray:
     """prefix[c, k]: cell c's summed latency over ticks 1..k if unseen, from l0[c], tick by tick
     as latency grows. Rows are independent: the same for any number of threads."""
-    prefix = np.zeros((l0.shape[0], tq + 1))
+    prefix = np.empty((l0.shape[0], tq + 1))  # every item is written: no zeroing pass first
     for c in prange(l0.shape[0]):
         v, total = l0[c], 0.0
+        prefix[c, 0] = 0.0
         for k in range(1, tq + 1):
             v = min(l_max, v + rate)
             total += v
