@@ -2,10 +2,10 @@
 step it last took, before anything of a step goes out (an agent's command; the world's report and
 next observations).
 
-Both keep a whole save every FULL_EVERY steps or FULL_S seconds, whichever comes first, and in
-between a write-ahead log of what each step took in (LoggedStore): an agent (StepStore) logs its
-observation and the command it answered, the world (WorldStore) the commands of the tick as they
-came and its counters. A restart loads the newest whole save and steps it again through what was
+Both keep a whole save every FULL_EVERY steps or FULL_S seconds of the process's CPU, whichever
+comes first, and in between a write-ahead log of what each step took in (LoggedStore): an agent
+(StepStore) logs its observation and the command it answered, the world (WorldStore) the commands
+of the tick as they came and its counters. A restart loads the newest whole save and steps it again through what was
 logged after it. A step is a deterministic function of the state and what it took in, so this
 arrives at exactly the state the process had (an agent whose replayed command differs from the
 logged one raises: it is an error, not a guess). On paper-ugv a logged step costs 0.04 ms where a
@@ -447,7 +447,10 @@ class ReportLog:
 
 
 FULL_EVERY = 32  # a process's whole state is saved every this many steps ...
-FULL_S = 2.0  # ... or once this long has passed since the last (which bounds a restart's replay)
+# ... or once the process has spent this much CPU since the last, which bounds what a restart
+# replays. CPU, not wall time: at 40 UGVs on 2 cores a round start takes 2 s of wall time but 0.1 s
+# of an agent's CPU, and a wall-time bound made a whole save of every agent after every round.
+FULL_S = 2.0
 _STEP = struct.Struct("<q")  # a logged step's tick, before its record
 
 
@@ -459,7 +462,8 @@ class LoggedStore:
     """A process's checkpoints as whole saves and a write-ahead log of steps: `save` after each
     step, before anything of it goes out; `load` at start.
 
-    The whole state goes to a CheckpointStore every `every` steps or `every_s` seconds; each step
+    The whole state goes to a CheckpointStore every `every` steps or `every_s` seconds of CPU
+    (time.process_time: every thread of the process); each step
     in between appends a record (what the step took in, as bytes) to the log of the generation
     last written, `{name}.{generation}.steps` (length- and CRC-framed, like the report log).
     A log starts with a header naming the checkpoint it follows (a random token saved in that
@@ -492,7 +496,7 @@ class LoggedStore:
     ) -> None:
         """Save the step of `tick` that left `state` (and answered `command`): its `record`
         appended to the log, or, when one is due, the whole state."""
-        if self._since + 1 >= self.every or time.monotonic() - self._full_at >= self.every_s:
+        if self._since + 1 >= self.every or time.process_time() - self._full_at >= self.every_s:
             self._save_full(state, tick, command)
             return
         self._write(_STEP.pack(tick) + record)
@@ -510,7 +514,7 @@ class LoggedStore:
         self._log = open(self._log_path(generation), "wb")  # noqa: SIM115
         self._write(token.encode())
         self._since = 0
-        self._full_at = time.monotonic()
+        self._full_at = time.process_time()
 
     def _logged(self, restored: Restored) -> Iterator[tuple[int, bytes]]:
         """(tick, record) of each step logged after `restored`, in order."""
