@@ -114,14 +114,12 @@ class ServerStats:
         self.tick_s_last.append(seconds)
 
 
-def advance(state: tuple, commands: dict[str, Command]) -> tuple:
-    """One tick of a world's state (lockstep, stats, last report): the lockstep advanced by
-    `commands`, and its report, which counts the server's rejections too. A restarted world
-    steps its restored state again through the ticks it logged with this."""
-    lock, stats, _ = state
+def advance(lock: Lockstep, commands: dict[str, Command], rejected: int) -> TickReport:
+    """One tick of the world: `lock` advanced by `commands`; its report counts the server's
+    `rejected` payloads too. A restarted world steps its restored lockstep again through the
+    ticks it logged with this."""
     report = lock.advance(commands)
-    report = dataclasses.replace(report, rejected_bad=report.rejected_bad + stats.rejected)
-    return lock, stats, report
+    return dataclasses.replace(report, rejected_bad=report.rejected_bad + rejected)
 
 
 class WorldServer:
@@ -137,7 +135,7 @@ class WorldServer:
     ) -> None:
         """`session`: an open session from comms.session (the run's router). `checkpoint(tick,
         state, commands)` is called after every tick, before its report goes out, with the
-        tick's commands as they came (agent, payload), which `advance` steps a restored `state`
+        tick's commands as they came (agent, payload), which `advance` steps a restored lockstep
         again with (deploy.runtime.checkpoint.WorldStore); `resumed` is the stats
         and last report of a checkpoint `lock` was restored from, and `journal` holds the
         reports not yet acknowledged (kept on disk, deploy.runtime.checkpoint.ReportLog, for a
@@ -185,9 +183,9 @@ class WorldServer:
             self.stats.rejected = (
                 self._rejected_before + self._commands_in.rejected + self._acks_in.rejected
             )
-            state = advance((self.lock, self.stats.for_checkpoint(), None), commands)
-            report = state[2]
+            report = advance(self.lock, commands, self.stats.rejected)
             if self._checkpoint is not None:
+                state = (self.lock, self.stats.for_checkpoint(), report)
                 self._checkpoint(self.lock.tick, state, payloads)
             self.journal.append(report)
             self._metrics_out.send(report)

@@ -593,9 +593,10 @@ class WorldStore(LoggedStore):
 
     @staticmethod
     def _replay(state: tuple, tick: int, record: bytes) -> tuple[tuple, None]:
+        lock = state[0]
         payloads, stats = pickle.loads(record)
         commands = {name: decode(payload, Command) for name, payload in payloads}
-        state = advance((state[0], stats, None), commands)
-        if state[0].tick != tick:
-            raise ReplayError(f"the world stepped again to tick {state[0].tick}, not {tick}")
-        return state, None
+        report = advance(lock, commands, stats.rejected)
+        if lock.tick != tick:
+            raise ReplayError(f"the world stepped again to tick {lock.tick}, not {tick}")
+        return (lock, stats, report), None

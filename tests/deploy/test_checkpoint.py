@@ -429,7 +429,7 @@ def test_a_restored_world_advances_again_through_its_logged_commands(tmp_path, c
     for t in range(13):
         commands = {n: a.step(lock.observation(n)) for n, a in agents.items()}
         stats.rejected = t  # the server's counters move too
-        state = advance((lock, stats.for_checkpoint(), None), commands)
+        state = (lock, stats.for_checkpoint(), advance(lock, commands, stats.rejected))
         store.save(lock.tick, state, [(n, encode(c)) for n, c in commands.items()])
     team2 = _team()
     fresh = make_lockstep(team2)
