@@ -5,19 +5,19 @@ next observations).
 Both keep a whole save every FULL_EVERY steps or FULL_S seconds of the process's CPU, whichever
 comes first, and in between a write-ahead log of what each step took in (LoggedStore): an agent
 (StepStore) logs its observation and the command it answered, the world (WorldStore) the commands
-of the tick as they came and its counters. A restart loads the newest whole save and steps it again through what was
-logged after it. A step is a deterministic function of the state and what it took in, so this
-arrives at exactly the state the process had (an agent whose replayed command differs from the
-logged one raises: it is an error, not a guess). On paper-ugv a logged step costs 0.04 ms where a
-whole save costs 0.26 ms for a UGV (five times its step) and 0.36 ms for the world; at 40 UGVs on
-250x250 a UGV's whole save is 1.2 ms.
+of the tick as they came and its counters. A restart loads the newest whole save and steps it
+again through what was logged after it. A step is a deterministic function of the state and what
+it took in, so this arrives at exactly the state the process had (an agent whose replayed command
+differs from the logged one raises: it is an error, not a guess). On paper-ugv a logged step
+costs 0.04 ms where a whole save costs 0.26 ms for a UGV (five times its step) and 0.36 ms for the
+world; at 40 UGVs on 250x250 a UGV's whole save is 1.2 ms.
 
 A checkpoint is the agent object pickled, except for read-only knowledge that a fresh build of the
 same agent already holds (the map, its visibility table, a trained policy's weights): those are
 written as references and re-attached from the fresh agent on load, which keeps a whole save of a
-VPM UGV at about 40 KB on paper-ugv. What is read-only: the team's map objects, and the attribute paths an agent
-class lists in `checkpoint_static` (e.g. `("pm",)`). A plug-in that lists none is pickled whole,
-which is correct and only slower.
+VPM UGV at about 40 KB on paper-ugv. What is read-only: the team's map objects, and the attribute
+paths an agent class lists in `checkpoint_static` (e.g. `("pm",)`). A plug-in that lists none is
+pickled whole, which is correct and only slower.
 
 Files are written in two alternating generations, each with a SHA-256 of its content, so no write
 needs to be atomic: a checkpoint torn by a crash, or damaged later, is detected and the other
@@ -355,6 +355,11 @@ REPORTS_MAX_BYTES = 1 << 24
 _RECORD = struct.Struct("<II")  # payload length, CRC-32 of the payload
 
 
+def _framed(body: bytes) -> bytes:
+    """`body` as a record of an append-only log (the report log, a step log): see _records."""
+    return _RECORD.pack(len(body), zlib.crc32(body)) + body
+
+
 def _records(data: bytes) -> Iterator[tuple[int, bytes]]:
     """(end offset, body) of each whole record of a report log, in order, up to a torn one."""
     at = 0
@@ -418,7 +423,7 @@ class ReportLog:
             self._out = open(path, "ab")  # noqa: SIM115
             self._files.append((report.tick, report.tick, path))
         body = encode(report)
-        self._out.write(_RECORD.pack(len(body), zlib.crc32(body)) + body)
+        self._out.write(_framed(body))
         self._out.flush()
         first, _, path = self._files[-1]
         self._files[-1] = (first, report.tick, path)
@@ -452,6 +457,7 @@ FULL_EVERY = 32  # a process's whole state is saved every this many steps ...
 # of an agent's CPU, and a wall-time bound made a whole save of every agent after every round.
 FULL_S = 2.0
 _STEP = struct.Struct("<q")  # a logged step's tick, before its record
+_OBS_SIZE = struct.Struct("<I")  # in an agent's record: the observation's length, before it
 
 
 class ReplayError(RuntimeError):
@@ -459,13 +465,13 @@ class ReplayError(RuntimeError):
 
 
 class LoggedStore:
-    """A process's checkpoints as whole saves and a write-ahead log of steps: `save` after each
-    step, before anything of it goes out; `load` at start.
+    """A process's checkpoints as whole saves and a write-ahead log of steps: `save_step` after
+    each step, before anything of it goes out; `load_replaying` at start.
 
     The whole state goes to a CheckpointStore every `every` steps or `every_s` seconds of CPU
-    (time.process_time: every thread of the process); each step
-    in between appends a record (what the step took in, as bytes) to the log of the generation
-    last written, `{name}.{generation}.steps` (length- and CRC-framed, like the report log).
+    (time.process_time: every thread of the process); each step in between appends a record (what
+    the step took in, as bytes) to the log of the generation last written,
+    `{name}.{generation}.steps` (length- and CRC-framed, like the report log).
     A log starts with a header naming the checkpoint it follows (a random token saved in that
     checkpoint), written after the checkpoint: a log that names another (one left by an earlier
     save or an earlier run) holds nothing for it. A record torn by a crash ends the log; nothing
@@ -503,7 +509,7 @@ class LoggedStore:
         self._since += 1
 
     def _write(self, body: bytes) -> None:
-        self._log.write(_RECORD.pack(len(body), zlib.crc32(body)) + body)
+        self._log.write(_framed(body))
         self._log.flush()
 
     def _save_full(self, state: Any, tick: int, command: Command | None) -> None:
@@ -555,21 +561,23 @@ class LoggedStore:
 
 class StepStore(LoggedStore):
     """An agent's checkpoints: each step's observation and command logged, the whole agent
-    every FULL_EVERY steps. A restart steps the restored agent again through the logged
-    observations; an agent's step is a function of its state and observation, so it arrives at
-    exactly the state and command it had, and a command that comes out otherwise raises."""
+    every FULL_EVERY steps (or FULL_S of CPU). A restart steps the restored agent again through
+    the logged observations; an agent's step is a function of its state and observation, so it
+    arrives at exactly the state and command it had, and a command that comes out otherwise
+    raises."""
 
     def save(self, agent: Any, obs: Observation, command: Command) -> None:
         body = encode(obs)
-        record = struct.pack("<I", len(body)) + body + encode(command)
+        record = _OBS_SIZE.pack(len(body)) + body + encode(command)
         self.save_step(agent, obs.tick, record, command)
 
     def load(self, fresh: Any) -> Restored | None:
         return self.load_replaying(fresh, self._replay)
 
     def _replay(self, agent: Any, tick: int, record: bytes) -> tuple[Any, Command]:
-        (size,) = struct.unpack_from("<I", record)
-        obs, answer = record[4 : 4 + size], record[4 + size :]
+        (size,) = _OBS_SIZE.unpack_from(record)
+        at = _OBS_SIZE.size
+        obs, answer = record[at : at + size], record[at + size :]
         command = agent.step(decode(obs, Observation))
         if encode(command) != answer:
             raise ReplayError(
@@ -581,9 +589,9 @@ class StepStore(LoggedStore):
 
 class WorldStore(LoggedStore):
     """The world's checkpoints: each tick's commands (the bytes as they came) and the server's
-    counters logged, the whole lockstep every FULL_EVERY ticks; the state saved is world.server's
-    (lockstep, stats, report). A restart advances the restored lockstep again through the logged
-    commands (world.server.advance), which is deterministic."""
+    counters logged, the whole lockstep every FULL_EVERY ticks (or FULL_S of CPU); the state saved
+    is world.server's (lockstep, stats, report). A restart advances the restored lockstep again
+    through the logged commands (world.server.advance), which is deterministic."""
 
     def save(self, tick: int, state: tuple, commands: list[tuple[str, bytes]]) -> None:
         self.save_step(state, tick, pickle.dumps((commands, state[1]), protocol=5))
