@@ -336,12 +336,12 @@ class Tally:
         return Command("a", obs.tick, (self.total % 5,))
 
 
-def _tally_run(store: StepStore, ticks: range) -> Tally:
-    agent = Tally()
+def _tally_run(store: StepStore, ticks: range, agent: Tally | None = None) -> Tally:
+    """Step `agent` (a new Tally if None) through `ticks`, saving each step in `store`."""
+    agent = Tally() if agent is None else agent
     for t in ticks:
-        store.save(
-            agent, Observation("a", t, (t % 4, 0)), agent.step(Observation("a", t, (t % 4, 0)))
-        )
+        obs = Observation("a", t, (t % 4, 0))
+        store.save(agent, obs, agent.step(obs))
     return agent
 
 
@@ -382,11 +382,7 @@ def test_a_restart_goes_on_logging_and_restores_again(tmp_path):
     store = StepStore(tmp_path, "a", "r", every=6, every_s=1e9)
     _tally_run(store, range(9))
     second = StepStore(tmp_path, "a", "r", every=6, every_s=1e9)
-    restored = second.load(Tally())
-    agent = restored.agent
-    for t in range(9, 16):
-        obs = Observation("a", t, (t % 4, 0))
-        second.save(agent, obs, agent.step(obs))
+    _tally_run(second, range(9, 16), second.load(Tally()).agent)
     third = StepStore(tmp_path, "a", "r").load(Tally())
     assert (third.tick, third.agent.total) == (
         15,
@@ -405,11 +401,7 @@ class Drifting(Tally):
 
 
 def test_a_replay_that_answers_otherwise_is_an_error(tmp_path):
-    store = StepStore(tmp_path, "a", "r", every=10, every_s=1e9)
-    agent = Drifting()
-    for t in range(4):
-        obs = Observation("a", t, (0, 0))
-        store.save(agent, obs, agent.step(obs))
+    _tally_run(StepStore(tmp_path, "a", "r", every=10, every_s=1e9), range(4), Drifting())
     with pytest.raises(ReplayError, match="through tick 1"):
         StepStore(tmp_path, "a", "r").load(Drifting())
 
@@ -450,11 +442,7 @@ def test_two_restarts_in_a_row_go_on_from_the_later_of_two_saves_at_one_tick(tmp
     next restart must take that save (whose log has the steps since), not the first."""
     _tally_run(StepStore(tmp_path, "a", "r", every=5, every_s=1e9), range(1))
     second = StepStore(tmp_path, "a", "r", every=5, every_s=1e9)
-    restored = second.load(Tally())  # tick 0, saved again
-    agent = restored.agent
-    for t in range(1, 4):
-        obs = Observation("a", t, (t % 4, 0))
-        second.save(agent, obs, agent.step(obs))
+    agent = _tally_run(second, range(1, 4), second.load(Tally()).agent)  # tick 0, saved again
     third = StepStore(tmp_path, "a", "r").load(Tally())
     assert (third.tick, third.agent.total) == (3, agent.total)
 
