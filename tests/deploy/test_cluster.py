@@ -19,6 +19,7 @@ import pytest
 
 pytest.importorskip("distributed")
 
+import dask  # noqa: E402
 from distributed import Client, LocalCluster  # noqa: E402
 from launching import vpm_command  # noqa: E402
 
@@ -53,22 +54,28 @@ def reference(tmp_path_factory) -> bytes:
 def dask_cluster():
     """A 2-worker LocalCluster on loopback, shared by the tests that point --cluster at an
     address; closed whatever happens."""
-    cluster = LocalCluster(
-        n_workers=2,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address=None,
-        silence_logs=logging.CRITICAL,
-    )
-    client = None
-    try:
-        client = Client(cluster, set_as_default=False)
-        yield cluster, client
-    finally:
-        if client is not None:
-            client.close()
-        cluster.close()
+    # A LocalCluster closes a worker's nanny for good when, `lost-worker-timeout` (15 s) after
+    # that worker was removed, no worker of its name is registered. The kill tests remove the
+    # same names again and again, so a check left over from one kill can fall while the nanny
+    # is restarting from a later one, and the cluster stays a worker short. Here every nanny
+    # is meant to restart its worker, so the check is put beyond the module's run.
+    with dask.config.set({"distributed.deploy.lost-worker-timeout": "1h"}):
+        cluster = LocalCluster(
+            n_workers=2,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            silence_logs=logging.CRITICAL,
+        )
+        client = None
+        try:
+            client = Client(cluster, set_as_default=False)
+            yield cluster, client
+        finally:
+            if client is not None:
+                client.close()
+            cluster.close()
 
 
 @pytest.mark.timeout(120)
