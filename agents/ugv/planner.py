@@ -10,9 +10,11 @@ passed in: RRT samples are drawn here and handed to the kernels.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -34,7 +36,7 @@ from agents.ugv.rrt import (
     rrt_tree_paths,
     with_chain,
 )
-from agents.ugv.tree import tree_gains, tree_gains_in, walk_state
+from agents.ugv.tree import tree_gains, tree_gains_in
 from world.errors import ParamError
 from world.visibility import VisibilityTable, disk_offsets
 
@@ -165,29 +167,75 @@ def _too_far(x, j, me, free_rc, reach2) -> bool:
     return reach2 >= 0 and j != me and dr * dr + dc * dc > reach2
 
 
+class Work(NamedTuple):
+    """Map-sized scratch for simulations, one row per slot (a slot runs one simulation at a
+    time), kept from round to round. Made afresh for every simulation, its nine arrays took up
+    to 4 ms at 250x250 when the OS had to hand over and zero new pages, and 2-7% of a 40-UGV
+    round's simulations as measured. Between simulations every array is as `new_work` made it
+    except `base` and `base_cost`, which a simulation sets itself, and `touched`, whose contents
+    are never read before written."""
+
+    visits: np.ndarray  # (slots, n_free) uint64, 0: a path's visits being gathered (path_visits)
+    touched: np.ndarray  # (slots, n_free) int64: the cells those visits touch
+    since: np.ndarray  # (slots, n_free) int64, -1: the tick a cell came into a path's view
+    base: np.ndarray  # (slots, n_free) uint64: the visits of the paths given so far
+    base_cost: np.ndarray  # (slots, n_free) float: each cell's cost given `base`
+    seen_at: np.ndarray  # (slots, n_free) int64, -1: the greedy rollout's scratch
+    walk_since: np.ndarray  # (slots, n_free) int64, -1: the tree walk's state (walk_state)
+    walk_seen: np.ndarray  # (slots, n_free) uint64, 0
+    walk_cur: np.ndarray  # (slots, 1, n_free) float, 0
+
+
+def new_work(n_free: int, slots: int) -> Work:
+    """Scratch for `slots` simulations at a time on a map of `n_free` cells."""
+    return Work(
+        visits=np.zeros((slots, n_free), dtype=np.uint64),
+        touched=np.zeros((slots, n_free), dtype=np.int64),
+        since=np.full((slots, n_free), -1, dtype=np.int64),
+        base=np.zeros((slots, n_free), dtype=np.uint64),
+        base_cost=np.zeros((slots, n_free)),
+        seen_at=np.full((slots, n_free), -1, dtype=np.int64),
+        walk_since=np.full((slots, n_free), -1, dtype=np.int64),
+        walk_seen=np.zeros((slots, n_free), dtype=np.uint64),
+        walk_cur=np.zeros((slots, 1, n_free)),
+    )
+
+
+_kept = threading.local()  # each thread's Work, reused from round to round
+
+
+def _work(n_free: int, slots: int) -> Work:
+    """This thread's scratch for the map size and slot count, kept for the next round (one per
+    thread: in-process, every agent on the same map shares it)."""
+    work = getattr(_kept, "work", None)
+    if work is None or work.visits.shape != (slots, n_free):
+        work = _kept.work = new_work(n_free, slots)
+    return work
+
+
 @njit(cache=True)
 def _simulate_one(
     x, samples, order, me, n_nodes, edge, rollout, reach2, sight, rrt, h, l0, l0_cost, positions,
-    team,
+    team, work, slot,
 ):  # fmt: skip
     """One simulation: RRTs from the sampled positions x (N,), then robot by robot in `order`
     the path that lowers the objective most given those already given. Fills `positions`
     (N, tq) and `team` (n_free,): the ticks on which robot `me`'s teammates see each cell.
     A teammate beyond the interaction reach (`reach2`, squared) is not simulated: it stays on
-    x[j] and sees nothing. Returns how many were skipped."""
+    x[j] and sees nothing. Uses row `slot` of the scratch `work` and leaves it as `Work` says.
+    Returns how many were skipped."""
     free_rc, vis_ptr, vis_idx = sight.free_rc, sight.vis_ptr, sight.vis_idx
     step_ptr, step_idx = sight.step_ptr, sight.step_idx
     grid_index = rrt.grid_index
     prefix, tq, rate, l_max, sat = h.prefix, h.tq, h.rate, h.l_max, h.sat
     n_free = free_rc.shape[0]
-    visits = np.zeros(n_free, dtype=np.uint64)
-    touched = np.zeros(n_free, dtype=np.int64)
-    since = np.full(n_free, -1, dtype=np.int64)
-    base = np.zeros(n_free, dtype=np.uint64)
-    base_cost = l0_cost.copy()
+    visits, touched, since = work.visits[slot], work.touched[slot], work.since[slot]
+    base, base_cost = work.base[slot], work.base_cost[slot]
+    base[:] = 0
+    base_cost[:] = l0_cost
     # Scratch for every teammate's rollout and tree walk, each left as it was found.
-    seen_at = np.full(n_free, -1, dtype=np.int64)
-    walk_since, walk_seen, walk_cur = walk_state(n_free, 1)
+    seen_at, walk_since = work.seen_at[slot], work.walk_since[slot]
+    walk_seen, walk_cur = work.walk_seen[slot], work.walk_cur[slot]
     skipped = 0
     for j in order:
         if _too_far(x, j, me, free_rc, reach2):
@@ -223,20 +271,25 @@ def _simulate_one(
 
 
 @njit(cache=True, parallel=True)
-def _simulate_all(xs, samples, orders, me, n_nodes, edge, rollout, reach2, sight, rrt, h, l0):
-    """Every simulation, in parallel: they are independent and each writes only its own rows,
-    so results do not depend on the thread count. Returns (positions (S, N, tq), team (S, n_free),
+def _simulate_all(
+    xs, samples, orders, me, n_nodes, edge, rollout, reach2, sight, rrt, h, l0, work
+):  # fmt: skip
+    """Every simulation, in parallel, one slot of `work` each at a time: they are independent,
+    each writes only its own rows and leaves its slot as it found it, so results depend neither
+    on the thread count nor on the slots. Returns (positions (S, N, tq), team (S, n_free),
     teammates skipped (S,))."""
     sims, n = xs.shape
+    slots = work.visits.shape[0]
     positions = np.empty((sims, n, h.tq), dtype=np.int64)
     team = np.zeros((sims, sight.free_rc.shape[0]), dtype=np.uint64)
     skipped = np.zeros(sims, dtype=np.int64)
     l0_cost = h.prefix[:, h.tq].copy()  # every cell's cost when no robot sees it
-    for s in prange(sims):
-        skipped[s] = _simulate_one(
-            xs[s], samples[s], orders[s], me, n_nodes, edge, rollout, reach2, sight, rrt, h, l0,
-            l0_cost, positions[s], team[s],
-        )  # fmt: skip
+    for slot in prange(slots):
+        for s in range(slot, sims, slots):
+            skipped[s] = _simulate_one(
+                xs[s], samples[s], orders[s], me, n_nodes, edge, rollout, reach2, sight, rrt, h,
+                l0, l0_cost, positions[s], team[s], work, slot,
+            )  # fmt: skip
     return positions, team, skipped
 
 
@@ -276,6 +329,7 @@ def simulate_pruned(
     samples = rng.integers(0, pm.n_free, size=(sims, n, 20 * params.rrt_nodes))
     orders = np.stack([rng.permutation(n) for _ in range(sims)])
     reach = interaction_reach(pm.table.radius, params.tq)
+    slots = max(1, min(sims, numba.get_num_threads()))
     return _simulate_all(
         xs,
         samples,
@@ -289,6 +343,7 @@ def simulate_pruned(
         pm.rrt,
         horizon,
         np.zeros(pm.n_free) if l0 is None else l0,
+        _work(pm.n_free, slots),
     )
 
 

@@ -4,6 +4,7 @@ a round alone (VPM-O), and a whole round against the plain reference implementat
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -14,8 +15,11 @@ from agents.ugv.objective import Horizon, reference_visits
 from agents.ugv.planner import (
     PlannerMap,
     PlannerParams,
+    Work,
     _simulate_one,
+    _work,
     interaction_reach,
+    new_work,
     plan_round,
     sample,
     simulate,
@@ -51,12 +55,13 @@ def test_simulate_is_its_simulations_one_by_one(pm, seed, rollout):
     samples = rng.integers(0, pm.n_free, size=(sims, n, 20 * params.rrt_nodes))
     orders = np.stack([rng.permutation(n) for _ in range(sims)])
     l0_cost = h.prefix[:, h.tq].copy()
+    work = new_work(pm.n_free, 1)  # one slot, for every simulation in turn
     for s in range(sims):
         one_positions = np.empty((n, params.tq), dtype=np.int64)
         one_team = np.zeros(pm.n_free, dtype=np.uint64)
         _simulate_one(
             xs[s], samples[s], orders[s], me, params.rrt_nodes, params.rrt_edge, rollout, -1.0,
-            pm.lists, pm.rrt, h, l0, l0_cost, one_positions, one_team,
+            pm.lists, pm.rrt, h, l0, l0_cost, one_positions, one_team, work, 0,
         )  # fmt: skip
         np.testing.assert_array_equal(positions[s], one_positions)
         np.testing.assert_array_equal(team[s], one_team)
@@ -69,6 +74,29 @@ def test_simulate_is_its_simulations_one_by_one(pm, seed, rollout):
             for c, ticks in reference_visits(positions[s, j], pm.sight).items():
                 want[c] |= np.uint64(sum(1 << (t - 1) for t in ticks))
         np.testing.assert_array_equal(team[s], want)
+
+
+def test_simulations_leave_their_kept_scratch_as_they_found_it(pm):
+    # The scratch is kept from round to round, so a round must give the same whatever ran
+    # before it in that scratch, and leave it as `Work` says for the next.
+    params = PlannerParams(tp=5, tq=20, simulations=5, rrt_nodes=20)
+    rng = np.random.default_rng(3)
+    belief = rng.integers(0, pm.n_free, size=(4, 3))
+    l0 = rng.random(pm.n_free)
+    h = Horizon.build(l0, params.tq, params.rate, params.l_max)
+    xs = np.stack([sample(belief, rng) for _ in range(params.simulations)])
+    state = rng.bit_generator.state
+    first = simulate_pruned(pm, xs, 1, h, params, rng, l0)
+    work = _work(pm.n_free, max(1, min(params.simulations, numba.get_num_threads())))
+    fresh = new_work(pm.n_free, work.visits.shape[0])
+    for field in Work._fields:
+        if field not in ("base", "base_cost", "touched"):
+            np.testing.assert_array_equal(getattr(work, field), getattr(fresh, field), field)
+    rng.bit_generator.state = state
+    again = simulate_pruned(pm, xs, 1, h, params, rng, l0)
+    assert _work(pm.n_free, work.visits.shape[0]) is work  # the same scratch, reused
+    for a, b in zip(first, again, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 # --- updatePosition and updateLatency, on cases small enough to work out by hand ---
