@@ -63,9 +63,7 @@ def _build(sc: Scenario):
 def world_figures(sc: Scenario, ticks: int = WORLD_PROFILE_TICKS) -> dict:
     """The world's own time per tick (observations for every agent, then advance), in-process,
     and the functions it spends most in (ms per tick, own time)."""
-    t0 = time.perf_counter()
     lock, agents = _build(sc)
-    build_s = time.perf_counter() - t0
     lock.advance({n: agents[n].step(lock.observation(n)) for n in lock.names})  # warm: loads
     world_s: list[float] = []  # the kernels from numba's cache, which is not the world's cost
     profile = cProfile.Profile()
@@ -88,7 +86,6 @@ def world_figures(sc: Scenario, ticks: int = WORLD_PROFILE_TICKS) -> dict:
         for (file, line, name), (_, _, own, _, _) in rows
     }
     return {
-        "inprocess_build_s": round(build_s, 3),
         "world_ms_per_tick": round(statistics.median(world_s) * 1e3, 3),
         "world_costliest_ms_per_tick": top,
     }
@@ -104,7 +101,8 @@ def bench_scale(ticks: int = DEFAULT_TICKS, overrides: list[str] | None = None) 
         t0 = time.perf_counter()
         local = run_inprocess(sc, tmp / "inprocess", progress=False)
         local_wall = time.perf_counter() - t0
-        loop_s = max(1e-9, local_wall - world["inprocess_build_s"])
+        # The run's own build (warm: world_figures built first and loaded the kernels).
+        loop_s = max(1e-9, local["wall_s"] - local["startup_s"])
         endpoint = default_endpoint()
         run_dir = tmp / "distributed"
         sampler = Sampler(run_dir, endpoint, run_id(sc, "distributed"), sc.ticks, 1.0, pss=True)
@@ -134,6 +132,7 @@ def bench_scale(ticks: int = DEFAULT_TICKS, overrides: list[str] | None = None) 
         "same_latency": local["latency_per_tick"] == dist["latency_per_tick"],
         "processes": len(dist.get("processes", [])),
         "inprocess_wall_s": round(local_wall, 3),
+        "inprocess_build_s": local["startup_s"],
         "inprocess_ticks_s": round(sc.ticks / loop_s, 3),
         "distributed_wall_s": dist.get("wall_s"),
         "distributed_startup_s": dist.get("startup_s"),

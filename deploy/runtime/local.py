@@ -53,6 +53,7 @@ def run_inprocess(
             )
     per_tick: list[float] = []
     report = None
+    startup_s = time.perf_counter() - t0
     bar = tqdm(
         total=sc.ticks, desc=f"{sc.name} in-process", unit="tick", disable=not progress, leave=False
     )
@@ -72,7 +73,9 @@ def run_inprocess(
         bar.close()
         if recorder is not None:
             recorder.close()
-    summary = make_summary(sc, "inprocess", per_tick, report, time.perf_counter() - t0)
+    summary = make_summary(
+        sc, "inprocess", per_tick, report, time.perf_counter() - t0, startup_s=round(startup_s, 3)
+    )
     if out is not None:
         write_summary(out, summary)
     return summary
