@@ -320,11 +320,25 @@ class _Dask:
     """A Dask cluster: a scheduler at an address, or a LocalCluster started for the sweep."""
 
     def __init__(self, backend: Backend, shared: Any, modules: Sequence[str], name: str) -> None:
+        import dask
         import distributed
 
         self.address = backend.cluster
         self.name = name
-        self.client, self.cluster = _connect(backend)
+        self._config = contextlib.ExitStack()
+        if _is_local(self.address):
+            # A LocalCluster closes a worker's nanny for good when, lost-worker-timeout (15 s)
+            # after that worker was removed, no worker of its name is back. A worker killed
+            # again while restarting (a planner that runs out of memory twice) can fall on that
+            # check and leave the sweep a worker short; the nannies here restart their workers.
+            self._config.enter_context(
+                dask.config.set({"distributed.deploy.lost-worker-timeout": "1h"})
+            )
+        try:
+            self.client, self.cluster = _connect(backend)
+        except BaseException:
+            self._config.close()
+            raise
         try:
             _check_workers(self.client, self.address, modules)
             self.token = uuid.uuid4().hex[:8]
@@ -386,6 +400,7 @@ class _Dask:
         if self.cluster is not None:
             with contextlib.suppress(Exception):
                 self.cluster.close()
+        self._config.close()
 
 
 @contextlib.contextmanager
@@ -421,6 +436,11 @@ def _sigint_ignored() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
+def _is_local(address: str | None) -> bool:
+    """--cluster local or local:N: a LocalCluster started for the sweep."""
+    return address is not None and (address == "local" or address.startswith("local:"))
+
+
 def _connect(backend: Backend):
     """A Dask client for the backend, and the LocalCluster it started (None for an address)."""
     try:
@@ -431,7 +451,7 @@ def _connect(backend: Backend):
         ) from None
     address = backend.cluster
     assert address is not None
-    if address == "local" or address.startswith("local:"):
+    if _is_local(address):
         n = int(address.partition(":")[2] or os.cpu_count() or 1)
         with _sigint_ignored():
             cluster = distributed.LocalCluster(

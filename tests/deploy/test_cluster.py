@@ -24,7 +24,12 @@ from distributed import Client, LocalCluster  # noqa: E402
 from launching import vpm_command  # noqa: E402
 
 from deploy.cli import main  # noqa: E402
-from deploy.experiments.executor import SweepError, parse_cluster  # noqa: E402
+from deploy.experiments.executor import (  # noqa: E402
+    Backend,
+    SweepError,
+    open_backend,
+    parse_cluster,
+)
 from deploy.experiments.horizon import run_horizon  # noqa: E402
 from deploy.experiments.uav import run_uav_experiment  # noqa: E402
 
@@ -92,6 +97,20 @@ def test_local_cluster_and_pool_give_the_serial_csv(reference, tmp_path, capsys)
     pool = tmp_path / "pool"
     run_horizon(pool, "paper-ugv", SEEDS, TQS, PLANNERS, TICKS, workers=2, progress=False)
     assert (pool / "horizon.csv").read_bytes() == reference
+
+
+@pytest.mark.timeout(60)
+def test_local_cluster_keeps_its_nannies_for_the_sweep_only():
+    # A sweep's own LocalCluster must not close a nanny that is restarting its worker (see the
+    # dask_cluster fixture): the timeout that would is put off while the sweep's backend is open,
+    # and the user's Dask settings are as they were after it. (Before the tests that start the
+    # module's cluster, whose scheduler would hold the dashboard port this one asks for.)
+    key = "distributed.deploy.lost-worker-timeout"
+    before = dask.config.get(key)
+    with open_backend(Backend(cluster="local:1"), shared=None) as runner:
+        assert dask.config.get(key) == "1h"
+        assert len(runner.client.scheduler_info()["workers"]) == 1
+    assert dask.config.get(key) == before
 
 
 @pytest.mark.timeout(120)
