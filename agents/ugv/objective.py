@@ -36,18 +36,29 @@ _STEPS = ((-1, 0), (1, 0), (0, 1), (0, -1))
 # --- Horizon tables and a cell's cost -----------------------------------------------------------
 
 
+_BLOCK = 1024  # cells horizon_tables fills at a time (8 KB of each row)
+
+
 @njit(cache=True, parallel=True)
 def horizon_tables(l0: np.ndarray, tq: int, rate: float, l_max: float) -> np.ndarray:
-    """prefix[c, k]: cell c's summed latency over ticks 1..k if unseen, from l0[c], tick by tick
-    as latency grows. Rows are independent: the same for any number of threads."""
-    prefix = np.empty((l0.shape[0], tq + 1))  # every item is written: no zeroing pass first
-    for c in prange(l0.shape[0]):
-        v, total = l0[c], 0.0
-        prefix[c, 0] = 0.0
+    """prefix[k, c]: cell c's summed latency over ticks 1..k if unseen, from l0[c], tick by tick
+    as latency grows. Cells are independent: the same for any number of threads.
+
+    Tick-major: the planner reads one item per cell, for cells side by side on the map (a view)
+    and often at the same k (cells that came into view together), so neighbours' items share
+    cache lines; cell-major, each item was a cache line of its own."""
+    n = l0.shape[0]
+    prefix = np.empty((tq + 1, n))  # every item is written: no zeroing pass first
+    v = np.empty(n)  # each cell's latency at tick k
+    for block in prange((n + _BLOCK - 1) // _BLOCK):  # tick by tick within a block of cells,
+        lo, hi = block * _BLOCK, min(n, (block + 1) * _BLOCK)  # so that writes run along rows
+        for c in range(lo, hi):
+            prefix[0, c] = 0.0
+            v[c] = l0[c]
         for k in range(1, tq + 1):
-            v = min(l_max, v + rate)
-            total += v
-            prefix[c, k] = total
+            for c in range(lo, hi):
+                v[c] = min(l_max, v[c] + rate)
+                prefix[k, c] = prefix[k - 1, c] + v[c]
     return prefix
 
 
@@ -61,7 +72,7 @@ class Horizon(NamedTuple):
     """One planning round's horizon: the unseen-latency table and how latency grows."""
 
     prefix: np.ndarray
-    """(n_free, tq + 1): see horizon_tables."""
+    """(tq + 1, n_free): see horizon_tables."""
     tq: int
     """Ticks planned, 1..MAX_TQ."""
     rate: float
@@ -137,7 +148,7 @@ def cell_cost(
 ) -> float:
     """Sum over ticks 1..tq of cell c's latency when seen on the ticks set in `mask`."""
     run = first_unseen(mask, tq)
-    return prefix[c, run] + _after_first_sighting(mask, run, tq, rate, l_max, sat)
+    return prefix[run, c] + _after_first_sighting(mask, run, tq, rate, l_max, sat)
 
 
 @njit(cache=True)
@@ -147,7 +158,7 @@ def cell_gain(base, bits, cost, c, prefix, tq, rate, l_max, sat) -> float:
     if merged == base:
         return 0.0
     r0 = first_unseen(merged, tq)
-    return cost - prefix[c, r0] - _after_first_sighting(merged, r0, tq, rate, l_max, sat)
+    return cost - prefix[r0, c] - _after_first_sighting(merged, r0, tq, rate, l_max, sat)
 
 
 @njit(cache=True)

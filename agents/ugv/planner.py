@@ -283,7 +283,7 @@ def _simulate_all(
     positions = np.empty((sims, n, h.tq), dtype=np.int64)
     team = np.zeros((sims, sight.free_rc.shape[0]), dtype=np.uint64)
     skipped = np.zeros(sims, dtype=np.int64)
-    l0_cost = h.prefix[:, h.tq].copy()  # every cell's cost when no robot sees it
+    l0_cost = h.prefix[h.tq]  # every cell's cost when no robot sees it
     for slot in prange(slots):
         for s in range(slot, sims, slots):
             skipped[s] = _simulate_one(

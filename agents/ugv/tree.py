@@ -20,6 +20,9 @@ from numba import njit
 from agents.ugv.objective import Horizon, SightArrays, cell_gain, run_bits
 from world.sight import step_direction
 
+# These kernels inline objective.cell_gain, whose horizon table is tick-major (prefix[k, c]) since
+# 2026-12-18. numba's cache of this file does not see changes there: see docs/design.md, Kernels.
+
 
 @njit(cache=True)
 def _children(parent):

@@ -54,7 +54,7 @@ def test_simulate_is_its_simulations_one_by_one(pm, seed, rollout):
     rng.bit_generator.state = state  # the same draws as simulate's
     samples = rng.integers(0, pm.n_free, size=(sims, n, 20 * params.rrt_nodes))
     orders = np.stack([rng.permutation(n) for _ in range(sims)])
-    l0_cost = h.prefix[:, h.tq].copy()
+    l0_cost = h.prefix[h.tq]
     work = new_work(pm.n_free, 1)  # one slot, for every simulation in turn
     for s in range(sims):
         one_positions = np.empty((n, params.tq), dtype=np.int64)
