@@ -29,6 +29,9 @@ from world.sight import Sight, step_direction
 from world.visibility import trailing_zeros
 
 MAX_TQ = 63
+# A tick of the horizon, or -1 (a rollout's "seen at" scratch): MAX_TQ fits a byte, and a byte a
+# cell is an eighth of the memory the rollout reads for each view it weighs.
+TICK = np.int8
 # Unit-step directions in (dr, dc), in the order of world.grid's NORTH, SOUTH, EAST, WEST.
 _STEPS = ((-1, 0), (1, 0), (0, 1), (0, -1))
 

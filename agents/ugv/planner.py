@@ -20,6 +20,7 @@ from numba import njit, prange
 
 from agents.ugv.objective import (
     MAX_TQ,
+    TICK,
     Horizon,
     Sight,
     SightArrays,
@@ -180,7 +181,7 @@ class Work(NamedTuple):
     since: np.ndarray  # (slots, n_free) int64, -1: the tick a cell came into a path's view
     base: np.ndarray  # (slots, n_free) uint64: the visits of the paths given so far
     base_cost: np.ndarray  # (slots, n_free) float: each cell's cost given `base`
-    seen_at: np.ndarray  # (slots, n_free) int64, -1: the greedy rollout's scratch
+    seen_at: np.ndarray  # (slots, n_free) TICK, -1: the greedy rollout's scratch
     walk_since: np.ndarray  # (slots, n_free) int64, -1: the tree walk's state (walk_state)
     walk_seen: np.ndarray  # (slots, n_free) uint64, 0
     walk_cur: np.ndarray  # (slots, 1, n_free) float, 0
@@ -194,7 +195,7 @@ def new_work(n_free: int, slots: int) -> Work:
         since=np.full((slots, n_free), -1, dtype=np.int64),
         base=np.zeros((slots, n_free), dtype=np.uint64),
         base_cost=np.zeros((slots, n_free)),
-        seen_at=np.full((slots, n_free), -1, dtype=np.int64),
+        seen_at=np.full((slots, n_free), -1, dtype=TICK),
         walk_since=np.full((slots, n_free), -1, dtype=np.int64),
         walk_seen=np.zeros((slots, n_free), dtype=np.uint64),
         walk_cur=np.zeros((slots, 1, n_free)),

@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from agents.ugv.objective import TICK
+
 
 @njit(cache=True)
 def _edge_ok(
@@ -161,7 +163,7 @@ def greedy_chain(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis
     4-neighbour whose view then holds the most believed latency (`l0` grown by `rate`; a cell
     seen earlier in the rollout counts only what it regrew since), ties to the first of north,
     south, east, west. It stops where standing still would see as much. Returns table rows."""
-    seen_at = np.full(l0.shape[0], -1, dtype=np.int64)
+    seen_at = np.full(l0.shape[0], -1, dtype=TICK)  # the tick each cell was seen at, or -1
     return greedy_chain_in(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx,
                            seen_at)  # fmt: skip
 
