@@ -331,21 +331,27 @@ def simulate_pruned(
     orders = np.stack([rng.permutation(n) for _ in range(sims)])
     reach = interaction_reach(pm.table.radius, params.tq)
     slots = max(1, min(sims, numba.get_num_threads()))
-    return _simulate_all(
-        xs,
-        samples,
-        orders,
-        me,
-        params.rrt_nodes,
-        params.rrt_edge,
-        params.rollout and l0 is not None,
-        reach * reach if params.prune else -1.0,
-        pm.lists,
-        pm.rrt,
-        horizon,
-        np.zeros(pm.n_free) if l0 is None else l0,
-        _work(pm.n_free, slots),
-    )
+    try:
+        return _simulate_all(
+            xs,
+            samples,
+            orders,
+            me,
+            params.rrt_nodes,
+            params.rrt_edge,
+            params.rollout and l0 is not None,
+            reach * reach if params.prune else -1.0,
+            pm.lists,
+            pm.rrt,
+            horizon,
+            np.zeros(pm.n_free) if l0 is None else l0,
+            _work(pm.n_free, slots),
+        )
+    except BaseException:
+        # Stopped partway (a Ctrl-C or a timeout, in plain Python): the scratch may not be as
+        # `Work` says, so the next round makes its own.
+        _kept.work = None
+        raise
 
 
 @njit(cache=True, parallel=True)

@@ -99,6 +99,28 @@ def test_simulations_leave_their_kept_scratch_as_they_found_it(pm):
         np.testing.assert_array_equal(a, b)
 
 
+def test_a_round_stopped_partway_does_not_leave_its_scratch_for_the_next(pm, monkeypatch):
+    import agents.ugv.planner as planner
+
+    params = PlannerParams(tp=5, tq=20, simulations=3, rrt_nodes=20)
+    rng = np.random.default_rng(4)
+    l0 = rng.random(pm.n_free)
+    h = Horizon.build(l0, params.tq, params.rate, params.l_max)
+    xs = rng.integers(0, pm.n_free, size=(params.simulations, 3))
+    simulate_pruned(pm, xs, 0, h, params, rng, l0)  # a scratch is kept
+    slots = max(1, min(params.simulations, numba.get_num_threads()))
+    kept = _work(pm.n_free, slots)
+
+    def stopped(*args):
+        args[-1].since[0, :3] = 7  # as if stopped inside a simulation
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(planner, "_simulate_all", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        simulate_pruned(pm, xs, 0, h, params, rng, l0)
+    assert _work(pm.n_free, slots) is not kept  # the next round makes its own
+
+
 # --- updatePosition and updateLatency, on cases small enough to work out by hand ---
 
 
