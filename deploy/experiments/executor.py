@@ -395,12 +395,14 @@ class _Dask:
 
     def close(self) -> None:
         # Closing the client releases its futures: the scheduler drops what is left of the sweep.
-        with contextlib.suppress(Exception):
-            self.client.close()
-        if self.cluster is not None:
+        try:
             with contextlib.suppress(Exception):
-                self.cluster.close()
-        self._config.close()
+                self.client.close()
+            if self.cluster is not None:
+                with contextlib.suppress(Exception):
+                    self.cluster.close()
+        finally:
+            self._config.close()  # the user's Dask settings back, even after a Ctrl-C here
 
 
 @contextlib.contextmanager

@@ -103,14 +103,14 @@ def test_local_cluster_and_pool_give_the_serial_csv(reference, tmp_path, capsys)
 def test_local_cluster_keeps_its_nannies_for_the_sweep_only():
     # A sweep's own LocalCluster must not close a nanny that is restarting its worker (see the
     # dask_cluster fixture): the timeout that would is put off while the sweep's backend is open,
-    # and the user's Dask settings are as they were after it. (Before the tests that start the
-    # module's cluster, whose scheduler would hold the dashboard port this one asks for.)
+    # and the user's own Dask setting is back after it. (Before the tests that start the module's
+    # cluster, whose scheduler holds port 8787, which this one would ask for, with a warning.)
     key = "distributed.deploy.lost-worker-timeout"
-    before = dask.config.get(key)
-    with open_backend(Backend(cluster="local:1"), shared=None) as runner:
-        assert dask.config.get(key) == "1h"
-        assert len(runner.client.scheduler_info()["workers"]) == 1
-    assert dask.config.get(key) == before
+    with dask.config.set({key: "17s"}):  # the user's, not the default nor the fixture's
+        with open_backend(Backend(cluster="local:1"), shared=None) as runner:
+            assert dask.config.get(key) == "1h"
+            assert len(runner.client.scheduler_info()["workers"]) == 1
+        assert dask.config.get(key) == "17s"
 
 
 @pytest.mark.timeout(120)
