@@ -320,20 +320,13 @@ class _Dask:
     """A Dask cluster: a scheduler at an address, or a LocalCluster started for the sweep."""
 
     def __init__(self, backend: Backend, shared: Any, modules: Sequence[str], name: str) -> None:
-        import dask
         import distributed
 
         self.address = backend.cluster
         self.name = name
         self._config = contextlib.ExitStack()
         if _is_local(self.address):
-            # A LocalCluster closes a worker's nanny for good when, lost-worker-timeout (15 s)
-            # after that worker was removed, no worker of its name is back. A worker killed
-            # again while restarting (a planner that runs out of memory twice) can fall on that
-            # check and leave the sweep a worker short; the nannies here restart their workers.
-            self._config.enter_context(
-                dask.config.set({"distributed.deploy.lost-worker-timeout": "1h"})
-            )
+            self._config.enter_context(nannies_kept())
         try:
             self.client, self.cluster = _connect(backend)
         except BaseException:
@@ -436,6 +429,22 @@ def _sigint_ignored() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+LOST_WORKER_TIMEOUT = "distributed.deploy.lost-worker-timeout"
+
+
+def nannies_kept() -> contextlib.AbstractContextManager:
+    """Dask settings under which a LocalCluster started inside keeps every nanny.
+
+    A LocalCluster closes a worker's nanny for good when, lost-worker-timeout (15 s) after that
+    worker was removed, no worker of its name is back. A worker killed again while its nanny
+    restarts it (a planner that runs out of memory twice) can fall on that check and leave the
+    cluster a worker short for good; here the nannies are meant to restart their workers, so the
+    check is put an hour off. The settings are as they were after the block."""
+    import dask
+
+    return dask.config.set({LOST_WORKER_TIMEOUT: "1h"})
 
 
 def _is_local(address: str | None) -> bool:

@@ -25,8 +25,10 @@ from launching import vpm_command  # noqa: E402
 
 from deploy.cli import main  # noqa: E402
 from deploy.experiments.executor import (  # noqa: E402
+    LOST_WORKER_TIMEOUT,
     Backend,
     SweepError,
+    nannies_kept,
     open_backend,
     parse_cluster,
 )
@@ -59,12 +61,10 @@ def reference(tmp_path_factory) -> bytes:
 def dask_cluster():
     """A 2-worker LocalCluster on loopback, shared by the tests that point --cluster at an
     address; closed whatever happens."""
-    # A LocalCluster closes a worker's nanny for good when, `lost-worker-timeout` (15 s) after
-    # that worker was removed, no worker of its name is registered. The kill tests remove the
-    # same names again and again, so a check left over from one kill can fall while the nanny
-    # is restarting from a later one, and the cluster stays a worker short. Here every nanny
-    # is meant to restart its worker, so the check is put beyond the module's run.
-    with dask.config.set({"distributed.deploy.lost-worker-timeout": "1h"}):
+    # The kill tests remove the same worker names again and again: without nannies_kept, a
+    # LocalCluster's check left over from one kill can fall while a nanny restarts from a later
+    # one, and the cluster stays a worker short.
+    with nannies_kept():
         cluster = LocalCluster(
             n_workers=2,
             threads_per_worker=1,
@@ -105,7 +105,7 @@ def test_local_cluster_keeps_its_nannies_for_the_sweep_only():
     # dask_cluster fixture): the timeout that would is put off while the sweep's backend is open,
     # and the user's own Dask setting is back after it. (Before the tests that start the module's
     # cluster, whose scheduler holds port 8787, which this one would ask for, with a warning.)
-    key = "distributed.deploy.lost-worker-timeout"
+    key = LOST_WORKER_TIMEOUT
     with dask.config.set({key: "17s"}):  # the user's, not the default nor the fixture's
         with open_backend(Backend(cluster="local:1"), shared=None) as runner:
             assert dask.config.get(key) == "1h"
