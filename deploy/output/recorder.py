@@ -7,7 +7,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -45,11 +45,13 @@ METRIC_LABELS = (  # (series, legend, colour): plots that share a view get disti
     ("planning/mean_ms", "planning time, mean over agents (ms)", (40, 90, 255)),
 )
 TRAIL_TICKS = 50  # the default of record.trail_ticks
-# The scalar series are sent as columns, this many ticks or seconds at a time, whichever comes
-# first (and at every flush, rotate and close): one rr.log per series and tick was the largest
-# part of a small run's recording cost. A live viewer's plots are at most this far behind.
-SERIES_BATCH = 64
-SERIES_S = 0.5
+# What changes from tick to tick (every entity but the two images) is kept here and sent as
+# columns, one send_columns per entity, every BATCH ticks (and at every flush, rotate and close):
+# one rr.log per entity and tick was most of the recorder's cost (177 of them a tick at 40 UGVs,
+# each about 0.1-0.15 ms in Rerun's Python). With a live viewer the rows are also sent every
+# LIVE_S seconds, so that its views are at most that far behind.
+BATCH = 64
+LIVE_S = 0.5
 CLOSE_FLUSH_S = 10.0  # how long closing waits for the sinks to take what was logged
 
 
@@ -83,6 +85,32 @@ def _centre(cells: np.ndarray) -> np.ndarray:
     return cells[:, ::-1] + 0.5
 
 
+# How the rows kept of each kind of entity become its columns, a row per tick.
+def _points(rows: list[np.ndarray]):
+    return rr.Points2D.columns(positions=np.concatenate(rows)).partition([len(r) for r in rows])
+
+
+def _strips(rows: list[np.ndarray]):  # one strip a row
+    return rr.LineStrips2D.columns(strips=rows)
+
+
+def _strip_sets(rows: list[list[np.ndarray]]):  # any number of strips a row
+    strips = [strip for row in rows for strip in row]
+    return rr.LineStrips2D.columns(strips=strips).partition([len(r) for r in rows])
+
+
+def _ellipse_centres(rows: list[np.ndarray]):
+    return rr.Ellipses2D.columns(centers=np.concatenate(rows))
+
+
+def _box_centres(rows: list[np.ndarray]):
+    return rr.Boxes2D.columns(centers=np.concatenate(rows))
+
+
+def _scalars(rows: list[float]):
+    return rr.Scalars.columns(scalars=rows)
+
+
 def belief_error(t: Telemetry, truth: np.ndarray) -> float:
     """Mean distance, in cells, from an agent's particles to the true positions of the robots
     they track (its own row excluded); -1 when it keeps no position belief."""
@@ -94,6 +122,34 @@ def belief_error(t: Telemetry, truth: np.ndarray) -> float:
     own = ugv_index(t.agent)
     keep = np.arange(len(truth)) != (-1 if own is None else own)
     return float(d[keep].mean()) if keep.any() else -1.0
+
+
+def belief_errors(group: Sequence[Telemetry], truth: np.ndarray) -> list[float]:
+    """`belief_error` of each of `group`, in order, with the particle sets of one shape worked out
+    in one pass (one call per agent took 3 ms a tick at 40 UGVs). The same bits: each number is
+    reduced along an axis of the same length, in the same order, either way."""
+    out = [-1.0] * len(group)
+    alike: dict[tuple, list[int]] = {}  # (particle shape, tracks itself) -> members
+    for i, t in enumerate(group):
+        own = ugv_index(t.agent)
+        if t.belief_error >= 0 or t.particles.ndim != 3 or len(t.particles) != len(truth):
+            out[i] = belief_error(t, truth)
+        elif t.particles.size:  # (a UGV beyond the team has no row of its own to leave out)
+            alike.setdefault((t.particles.shape, own is not None and own < len(truth)), []).append(i)
+    for (_, tracks_itself), members in alike.items():
+        if tracks_itself and len(truth) == 1:
+            continue  # a lone UGV tracks nobody else
+        particles = np.stack([group[i].particles for i in members])
+        offset = particles - truth[None, :, None, :]  # norm's own sum of two squares, faster
+        d = np.sqrt(np.square(offset[..., 0]) + np.square(offset[..., 1]), dtype=np.float64)
+        d = d.mean(axis=2)
+        if tracks_itself:  # each one's own row left out
+            keep = np.ones(d.shape, dtype=bool)
+            keep[np.arange(len(members)), [ugv_index(group[i].agent) for i in members]] = False
+            d = d[keep].reshape(len(members), -1)
+        for i, error in zip(members, d.mean(axis=1).tolist(), strict=True):
+            out[i] = error
+    return out
 
 
 class Recorder:
@@ -125,9 +181,11 @@ class Recorder:
         self._trails: dict[int | str, list[np.ndarray]] = {}
         self._last: dict[str, bytes] = {}  # what each entity showed when last logged
         self._radio: list[int] | None = None  # the radio totals of the last report logged
-        self._series: dict[str, tuple[list[int], list[float]]] = {}  # not yet sent: ticks, values
-        self._series_ticks = 0  # ticks logged since the series were last sent, and when
-        self._series_at = time.monotonic()
+        # Not yet sent, per entity: how to make its columns, then the ticks and each one's row.
+        self._rows: dict[str, tuple[Callable[[list], object], list[int], list]] = {}
+        self._tick = 0  # the tick being logged
+        self._batched = 0  # ticks logged since the rows were last sent, and when
+        self._sent_at = time.monotonic()
         self.rec = rr.RecordingStream("vpm", recording_id=run_id)
         self._sink(self.path)
         self.rec.send_blueprint(blueprint(l_max))
@@ -160,27 +218,35 @@ class Recorder:
 
     def flush(self) -> None:
         """Wait until everything logged is in the file."""
-        self._send_series()
+        self._send_rows()
         self.rec.flush()
 
-    def _scalar(self, entity: str, tick: int, value: float) -> None:
-        ticks, values = self._series.setdefault(entity, ([], []))
-        ticks.append(tick)
-        values.append(value)
+    def keep_up(self) -> None:
+        """Wait until Rerun's threads have written what was sent to them; what is batched here
+        (at most BATCH ticks) stays batched."""
+        self.rec.flush()
 
-    def _send_series(self) -> None:
-        """Send the scalar series kept since the last time, one column per series."""
-        for entity, (ticks, values) in self._series.items():
-            if ticks:
-                self.rec.send_columns(
-                    entity,
-                    indexes=[rr.TimeColumn("tick", sequence=ticks)],
-                    columns=rr.Scalars.columns(scalars=values),
-                )
-                ticks.clear()
-                values.clear()
-        self._series_ticks = 0
-        self._series_at = time.monotonic()
+    def _later(self, entity: str, columns: Callable[[list], object], row) -> None:
+        """Keep `row`, what `entity` shows at this tick, until the rows are sent as columns."""
+        ticks, rows = self._rows.setdefault(entity, (columns, [], []))[1:]
+        ticks.append(self._tick)
+        rows.append(row)
+
+    def _send(self, entity: str) -> None:
+        columns, ticks, rows = self._rows.get(entity, (None, [], []))
+        if ticks:
+            self.rec.send_columns(
+                entity, indexes=[rr.TimeColumn("tick", sequence=ticks)], columns=columns(rows)
+            )
+            ticks.clear()
+            rows.clear()
+
+    def _send_rows(self) -> None:
+        """Send every entity's rows kept since the last time, as its columns."""
+        for entity in self._rows:
+            self._send(entity)
+        self._batched = 0
+        self._sent_at = time.monotonic()
 
     @classmethod
     def for_scenario(
@@ -239,6 +305,7 @@ class Recorder:
 
     def log_tick(self, report: TickReport, telemetry: Sequence[Telemetry] = ()) -> None:
         rec = self.rec
+        self._tick = report.tick
         rec.set_time("tick", sequence=report.tick)
         rec.log(
             "world/latency",
@@ -256,32 +323,36 @@ class Recorder:
                 if a in where and b in where
             ]
             if self._changed("comms/links", np.array(strips, dtype=np.float32)):
-                rec.log("comms/links", rr.LineStrips2D.from_fields(strips=strips))
+                self._later("comms/links", _strip_sets, strips)
         elif self._changed("comms/links", np.zeros(0)):
+            self._send("comms/links")  # what it showed before, then the clear
             rec.log("comms/links", rr.Clear(recursive=False))
-        tick = report.tick
-        self._scalar("metrics/avg_latency", tick, report.avg_latency)
+        self._scalar("metrics/avg_latency", report.avg_latency)
         totals = [getattr(report, what) for what in RADIO]
         before = self._radio if self._radio is not None else [0] * len(RADIO)
         for what, now, then in zip(RADIO, totals, before, strict=True):
-            self._scalar(f"metrics/radio/{what}", tick, now - then)
+            self._scalar(f"metrics/radio/{what}", now - then)
         self._radio = totals
         plan = [t.plan_s for t in telemetry]
         if plan:
-            self._scalar("metrics/planning/max_ms", tick, 1e3 * max(plan))
-            self._scalar("metrics/planning/mean_ms", tick, 1e3 * sum(plan) / len(plan))
+            self._scalar("metrics/planning/max_ms", 1e3 * max(plan))
+            self._scalar("metrics/planning/mean_ms", 1e3 * sum(plan) / len(plan))
         for key, group in (
             ("belief_error", [t for t in telemetry if ugv_index(t.agent) is not None]),
             ("uav_belief_error", [t for t in telemetry if t.agent == UAV_NAME]),
         ):
-            errors = [e for e in (belief_error(t, report.ugv_positions) for t in group) if e >= 0]
+            errors = [e for e in belief_errors(group, report.ugv_positions) if e >= 0]
             if errors:
-                self._scalar(f"metrics/{key}", tick, float(np.mean(errors)))
+                self._scalar(f"metrics/{key}", float(np.mean(errors)))
         for t in telemetry:
             self._log_telemetry(t)
-        self._series_ticks += 1
-        if self._series_ticks >= SERIES_BATCH or time.monotonic() - self._series_at > SERIES_S:
-            self._send_series()
+        self._batched += 1
+        late = self.live is not None and time.monotonic() - self._sent_at > LIVE_S
+        if self._batched >= BATCH or late:
+            self._send_rows()
+
+    def _scalar(self, entity: str, value: float) -> None:
+        self._later(entity, _scalars, value)
 
     def _changed(self, entity: str, data: np.ndarray) -> bool:
         """Whether `data` differs from what `entity` last showed (and remember it). Rerun shows
@@ -305,44 +376,38 @@ class Recorder:
         trail = self._trails.setdefault(entity, [])  # the last trail_ticks cells it stood on
         trail.append(centre[0])
         del trail[: -self.trail_ticks]
-        self.rec.log(f"{entity}/trail", rr.LineStrips2D.from_fields(strips=[np.array(trail)]))
+        self._later(f"{entity}/trail", _strips, np.array(trail))
 
     def _log_ugv(self, i: int, pos: np.ndarray) -> None:
         centre = _centre(pos)
         if not self._changed(f"ugv/{i}", centre):
             return
-        self.rec.log(f"ugv/{i}", rr.Points2D.from_fields(positions=centre))
+        self._later(f"ugv/{i}", _points, centre)
         self._log_trail(f"ugv/{i}", centre)
-        self.rec.log(f"ugv/{i}/vision", rr.Ellipses2D.from_fields(centers=centre))
+        self._later(f"ugv/{i}/vision", _ellipse_centres, centre)
 
     def _log_uav(self, pos: tuple[int, int]) -> None:
         centre = _centre(np.array(pos))
         if not self._changed("uav", centre):
             return
-        self.rec.log("uav", rr.Points2D.from_fields(positions=centre))
+        self._later("uav", _points, centre)
         self._log_trail("uav", centre)
         if self.fov:
             half = self.fov // 2
-            self.rec.log(
-                "uav/fov",
-                rr.Boxes2D.from_fields(
-                    centers=[[pos[1] - half + self.fov / 2, pos[0] - half + self.fov / 2]]
-                ),
-            )
+            box = [[pos[1] - half + self.fov / 2, pos[0] - half + self.fov / 2]]
+            self._later("uav/fov", _box_centres, np.array(box, dtype=np.float32))
 
     def _log_telemetry(self, t: Telemetry) -> None:
         index = ugv_index(t.agent)
         if index is not None:
             base = f"ugv/{index}"
             if len(t.path) and self._changed(f"{base}/plan", t.path):
-                self.rec.log(f"{base}/plan", rr.LineStrips2D.from_fields(strips=[_centre(t.path)]))
+                self._later(f"{base}/plan", _strips, _centre(t.path))
             if t.particles.size and self._changed(f"{base}/belief", t.particles):
-                points = _centre(t.particles.reshape(-1, 2))
-                self.rec.log(f"{base}/belief", rr.Points2D.from_fields(positions=points))
+                self._later(f"{base}/belief", _points, _centre(t.particles.reshape(-1, 2)))
         elif t.particles.size:
             if self._changed("uav/particles", t.particles):
-                points = _centre(t.particles.reshape(-1, 2))
-                self.rec.log("uav/particles", rr.Points2D.from_fields(positions=points))
+                self._later("uav/particles", _points, _centre(t.particles.reshape(-1, 2)))
             if t.weights.shape == t.particles.shape[:1]:
                 self._log_heatmap(t.particles, t.weights)
 

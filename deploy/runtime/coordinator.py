@@ -65,8 +65,8 @@ BACKLOG = 1 << 20
 PENDING = 64
 FLUSH_BATCH = 4
 # Rerun encodes and writes what is logged on threads of its own; on a busy machine they fall
-# behind and what waits for them grew by tens of MB. Waiting for them this often bounds it (and
-# keeps run.rrd on disk at most about this old).
+# behind and what waits for them grew by tens of MB. Waiting for them this often bounds it (the
+# recorder's own batch of rows is bounded by its BATCH ticks).
 RRD_FLUSH_S = 1.0
 # A segment is sealed (and acked) after this many ticks or seconds, whichever comes first: what a
 # crash can cost is re-recording one segment, and what the world and agents keep is about that much.
@@ -309,7 +309,7 @@ class Coordinator:
             if full or now - self._segment_at > SEGMENT_S or tick == self.sc.ticks:
                 self._seal()
             elif now - self._rrd_flushed > RRD_FLUSH_S:
-                self.recorder.flush()
+                self.recorder.keep_up()
                 self._rrd_flushed = now
         return done
 

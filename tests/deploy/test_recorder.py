@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -9,9 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from comms.messages import Telemetry, TickReport
-from deploy.output.recorder import Recorder, belief_error, latency_image
+from deploy.output.recorder import Recorder, belief_error, belief_errors, latency_image
 
 
 def _rrd(*args) -> str:
@@ -41,6 +44,33 @@ def test_belief_error_is_the_mean_distance_to_the_other_robots():
     assert belief_error(Telemetry("uav", 1, belief_error=2.5), truth) == 2.5
     assert belief_error(Telemetry("ugv-0", 1), truth) == -1.0  # no position belief
 
+
+
+@st.composite
+def _telemetry_groups(draw):
+    """A tick's truth, and telemetry of every kind belief_error tells apart: the UAV, UGVs in
+    and out of the team, filters of the team's size or another, empty ones, a known error."""
+    n = draw(st.integers(1, 4))
+    truth = np.array(draw(st.lists(st.tuples(st.integers(0, 30), st.integers(0, 30)),
+                                   min_size=n, max_size=n)), np.int32)  # fmt: skip
+    group = []
+    for _ in range(draw(st.integers(0, 6))):
+        agent = draw(st.sampled_from(["uav", *(f"ugv-{k}" for k in range(n + 1))]))
+        rows = draw(st.sampled_from([n, n, n, n + 1]))
+        per = draw(st.sampled_from([0, 3, 3, 5]))
+        particles = np.array(draw(st.lists(st.integers(-5, 35), min_size=rows * per * 2,
+                                           max_size=rows * per * 2)), np.int32)  # fmt: skip
+        known = draw(st.sampled_from([-1.0, -1.0, -1.0, 1.5]))
+        group.append(Telemetry(agent, 1, particles=particles.reshape(rows, per, 2),
+                               belief_error=known))  # fmt: skip
+    return group, truth
+
+
+@settings(max_examples=200, deadline=None)
+@given(_telemetry_groups())
+def test_belief_errors_in_one_pass_are_each_ones_own_bits(case):
+    group, truth = case
+    assert belief_errors(group, truth) == [belief_error(t, truth) for t in group]
 
 def test_latency_image_greens_free_cells_and_reds_obstacles():
     occupancy = np.array([[False, True]])
@@ -77,6 +107,34 @@ def test_a_recording_holds_every_entity_once_a_tick(tmp_path):
     for static in ("/world/occupancy", "/ugv/1/vision", "/uav/fov", "/comms/links"):
         assert static in listing, static
 
+
+
+def test_rows_batched_as_columns_are_each_recorded_once(tmp_path, monkeypatch):
+    """What changes per tick is sent as columns every BATCH ticks: rows kept across batches, a
+    clear between them and what is left at close all land, once each, at their own ticks."""
+    import deploy.output.recorder as recorder
+
+    monkeypatch.setattr(recorder, "BATCH", 3)
+    occupancy = np.zeros((6, 6), bool)
+    rec = Recorder(tmp_path / "b.rrd", "run-b", occupancy, ["ugv-0", "ugv-1", "uav"], 2.0, 3)
+    for tick in range(1, 8):  # ugv-0 moves every tick; no links at ticks 4 and 5
+        report = _report(tick, [[0, tick % 6], [5, 5]])
+        rec.log_tick(dataclasses.replace(report, links=() if tick in (4, 5) else report.links))
+    rec.close()
+    listing = _rrd("print", "-v", tmp_path / "b.rrd")
+
+    def rows(entity: str, component: str) -> int:
+        column = f"- {entity} - data columns: [{entity}@{component}"
+        return sum(int(line.split(" with ")[1].split()[0]) for line in listing.splitlines()
+                   if column in line)  # fmt: skip
+
+    assert rows("/ugv/0", "Points2D:positions") == 7 and rows("/ugv/1", "Points2D:positions") == 1
+    assert rows("/ugv/0/trail", "LineStrips2D:strips") == 7
+    assert rows("/ugv/0/vision", "Ellipses2D:centers") == 7
+    assert rows("/comms/links", "LineStrips2D:strips") == 5  # ticks 1-3, 6 and 7
+    assert rows("/comms/links", "Clear:is_recursive") == 1  # tick 4 (5 is unchanged)
+    latency = _series(_rrd("print", "-vvv", tmp_path / "b.rrd"), "/metrics/avg_latency")
+    assert latency == {tick: 0.25 * tick for tick in range(1, 8)}
 
 # --- the default layout, and what the per-tick series add up to ----------------------------------
 
