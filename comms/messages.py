@@ -10,6 +10,7 @@ raises `BadMessage` on anything else, so a receiver can drop and count it. numpy
 from __future__ import annotations
 
 import dataclasses
+import math
 import zlib
 from dataclasses import dataclass
 from typing import Any
@@ -20,6 +21,7 @@ import numpy as np
 SCHEMA_VERSION = 1
 DEFAULT_MAX_BYTES = 1 << 18
 _ARRAY_DTYPES = frozenset({"uint8", "int16", "int32", "int64", "float32", "float64", "bool"})
+_ITEMSIZE = {name: np.dtype(name).itemsize for name in _ARRAY_DTYPES}
 _MAX_ARRAY_ITEMS = 1 << 20  # also bounds what a compressed array may expand to
 _COMPRESS_FROM = 512
 
@@ -328,11 +330,11 @@ def _array(v: Any, what: str, dtype: str) -> np.ndarray:
     if a["dtype"] != dtype or dtype not in _ARRAY_DTYPES or a.get("z", True) is not True:
         raise BadMessage(f"{what}: expected a {dtype} array")
     shape = [_int(s, f"{what}.shape", 0, _MAX_ARRAY_ITEMS) for s in _list(a["shape"], what, 4)]
-    count = int(np.prod(shape)) if shape else 1
+    count = math.prod(shape)  # exact: np.prod cost 10 us a call here, and could overflow
     data = a["data"]
     if not isinstance(data, bytes) or count > _MAX_ARRAY_ITEMS:
         raise BadMessage(f"{what}: bad array data")
-    expected = count * np.dtype(dtype).itemsize
+    expected = count * _ITEMSIZE[dtype]
     if "z" in a:
         data = _inflate(data, expected, what)
     if len(data) != expected:

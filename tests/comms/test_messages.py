@@ -157,6 +157,12 @@ BAD = [
         }
     ),
     encode(examples()[1])[:-2],
+    # A shape whose item count overflows 64 bits (2**64, which wraps to 0) with no data: it
+    # escaped as numpy's ValueError from reshape when the count was taken with np.prod.
+    _share(
+        {"__nd__": {"dtype": "uint8", "shape": [1 << 20, 1 << 20, 1 << 20, 16], "data": b""}},
+        {"__nd__": {"dtype": "int32", "shape": [0], "data": b""}},
+    ),
 ]
 
 
