@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import reprlib
 import zlib
 from dataclasses import dataclass
 from typing import Any
@@ -272,30 +273,46 @@ def decode(payload: bytes, expect: type | None = None, max_bytes: int = DEFAULT_
         raise BadMessage(f"not msgpack: {type(e).__name__}: {e}") from e
     if not isinstance(raw, dict) or set(raw) != {"v", "m"}:
         raise BadMessage("not a vpm message envelope")
-    if raw["v"] != SCHEMA_VERSION:
-        raise BadMessage(f"schema version {raw['v']!r}, expected {SCHEMA_VERSION}")
+    if type(raw["v"]) is not int or raw["v"] != SCHEMA_VERSION:  # not True, not 1.0
+        raise BadMessage(f"schema version {_shown(raw['v'])}, expected {SCHEMA_VERSION}")
     message = _build(raw["m"])
     if expect is not None and not isinstance(message, expect):
         raise BadMessage(f"expected a {expect.__name__}, got a {type(message).__name__}")
     return message
 
 
-def _build(raw: Any) -> Any:
+def _build(raw: Any, kinds: tuple[type, ...] | None = None) -> Any:
+    """The message `raw` holds, of one of `kinds` (any kind if None). A message inside another
+    names the kinds it may be before it is built, so nesting is as deep as the schema's (an
+    envelope in an observation, a radio payload in it) and no deeper."""
     if not isinstance(raw, dict) or not isinstance(raw.get("__kind__"), str):
         raise BadMessage("expected a message object")
     kind = _KINDS.get(raw["__kind__"])
     if kind is None:
-        raise BadMessage(f"unknown message kind {raw['__kind__']!r}")
+        raise BadMessage(f"unknown message kind {_shown(raw['__kind__'])}")
+    if kinds is not None and kind not in kinds:
+        wanted = " or ".join(k.__name__ for k in kinds)
+        raise BadMessage(f"expected {wanted}, got {kind.__name__}")
     names = _field_names(kind)
     unknown = [k for k in raw if k != "__kind__" and k not in names]
-    if unknown:
-        raise BadMessage(f"{kind.__name__}: unknown fields {sorted(unknown)}")
+    if unknown:  # (keys may be str or bytes: msgpack's strict_map_key allows both)
+        raise BadMessage(f"{kind.__name__}: unknown fields {sorted(map(_shown, unknown))}")
     return _VALIDATORS[kind](raw)
+
+
+# Values shown in error messages: a few levels and characters of them. A full repr of a deeply
+# nested list, taken only to be cut to 40 characters, ran out of stack.
+_SHORT = reprlib.Repr()
+_SHORT.maxlevel, _SHORT.maxstring, _SHORT.maxother = 2, 40, 40
+
+
+def _shown(v: Any) -> str:
+    return _SHORT.repr(v)
 
 
 def _int(v: Any, what: str, lo: int = -(2**62), hi: int = 2**62) -> int:
     if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
-        raise BadMessage(f"{what}: expected an integer in [{lo}, {hi}], got {v!r:.40}")
+        raise BadMessage(f"{what}: expected an integer in [{lo}, {hi}], got {_shown(v)}")
     return v
 
 
@@ -303,7 +320,7 @@ def _str(v: Any, what: str, optional: bool = False) -> str | None:
     if v is None and optional:
         return None
     if not isinstance(v, str) or not 0 < len(v) <= 64:
-        raise BadMessage(f"{what}: expected a short string, got {v!r:.40}")
+        raise BadMessage(f"{what}: expected a short string, got {_shown(v)}")
     return v
 
 
@@ -330,9 +347,11 @@ def _array(v: Any, what: str, dtype: str) -> np.ndarray:
     if a["dtype"] != dtype or dtype not in _ARRAY_DTYPES or a.get("z", True) is not True:
         raise BadMessage(f"{what}: expected a {dtype} array")
     shape = [_int(s, f"{what}.shape", 0, _MAX_ARRAY_ITEMS) for s in _list(a["shape"], what, 4)]
-    count = math.prod(shape)  # exact: np.prod cost 10 us a call here, and could overflow
+    # Exact (np.prod wrapped around in 64 bits). The dims other than zeros are bounded as well:
+    # numpy refuses to make even an empty array whose other dims multiply past its limits.
+    count = math.prod(shape)
     data = a["data"]
-    if not isinstance(data, bytes) or count > _MAX_ARRAY_ITEMS:
+    if not isinstance(data, bytes) or math.prod(max(n, 1) for n in shape) > _MAX_ARRAY_ITEMS:
         raise BadMessage(f"{what}: bad array data")
     expected = count * _ITEMSIZE[dtype]
     if "z" in a:
@@ -345,8 +364,8 @@ def _array(v: Any, what: str, dtype: str) -> np.ndarray:
 def _inflate(data: bytes, expected: int, what: str) -> bytes:
     """zlib-decompress at most `expected` bytes; anything longer or malformed is bad."""
     inflater = zlib.decompressobj()
-    try:
-        out = inflater.decompress(data, expected)
+    try:  # (a max_length of 0 means no limit at all: at least one byte is asked for)
+        out = inflater.decompress(data, max(expected, 1))
     except zlib.error as e:
         raise BadMessage(f"{what}: bad compressed data ({e})") from e
     if inflater.unconsumed_tail or not inflater.eof:
@@ -431,9 +450,7 @@ def _detections(r: dict) -> Detections:
 
 
 def _envelope(r: dict) -> Envelope:
-    body = _build(r.get("body"))
-    if not isinstance(body, Beacon | LatencyShare | Detections):
-        raise BadMessage("Envelope.body: not a radio payload")
+    body = _build(r.get("body"), (Beacon, LatencyShare, Detections))
     return Envelope(
         _str(r.get("sender"), "Envelope.sender"),
         _int(r.get("tick"), "Envelope.tick", 0),
@@ -445,10 +462,7 @@ def _envelope(r: dict) -> Envelope:
 def _envelopes(v: Any, what: str) -> tuple[Envelope, ...]:
     out = []
     for item in _list(v, what, 256):
-        env = _build(item)
-        if not isinstance(env, Envelope):
-            raise BadMessage(f"{what}: expected envelopes")
-        out.append(env)
+        out.append(_build(item, (Envelope,)))
     return tuple(out)
 
 
@@ -475,7 +489,7 @@ def _command(r: dict) -> Command:
 
 def _float(v: Any, what: str) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
-        raise BadMessage(f"{what}: expected a finite number, got {v!r:.40}")
+        raise BadMessage(f"{what}: expected a finite number, got {_shown(v)}")
     return float(v)
 
 
@@ -562,7 +576,7 @@ def _run_file(r: dict) -> RunFile:
         raise BadMessage(f"RunFile.data: expected at most {_MAX_FILE} bytes")
     name = _text(r.get("name"), "RunFile.name", 255)
     if not name or "/" in name or name in (".", ".."):
-        raise BadMessage(f"RunFile.name: expected a plain file name, got {name!r:.40}")
+        raise BadMessage(f"RunFile.name: expected a plain file name, got {_shown(name)}")
     return RunFile(
         _text(r.get("key"), "RunFile.key", 64), name, _hex_digest(r.get("sha256"), "sha256"), data
     )
@@ -571,10 +585,7 @@ def _run_file(r: dict) -> RunFile:
 def _run_spec(r: dict) -> RunSpec:
     files = []
     for item in _list(r.get("files", []), "RunSpec.files", 16):
-        f = _build(item)
-        if not isinstance(f, RunFile):
-            raise BadMessage("RunSpec.files: expected files")
-        files.append(f)
+        files.append(_build(item, (RunFile,)))
     return RunSpec(
         _str(r.get("run"), "RunSpec.run"),
         _text(r.get("scenario_json"), "RunSpec.scenario_json"),

@@ -125,11 +125,33 @@ def test_compressed_arrays_round_trip_and_bombs_are_refused():
         decode(_share(_array("uint8", [10], zlib.compress(b"\x00" * 10), z=1), good))
 
 
+
+def test_an_empty_array_s_compressed_data_is_not_inflated_whole():
+    """zlib's max_length of 0 means no limit: a shape of zero items once let 20 KB of payload
+    inflate to 20 MB before it was refused."""
+    import tracemalloc
+    import zlib
+
+    bomb = _array("uint8", [0], zlib.compress(bytes(20 << 20), 9))
+    payload = _share(bomb, {"__nd__": {"dtype": "int32", "shape": [0], "data": b""}})
+    assert len(payload) < 64 << 10
+    tracemalloc.start()
+    try:
+        with pytest.raises(BadMessage, match="does not match"):
+            decode(payload)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 1 << 20, peak
+
+
 BAD = [
     b"",
     b"\xc1",
     b"\x93\x01\x02",
     msgpack.packb({"v": 99, "m": {}}),
+    msgpack.packb({"v": True, "m": {"__kind__": "Ack", "tick": 1}}),  # True == 1, but not 1
+    msgpack.packb({"v": 1.0, "m": {"__kind__": "Ack", "tick": 1}}),
     msgpack.packb({"v": 1, "m": {"__kind__": "Nope"}}),
     msgpack.packb({"v": 1, "m": {"__kind__": "Command", "agent": "a", "tick": -1}}),
     msgpack.packb({"v": 1, "m": {"__kind__": "Command", "agent": "a", "tick": 1, "moves": [7]}}),
