@@ -14,6 +14,7 @@ import numpy as np
 from world.fov import in_fov, uav_step
 from world.grid import DELTAS, MOVE_NAMES, apply_move
 from world.latency import LatencyField, LatencyParams
+from world.sight import Sight
 from world.visibility import VisibilityTable
 
 
@@ -43,7 +44,9 @@ class World:
         params: WorldParams,
         ugv_starts: np.ndarray,
         uav_start: tuple[int, int] | None = None,
+        sight: Sight | None = None,
     ) -> None:
+        """`sight`: the table's Sight, if it was built already (it is read only)."""
         if table.radius != float(params.vis_range):
             raise ValueError(f"table radius {table.radius} != vis_range {params.vis_range}")
         self.table = table
@@ -57,7 +60,7 @@ class World:
             r, c = self.uav_position
             if not (0 <= r < self.occupancy.shape[0] and 0 <= c < self.occupancy.shape[1]):
                 raise ValueError(f"UAV start {self.uav_position} is outside the map")
-        self.latency = LatencyField(table, params.latency)
+        self.latency = LatencyField(table, params.latency, sight)
         self.latency.observe(self.ugv_positions)
         self.tick = 0
         self.blocked_moves = 0

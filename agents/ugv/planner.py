@@ -81,9 +81,11 @@ class RRTMap(NamedTuple):
 class PlannerMap:
     """What planning needs of the (known) map, computed once per agent."""
 
-    def __init__(self, table: VisibilityTable, rrt_edge: float) -> None:
+    def __init__(self, table: VisibilityTable, rrt_edge: float, sight: Sight | None = None) -> None:
+        """`sight` is `Sight(table)` if it was built already (the world's latency field walks
+        the same lists): read only, so both may hold one."""
         self.table = table
-        self.sight = Sight(table)
+        self.sight = sight if sight is not None else Sight(table)
         self.lists = SightArrays.of(self.sight)
         self.n_free = self.sight.n_free
         self.free_rc = self.sight.free_rc

@@ -35,6 +35,7 @@ from world.maps import (
     random_map,
     read_map,
 )
+from world.sight import Sight
 from world.sim import World, WorldParams
 from world.visibility import VisibilityTable
 
@@ -209,9 +210,19 @@ def radio_cell_m(sc: Scenario) -> float:
     return sc.radio.cell_m if sc.radio.cell_m is not None else 1.0
 
 
+def team_sight(team: Team) -> Sight:
+    """The map's visibility lists (world.sight.Sight), built once per team: the world's latency
+    field and every VPM planner walk the same ones, and building them took 0.5-0.7 s at 250x250
+    with range 10, once for the world and once for the planners, in every process that made both
+    (the zygote, the in-process runner)."""
+    if "sight" not in team.shared:
+        team.shared["sight"] = Sight(team.table)
+    return team.shared["sight"]
+
+
 def make_lockstep(team: Team) -> Lockstep:
     sc = team.scenario
-    world = World(team.table, world_params(sc), team.ugv_starts, team.uav_start)
+    world = World(team.table, world_params(sc), team.ugv_starts, team.uav_start, team_sight(team))
     return Lockstep(
         world,
         team.ugv_names,
@@ -247,7 +258,7 @@ def make_agent(team: Team, name: str) -> Agent:
     from agents.ugv.planner import PlannerMap
 
     if "planner_map" not in team.shared:
-        team.shared["planner_map"] = PlannerMap(team.table, sc.ugv.rrt_edge)
+        team.shared["planner_map"] = PlannerMap(team.table, sc.ugv.rrt_edge, team_sight(team))
     return VPMAgent(
         name,
         index,

@@ -120,3 +120,24 @@ def test_the_planner_keys_default_to_the_planners_own_defaults_and_reach_it():
     off = with_changes(sc, {"ugv.prune": False, "ugv.rollout": False})
     params = make_agent(build_team(off), "ugv-0").params.planner_params
     assert params.prune is False and params.rollout is False
+
+
+def test_the_world_and_the_planners_walk_one_sight_and_leave_it_as_built():
+    """The visibility lists are built once per team (0.5-0.7 s at 250x250) and shared: the
+    latency field and every VPM planner only read them, which a short run checks."""
+    from comms.messages import Command, decode, encode
+    from deploy.scenario.team import build_team, make_agent, make_lockstep
+    from world.sight import Sight
+
+    sc = load_scenario("paper-ugv", ["ticks=12", "ugv.count=3", "uav.enabled=false"])
+    team = build_team(sc)
+    lock = make_lockstep(team)
+    agents = {n: make_agent(team, n) for n in lock.names}
+    shared = team.shared["sight"]
+    assert lock.world.latency.sight is shared
+    assert all(a.pm.sight is shared for a in agents.values())
+    for _ in range(sc.ticks):
+        lock.advance({n: decode(encode(agents[n].step(lock.observation(n))), Command)
+                      for n in lock.names})  # fmt: skip
+    built = Sight(team.table)
+    assert all(np.array_equal(a, b) for a, b in zip(shared.arrays, built.arrays, strict=True))
