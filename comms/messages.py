@@ -537,6 +537,8 @@ def _telemetry(r: dict) -> Telemetry:
     weights = _array(r.get("weights"), "Telemetry.weights", "float64")
     if path.ndim != 2 or particles.ndim != 3 or weights.ndim != 1:
         raise BadMessage("Telemetry: bad array shapes")
+    if path.shape[1] != 2 or particles.shape[2] != 2:  # cells are (row, col)
+        raise BadMessage("Telemetry: path and particles must be cells (row, col)")
     return Telemetry(
         _str(r.get("agent"), "Telemetry.agent"),
         _int(r.get("tick"), "Telemetry.tick", 0),

@@ -52,6 +52,7 @@ TRAIL_TICKS = 50  # the default of record.trail_ticks
 # LIVE_S seconds, so that its views are at most that far behind.
 BATCH = 64
 LIVE_S = 0.5
+BATCH_BYTES = 16 << 20  # and whenever the rows kept reach this much (a team with large beliefs)
 CLOSE_FLUSH_S = 10.0  # how long closing waits for the sinks to take what was logged
 
 
@@ -126,7 +127,7 @@ def belief_error(t: Telemetry, truth: np.ndarray) -> float:
 
 def belief_errors(group: Sequence[Telemetry], truth: np.ndarray) -> list[float]:
     """`belief_error` of each of `group`, in order, with the particle sets of one shape worked out
-    in one pass (one call per agent took 3 ms a tick at 40 UGVs). The same bits: each number is
+    in one pass (one call per agent took 1.8 ms a tick at 40 UGVs, this 0.47 ms). The same bits: each number is
     reduced along an axis of the same length, in the same order, either way."""
     out = [-1.0] * len(group)
     alike: dict[tuple, list[int]] = {}  # (particle shape, tracks itself) -> members
@@ -135,13 +136,15 @@ def belief_errors(group: Sequence[Telemetry], truth: np.ndarray) -> list[float]:
         if t.belief_error >= 0 or t.particles.ndim != 3 or len(t.particles) != len(truth):
             out[i] = belief_error(t, truth)
         elif t.particles.size:  # (a UGV beyond the team has no row of its own to leave out)
-            alike.setdefault((t.particles.shape, own is not None and own < len(truth)), []).append(i)
+            tracks_itself = own is not None and own < len(truth)
+            alike.setdefault((t.particles.shape, tracks_itself), []).append(i)
     for (_, tracks_itself), members in alike.items():
         if tracks_itself and len(truth) == 1:
             continue  # a lone UGV tracks nobody else
         particles = np.stack([group[i].particles for i in members])
-        offset = particles - truth[None, :, None, :]  # norm's own sum of two squares, faster
-        d = np.sqrt(np.square(offset[..., 0]) + np.square(offset[..., 1]), dtype=np.float64)
+        # norm's own sum of two squares, in floats as norm takes them (int32 squares overflow)
+        offset = (particles - truth[None, :, None, :]).astype(np.float64)
+        d = np.sqrt(np.square(offset[..., 0]) + np.square(offset[..., 1]))
         d = d.mean(axis=2)
         if tracks_itself:  # each one's own row left out
             keep = np.ones(d.shape, dtype=bool)
@@ -184,7 +187,8 @@ class Recorder:
         # Not yet sent, per entity: how to make its columns, then the ticks and each one's row.
         self._rows: dict[str, tuple[Callable[[list], object], list[int], list]] = {}
         self._tick = 0  # the tick being logged
-        self._batched = 0  # ticks logged since the rows were last sent, and when
+        self._batched = 0  # ticks logged since the rows were last sent, their bytes, and when
+        self._kept_bytes = 0
         self._sent_at = time.monotonic()
         self.rec = rr.RecordingStream("vpm", recording_id=run_id)
         self._sink(self.path)
@@ -222,8 +226,11 @@ class Recorder:
         self.rec.flush()
 
     def keep_up(self) -> None:
-        """Wait until Rerun's threads have written what was sent to them; what is batched here
-        (at most BATCH ticks) stays batched."""
+        """Wait until Rerun's threads have written what was sent to them. What is batched here
+        (at most BATCH ticks) stays batched, unless a live viewer has waited LIVE_S for it: a
+        run that stalls (a world gone, telemetry waited for) still shows its last ticks."""
+        if self._late():
+            self._send_rows()
         self.rec.flush()
 
     def _later(self, entity: str, columns: Callable[[list], object], row) -> None:
@@ -231,6 +238,12 @@ class Recorder:
         ticks, rows = self._rows.setdefault(entity, (columns, [], []))[1:]
         ticks.append(self._tick)
         rows.append(row)
+        if isinstance(row, np.ndarray):
+            self._kept_bytes += row.nbytes
+        elif isinstance(row, list):  # a row of strips
+            self._kept_bytes += sum(strip.nbytes for strip in row)
+        else:  # a scalar
+            self._kept_bytes += 8
 
     def _send(self, entity: str) -> None:
         columns, ticks, rows = self._rows.get(entity, (None, [], []))
@@ -246,6 +259,7 @@ class Recorder:
         for entity in self._rows:
             self._send(entity)
         self._batched = 0
+        self._kept_bytes = 0
         self._sent_at = time.monotonic()
 
     @classmethod
@@ -347,9 +361,12 @@ class Recorder:
         for t in telemetry:
             self._log_telemetry(t)
         self._batched += 1
-        late = self.live is not None and time.monotonic() - self._sent_at > LIVE_S
-        if self._batched >= BATCH or late:
+        if self._batched >= BATCH or self._kept_bytes >= BATCH_BYTES or self._late():
             self._send_rows()
+
+    def _late(self) -> bool:
+        """Whether a live viewer has waited LIVE_S for the rows kept."""
+        return self.live is not None and time.monotonic() - self._sent_at > LIVE_S
 
     def _scalar(self, entity: str, value: float) -> None:
         self._later(entity, _scalars, value)

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from agents.base import ugv_index
 from comms.keys import COORDINATOR, WORLD, Keys
 from comms.messages import Ack, Telemetry, TickReport, decode, encode
 from comms.session import open_client
@@ -129,6 +130,8 @@ class Coordinator:
         occupancy = build_map(sc)  # the recorder needs the map only, not the visibility table
         self.sc = sc
         self.names = agent_names(sc)
+        # What a report of this run holds: a latency map of the map's shape, a row per UGV.
+        self._report_shape = occupancy.shape, sum(ugv_index(n) is not None for n in self.names)
         self.out_dir = out_dir
         self.segments_dir = out_dir / SEGMENTS_DIR
         self.segments_dir.mkdir(parents=True, exist_ok=True)
@@ -236,6 +239,10 @@ class Coordinator:
             key, report = got
             if not 1 <= report.tick <= self.sc.ticks:
                 self._metrics.reject(key, f"report for tick {report.tick}")
+                continue
+            if (report.latency_q.shape, len(report.ugv_positions)) != self._report_shape:
+                # (the recorder would fail on it, and the coordinator with it)
+                self._metrics.reject(key, f"report of another map or team at tick {report.tick}")
                 continue
             if self._seen(report.tick):
                 if self._resent(report):

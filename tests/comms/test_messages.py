@@ -125,7 +125,6 @@ def test_compressed_arrays_round_trip_and_bombs_are_refused():
         decode(_share(_array("uint8", [10], zlib.compress(b"\x00" * 10), z=1), good))
 
 
-
 def test_an_empty_array_s_compressed_data_is_not_inflated_whole():
     """zlib's max_length of 0 means no limit: a shape of zero items once let 20 KB of payload
     inflate to 20 MB before it was refused."""
@@ -151,6 +150,9 @@ BAD = [
     b"\x93\x01\x02",
     msgpack.packb({"v": 99, "m": {}}),
     msgpack.packb({"v": True, "m": {"__kind__": "Ack", "tick": 1}}),  # True == 1, but not 1
+    # Telemetry whose path or particles are not (row, col) cells: the recorder cannot draw them.
+    encode(Telemetry("ugv-0", 1, particles=np.zeros((1, 2, 3), np.int32))),
+    encode(Telemetry("ugv-0", 1, path=np.zeros((3, 3), np.int32))),
     msgpack.packb({"v": 1.0, "m": {"__kind__": "Ack", "tick": 1}}),
     msgpack.packb({"v": 1, "m": {"__kind__": "Nope"}}),
     msgpack.packb({"v": 1, "m": {"__kind__": "Command", "agent": "a", "tick": -1}}),

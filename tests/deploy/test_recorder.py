@@ -45,20 +45,20 @@ def test_belief_error_is_the_mean_distance_to_the_other_robots():
     assert belief_error(Telemetry("ugv-0", 1), truth) == -1.0  # no position belief
 
 
-
 @st.composite
 def _telemetry_groups(draw):
     """A tick's truth, and telemetry of every kind belief_error tells apart: the UAV, UGVs in
     and out of the team, filters of the team's size or another, empty ones, a known error."""
-    n = draw(st.integers(1, 4))
-    truth = np.array(draw(st.lists(st.tuples(st.integers(0, 30), st.integers(0, 30)),
-                                   min_size=n, max_size=n)), np.int32)  # fmt: skip
+    n = draw(st.integers(1, 12))
+    coord = st.integers(0, 30) | st.integers(0, 60_000)  # squares past int32, too
+    truth = np.array(draw(st.lists(st.tuples(coord, coord), min_size=n, max_size=n)), np.int32)
     group = []
     for _ in range(draw(st.integers(0, 6))):
         agent = draw(st.sampled_from(["uav", *(f"ugv-{k}" for k in range(n + 1))]))
         rows = draw(st.sampled_from([n, n, n, n + 1]))
-        per = draw(st.sampled_from([0, 3, 3, 5]))
-        particles = np.array(draw(st.lists(st.integers(-5, 35), min_size=rows * per * 2,
+        per = draw(st.sampled_from([0, 3, 5, 9, 17]))  # past numpy's 8-item unrolled sums
+        values = st.integers(-5, 35) | st.integers(-60_000, 60_000)
+        particles = np.array(draw(st.lists(values, min_size=rows * per * 2,
                                            max_size=rows * per * 2)), np.int32)  # fmt: skip
         known = draw(st.sampled_from([-1.0, -1.0, -1.0, 1.5]))
         group.append(Telemetry(agent, 1, particles=particles.reshape(rows, per, 2),
@@ -71,6 +71,7 @@ def _telemetry_groups(draw):
 def test_belief_errors_in_one_pass_are_each_ones_own_bits(case):
     group, truth = case
     assert belief_errors(group, truth) == [belief_error(t, truth) for t in group]
+
 
 def test_latency_image_greens_free_cells_and_reds_obstacles():
     occupancy = np.array([[False, True]])
@@ -108,7 +109,6 @@ def test_a_recording_holds_every_entity_once_a_tick(tmp_path):
         assert static in listing, static
 
 
-
 def test_rows_batched_as_columns_are_each_recorded_once(tmp_path, monkeypatch):
     """What changes per tick is sent as columns every BATCH ticks: rows kept across batches, a
     clear between them and what is left at close all land, once each, at their own ticks."""
@@ -135,6 +135,7 @@ def test_rows_batched_as_columns_are_each_recorded_once(tmp_path, monkeypatch):
     assert rows("/comms/links", "Clear:is_recursive") == 1  # tick 4 (5 is unchanged)
     latency = _series(_rrd("print", "-vvv", tmp_path / "b.rrd"), "/metrics/avg_latency")
     assert latency == {tick: 0.25 * tick for tick in range(1, 8)}
+
 
 # --- the default layout, and what the per-tick series add up to ----------------------------------
 

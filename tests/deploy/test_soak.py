@@ -8,6 +8,7 @@ import os
 import statistics
 import subprocess
 
+import numpy as np
 import pytest
 from launching import kill_run, vpm_command
 
@@ -147,6 +148,9 @@ class _Recorder:
     def flush(self) -> None:
         pass
 
+    def keep_up(self) -> None:
+        pass
+
     def close(self) -> None:
         self.path.write_bytes(b"rrd")  # a segment file, as Rerun leaves it on close
 
@@ -222,6 +226,18 @@ def test_coordinator_drops_recorded_reports_and_still_rejects_duplicates(coordin
     # The run's end sealed the last segment and said so.
     assert coord._ack.sent[0].tick == 0 and coord._ack.sent[-1].tick == 20
     assert coord.segments and coord.recorder is None
+
+
+def test_a_report_of_another_map_or_team_is_rejected_not_recorded(coordinator):
+    """Well formed, but the recorder could not draw it (and would take the coordinator down)."""
+    coord, recorder = coordinator
+    other_map = dataclasses.replace(_report(1), latency_q=np.zeros((40, 50), np.uint8))
+    other_team = dataclasses.replace(_report(1), ugv_positions=np.zeros((4, 2), np.int32))
+    coord._metrics.items += [("vpm/t/metrics", other_map), ("vpm/t/metrics", other_team)]
+    coord._take(0)
+    assert coord._metrics.rejected == 2 and not coord.pending
+    _feed(coord, [1])
+    assert recorder.ticks == [1]
 
 
 def test_a_restarted_coordinator_goes_on_from_its_sealed_segments(coordinator, monkeypatch):
