@@ -137,6 +137,22 @@ def test_rows_batched_as_columns_are_each_recorded_once(tmp_path, monkeypatch):
     assert latency == {tick: 0.25 * tick for tick in range(1, 8)}
 
 
+def test_rows_are_sent_early_once_they_reach_the_byte_cap(tmp_path, monkeypatch):
+    import deploy.output.recorder as recorder
+
+    occupancy = np.zeros((6, 6), bool)
+    tel = [Telemetry("ugv-0", 0, particles=np.zeros((2, 50, 2), np.int32))]  # 800 bytes a tick
+    sent = []
+    for cap in (1 << 20, 1000):
+        monkeypatch.setattr(recorder, "BATCH_BYTES", cap)
+        rec = Recorder(tmp_path / f"c{cap}.rrd", "run-c", occupancy, ["ugv-0", "ugv-1"], 2.0, None)
+        rec.log_tick(_report(1, [[0, 0], [5, 5]]), tel)
+        rec.log_tick(_report(2, [[0, 1], [5, 5]]), [dataclasses.replace(tel[0], tick=1)])
+        sent.append(rec._kept_bytes)
+        rec.close()
+    assert sent[0] > 1000 and sent[1] == 0  # kept under a large cap, sent under a small one
+
+
 # --- the default layout, and what the per-tick series add up to ----------------------------------
 
 
