@@ -127,30 +127,30 @@ def belief_error(t: Telemetry, truth: np.ndarray) -> float:
 
 def belief_errors(group: Sequence[Telemetry], truth: np.ndarray) -> list[float]:
     """`belief_error` of each of `group`, in order, with the particle sets of one shape worked out
-    in one pass (one call per agent took 1.8 ms a tick at 40 UGVs, this 0.47 ms). The same bits: each number is
-    reduced along an axis of the same length, in the same order, either way."""
+    in one pass (one call per agent took 1.8 ms a tick at 40 UGVs, this 0.47 ms). The same bits:
+    each number is reduced along an axis of the same length, in the same order, either way."""
     out = [-1.0] * len(group)
-    alike: dict[tuple, list[int]] = {}  # (particle shape, tracks itself) -> members
+    alike: dict[tuple, list[tuple[int, int]]] = {}  # (shape, tracks itself) -> (member, own row)
     for i, t in enumerate(group):
         own = ugv_index(t.agent)
         if t.belief_error >= 0 or t.particles.ndim != 3 or len(t.particles) != len(truth):
             out[i] = belief_error(t, truth)
         elif t.particles.size:  # (a UGV beyond the team has no row of its own to leave out)
             tracks_itself = own is not None and own < len(truth)
-            alike.setdefault((t.particles.shape, tracks_itself), []).append(i)
+            alike.setdefault((t.particles.shape, tracks_itself), []).append((i, own))
     for (_, tracks_itself), members in alike.items():
         if tracks_itself and len(truth) == 1:
             continue  # a lone UGV tracks nobody else
-        particles = np.stack([group[i].particles for i in members])
+        particles = np.stack([group[i].particles for i, _ in members])
         # norm's own sum of two squares, in floats as norm takes them (int32 squares overflow)
         offset = (particles - truth[None, :, None, :]).astype(np.float64)
         d = np.sqrt(np.square(offset[..., 0]) + np.square(offset[..., 1]))
         d = d.mean(axis=2)
         if tracks_itself:  # each one's own row left out
             keep = np.ones(d.shape, dtype=bool)
-            keep[np.arange(len(members)), [ugv_index(group[i].agent) for i in members]] = False
+            keep[np.arange(len(members)), [own for _, own in members]] = False
             d = d[keep].reshape(len(members), -1)
-        for i, error in zip(members, d.mean(axis=1).tolist(), strict=True):
+        for (i, _), error in zip(members, d.mean(axis=1).tolist(), strict=True):
             out[i] = error
     return out
 

@@ -67,7 +67,7 @@ PENDING = 64
 FLUSH_BATCH = 4
 # Rerun encodes and writes what is logged on threads of its own; on a busy machine they fall
 # behind and what waits for them grew by tens of MB. Waiting for them this often bounds it (the
-# recorder's own batch of rows is bounded by its BATCH ticks).
+# recorder's own batch of rows is bounded by its BATCH ticks and BATCH_BYTES).
 RRD_FLUSH_S = 1.0
 # A segment is sealed (and acked) after this many ticks or seconds, whichever comes first: what a
 # crash can cost is re-recording one segment, and what the world and agents keep is about that much.
