@@ -11,6 +11,7 @@ to hunt for longer than the suite's run does.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import math
 import os
@@ -22,6 +23,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
+from codec_examples import examples
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -30,11 +32,7 @@ from comms.messages import (
     Ack,
     BadMessage,
     Beacon,
-    Command,
-    Detections,
-    Envelope,
     LatencyShare,
-    Observation,
     RunFile,
     RunSpec,
     Telemetry,
@@ -51,52 +49,30 @@ _RECURSION_LIMIT = sys.getrecursionlimit()  # the process's own, before Hypothes
 
 def _examples() -> list:
     """One valid message of every kind at least, with arrays both plain and compressed and
-    envelopes of every body, so each validator is reached."""
-    share = LatencyShare(np.arange(6, dtype=np.uint8), np.arange(6, dtype=np.int32) - 1)
+    envelopes of every body, so each validator is reached: the codec tests' examples, what their
+    observation's inbox holds on its own, and the kinds and sizes they leave out."""
+    observation, command, report, telemetry = examples()
     wide_share = LatencyShare(np.zeros(600, np.uint8), np.full(600, -1, np.int32))
-    beacon = Beacon((3, 4), ((0, 3, 4, 7), (1, 9, 9, 6)))
-    seen = Detections(4, ((0, 1, 2), (3, 9, 9)))
-    inbox = (
-        Envelope("ugv-1", 4, beacon),
-        Envelope("ugv-1", 4, share, to="ugv-0"),
-        Envelope("uav", 4, seen),
-    )
     data = b"3 3\n...\n.#.\n...\n"
     file = RunFile("map.file", "small.map", hashlib.sha256(data).hexdigest(), data)
     return [
-        beacon,
-        share,
-        wide_share,
-        seen,
-        *inbox,
-        Observation("ugv-0", 5, (1, 2), inbox, ((0, 1, 2),), ((1, 3, 3),)),
-        Command("ugv-0", 5, (1, 0, 3), inbox[:2]),
-        TickReport(
-            6,
-            0.5,
-            np.zeros((2, 2), np.int32),
-            (3, 3),
-            np.ones((20, 30), np.uint8),
-            (("ugv-0", "ugv-1"),),
-            10,
-            4,
-            5,
-            1,
-            2,
-            3,
-        ),
+        observation,
+        dataclasses.replace(observation, detections=((0, 1, 2),)),
+        command,
+        report,
+        dataclasses.replace(report, latency_q=np.ones((20, 30), np.uint8)),  # compressed
         TickReport(
             7, 0.0, np.zeros((0, 2), np.int32), None, np.zeros((1, 1), np.uint8), (), 0, 0, 0, 0
         ),
-        Telemetry(
-            "ugv-0",
-            5,
-            0.01,
-            np.ones((3, 2), np.int32),
-            np.zeros((2, 40, 2), np.int32),
-            np.full(40, 0.025),
+        telemetry,
+        dataclasses.replace(  # compressed
+            telemetry, particles=np.zeros((2, 40, 2), np.int32), weights=np.full(40, 0.025)
         ),
         Telemetry("uav", 0),
+        *observation.inbox,
+        *(envelope.body for envelope in observation.inbox),
+        Beacon((3, 4), ((0, 3, 4, 7), (1, 9, 9, 6))),
+        wide_share,
         Ack(7),
         file,
         RunSpec("run-1", '{"seed": 1}', (file,), "0" * 64, "start-1"),

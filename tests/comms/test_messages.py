@@ -7,6 +7,7 @@ import contextlib
 import msgpack
 import numpy as np
 import pytest
+from codec_examples import examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -14,7 +15,6 @@ from comms.messages import (
     BadMessage,
     Beacon,
     Command,
-    Detections,
     Envelope,
     LatencyShare,
     Observation,
@@ -24,36 +24,6 @@ from comms.messages import (
     encode,
     message_size,
 )
-
-
-def examples():
-    share = LatencyShare(np.arange(6, dtype=np.uint8), np.arange(6, dtype=np.int32) - 1)
-    inbox = (
-        Envelope("ugv-1", 4, Beacon((3, 4))),
-        Envelope("ugv-1", 4, share, to="ugv-0"),
-        Envelope("uav", 4, Detections(4, ((0, 1, 2), (3, 9, 9)))),
-    )
-    return [
-        Observation("ugv-0", 5, (1, 2), inbox, (), ((0, 1, 2),)),
-        Command("ugv-0", 5, (1, 0, 3), inbox[:1]),
-        TickReport(
-            6,
-            0.5,
-            np.zeros((2, 2), np.int32),
-            (3, 3),
-            np.ones((4, 5), np.uint8),
-            (("ugv-0", "ugv-1"),),
-            10,
-            4,
-            5,
-            1,
-            2,
-            3,
-        ),
-        Telemetry(
-            "ugv-0", 5, 0.01, np.ones((3, 2), np.int32), np.zeros((2, 4, 2), np.int32), np.zeros(2)
-        ),
-    ]
 
 
 def _equal(a, b) -> bool:
