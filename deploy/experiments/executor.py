@@ -22,9 +22,12 @@ import json
 import logging
 import os
 import re
+import shutil
 import signal
 import socket
+import stat
 import sys
+import tempfile
 import threading
 import time
 import traceback
@@ -189,6 +192,48 @@ def code_digest() -> str:
     py = ".".join(map(str, sys.version_info[:2]))
     h.update(f"numpy {numpy.__version__} numba {numba.__version__} python {py}".encode())
     return h.hexdigest()
+
+
+# Where workers unpack what a sweep ships by value (its map, a policy file), one folder per content
+# digest: under the temp folder, private to the user (see `unpacked`).
+FILES_ROOT = "vpm-sweep-files-{uid}"
+
+
+def _files_root() -> Path:
+    """This user's folder of unpacked sweep files, made private (0700) if new; refused if it is a
+    link, another user's, or open to others (its contents are run as given)."""
+    root = Path(tempfile.gettempdir()) / FILES_ROOT.format(uid=os.getuid())
+    with contextlib.suppress(FileExistsError):
+        root.mkdir(mode=0o700)
+    st = os.lstat(root)
+    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o077:
+        raise SweepError(f"{root} is not a private folder of this user: remove it and run again")
+    return root
+
+
+def unpacked(digest: str, fill: Callable[[Path], None]) -> Path:
+    """The folder holding what `fill(folder)` writes for content `digest`, made once per machine and
+    user and shared by every process that asks for the same digest: a sweep's workers, and later
+    sweeps of the same scenario.
+
+    A folder per process (a TemporaryDirectory) was removed only when its process exited cleanly,
+    which a Dask worker does not, and a killed one never does: every worker of every sweep left
+    one behind. `fill` writes into a fresh private folder that is then renamed into place, so no
+    process sees a half-written one; when two fill the same digest at once, the later copy is
+    dropped. What is left is one folder per distinct content, in the temp folder."""
+    root = _files_root()
+    final = root / digest
+    if not final.is_dir():
+        scratch = Path(tempfile.mkdtemp(prefix=".unpacking-", dir=root))
+        try:
+            fill(scratch)
+            os.rename(scratch, final)
+        except OSError:
+            if not final.is_dir():  # not just another process having been first
+                raise
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+    return final
 
 
 def _where() -> str:

@@ -14,7 +14,6 @@ import argparse
 import math
 import os
 import sys
-import tempfile
 from collections import defaultdict
 from collections.abc import Mapping
 from pathlib import Path
@@ -29,6 +28,7 @@ from deploy.experiments.executor import (
     SweepError,
     parse_cluster,
     run_sweep,
+    unpacked,
 )
 from deploy.experiments.stats import mean_ci
 from deploy.runtime.spec import build_spec, install_spec
@@ -43,15 +43,14 @@ PAPER = {
     "vpm-o": {10: 0.675, 15: 0.670, 20: 0.652, 25: 0.640, 30: 0.625},
 }
 _INSTALLED: dict[str, Scenario] = {}  # per process: the base scenario, by its spec's digest
-_FILES: list[tempfile.TemporaryDirectory] = []  # where those scenarios' files were unpacked
 
 
 def _base_scenario(spec: RunSpec) -> Scenario:
-    """The sweep's scenario as shipped, built once per process (its files unpacked next to it)."""
+    """The sweep's scenario as shipped, built once per process; its files are unpacked once per
+    machine (executor.unpacked)."""
     if spec.digest not in _INSTALLED:
-        where = tempfile.TemporaryDirectory(prefix="vpm-horizon-")
-        _FILES.append(where)  # removed when the process exits
-        _INSTALLED[spec.digest] = install_spec(spec, Path(where.name))
+        folder = unpacked(spec.digest, lambda where: install_spec(spec, where))
+        _INSTALLED[spec.digest] = install_spec(spec, folder, write=False)
     return _INSTALLED[spec.digest]
 
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import sys
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ from deploy.experiments.executor import (
     SweepError,
     parse_cluster,
     run_sweep,
+    unpacked,
 )
 from deploy.experiments.stats import mean_ci
 
@@ -50,20 +50,22 @@ class Shared:
     checkpoint: bytes | None = None
 
 
-_CHECKPOINTS: dict[str, Path] = {}  # per process: each shipped policy file, unpacked once
-_FILES: list[tempfile.TemporaryDirectory] = []  # where (removed when the process exits)
+_CHECKPOINTS: dict[str, Path] = {}  # per process: each shipped policy file, by its digest
 
 
 def _checkpoint_path(shared: Shared) -> Path | None:
+    """Where the shipped policy file is on this machine (executor.unpacked: once per machine)."""
     if shared.checkpoint is None:
         return None  # the shipped policy (agents/uav/policies/ppo_uav.pt)
-    digest = hashlib.sha256(shared.checkpoint).hexdigest()
+    name = shared.checkpoint_name or "policy.pt"
+    digest = hashlib.sha256(name.encode() + b"\0" + shared.checkpoint).hexdigest()
     if digest not in _CHECKPOINTS:
-        where = tempfile.TemporaryDirectory(prefix="vpm-uav-")
-        _FILES.append(where)
-        path = Path(where.name) / (shared.checkpoint_name or "policy.pt")
-        path.write_bytes(shared.checkpoint)
-        _CHECKPOINTS[digest] = path
+
+        def fill(where: Path) -> None:
+            (where / name).write_bytes(shared.checkpoint)
+
+        folder = unpacked(digest, fill)
+        _CHECKPOINTS[digest] = folder / name
     return _CHECKPOINTS[digest]
 
 

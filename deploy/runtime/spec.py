@@ -65,20 +65,23 @@ def check_spec(spec: RunSpec) -> None:
         raise SpecMismatch("the spec does not match its digest")
 
 
-def install_spec(spec: RunSpec, out_dir: Path) -> Scenario:
+def install_spec(spec: RunSpec, out_dir: Path, write: bool = True) -> Scenario:
     """Check the spec, write its files under out_dir/files/, and return the scenario pointing at
-    them. Raises SpecMismatch, or ScenarioError if this host's schema rejects the scenario."""
+    them (`write=False`: an earlier call wrote them there already). Raises SpecMismatch, or
+    ScenarioError if this host's schema rejects the scenario."""
     check_spec(spec)
     data = json.loads(spec.scenario_json)
     where = Path(out_dir) / FILES_DIR
-    where.mkdir(parents=True, exist_ok=True)
+    if write:
+        where.mkdir(parents=True, exist_ok=True)
     for f in spec.files:
         section, _, key = f.key.partition(".")
         if f.key not in ("map.file", "uav.checkpoint"):
             raise SpecMismatch(f"file {f.name} stands for an unknown key {f.key!r}")
         path = where / f.name
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(f.data)
-        tmp.replace(path)
+        if write:
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_bytes(f.data)
+            tmp.replace(path)
         data[section][key] = str(path.resolve())
     return scenario_from_dict(data, None)

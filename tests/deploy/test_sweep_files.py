@@ -1,0 +1,96 @@
+"""What a sweep ships by value is unpacked once per machine (executor.unpacked): the workers of a
+sweep share one folder per content digest, whole or not at all, and leave nothing else behind."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from deploy.experiments.executor import FILES_ROOT, SweepError, unpacked
+
+# Unpacks the small horizon sweep's scenario (its map shipped by value) in a process of its own,
+# as a worker does, prints where the map is and waits to be killed.
+WORKER = textwrap.dedent(
+    """
+    import time
+    from deploy.experiments.horizon import _base_scenario, horizon_sweep
+    sweep = horizon_sweep("den312d", seeds=1, tqs=(10,), planners=("vpm",), ticks=5)
+    print(_base_scenario(sweep.shared).map.file, flush=True)
+    time.sleep(60)  # to be killed, as Dask's workers are
+    """
+)
+
+
+@pytest.fixture
+def temp(tmp_path, monkeypatch) -> Path:
+    """A temp folder of this test's own, for this process and the ones it starts."""
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    monkeypatch.setattr(tempfile, "tempdir", None)  # read TMPDIR again
+    return tmp_path
+
+
+def _root(temp: Path) -> Path:
+    return temp / FILES_ROOT.format(uid=os.getuid())
+
+
+def test_one_folder_per_digest_whole_and_private(temp):
+    calls = []
+
+    def fill(where: Path) -> None:
+        calls.append(where)
+        (where / "map.npy").write_bytes(b"grid")
+
+    first = unpacked("abc", fill)
+    again = unpacked("abc", fill)
+    assert first == again == _root(temp) / "abc"
+    assert len(calls) == 1 and not calls[0].exists()  # filled elsewhere, then renamed into place
+    assert (first / "map.npy").read_bytes() == b"grid"
+    assert sorted(p.name for p in _root(temp).iterdir()) == ["abc"]
+    assert _root(temp).stat().st_mode & 0o777 == 0o700
+
+
+def test_a_fill_that_fails_leaves_nothing(temp):
+    def fill(where: Path) -> None:
+        (where / "half").write_bytes(b"x")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        unpacked("abc", fill)
+    assert list(_root(temp).iterdir()) == []
+
+
+def test_a_root_others_can_write_is_refused(temp):
+    _root(temp).mkdir(mode=0o777)
+    os.chmod(_root(temp), 0o777)
+    with pytest.raises(SweepError, match="not a private folder"):
+        unpacked("abc", lambda where: None)
+
+
+def test_workers_of_one_sweep_share_one_folder(temp):
+    """Three processes unpacking the same spec at once, then killed: one folder, every one reading
+    from it. A TemporaryDirectory per process, as before, stayed behind for each of them."""
+    env = {**os.environ, "TMPDIR": str(temp)}
+    cwd = Path(__file__).resolve().parents[2]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", WORKER], env=env, cwd=cwd, stdout=subprocess.PIPE, text=True
+        )
+        for _ in range(3)
+    ]
+    try:
+        maps = {p.stdout.readline().strip() for p in procs}
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait(10)
+            p.stdout.close()
+    assert len(maps) == 1
+    (folder,) = _root(temp).iterdir()  # no scratch left beside it
+    assert Path(maps.pop()).is_relative_to(folder)
+    assert sorted(p.name for p in temp.iterdir()) == [_root(temp).name]
