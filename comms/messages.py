@@ -281,18 +281,20 @@ def decode(payload: bytes, expect: type | None = None, max_bytes: int = DEFAULT_
     return message
 
 
-def _build(raw: Any, kinds: tuple[type, ...] | None = None) -> Any:
-    """The message `raw` holds, of one of `kinds` (any kind if None). A message inside another
-    names the kinds it may be before it is built, so nesting is as deep as the schema's (an
-    envelope in an observation, a radio payload in it) and no deeper."""
+def _build(raw: Any, kinds: tuple[type, ...] | None = None, what: str = "") -> Any:
+    """The message `raw` holds, of one of `kinds` (any kind if None); `what` names the field it
+    came in, for the error. A message inside another names the kinds it may be before it is
+    built, so nesting is as deep as the schema's (an envelope in an observation, a radio payload
+    in it) and no deeper."""
+    where = f"{what}: " if what else ""
     if not isinstance(raw, dict) or not isinstance(raw.get("__kind__"), str):
-        raise BadMessage("expected a message object")
+        raise BadMessage(f"{where}expected a message object")
     kind = _KINDS.get(raw["__kind__"])
     if kind is None:
-        raise BadMessage(f"unknown message kind {_shown(raw['__kind__'])}")
+        raise BadMessage(f"{where}unknown message kind {_shown(raw['__kind__'])}")
     if kinds is not None and kind not in kinds:
         wanted = " or ".join(k.__name__ for k in kinds)
-        raise BadMessage(f"expected {wanted}, got {kind.__name__}")
+        raise BadMessage(f"{where}expected {wanted}, got {kind.__name__}")
     names = _field_names(kind)
     unknown = [k for k in raw if k != "__kind__" and k not in names]
     if unknown:  # (keys may be str or bytes: msgpack's strict_map_key allows both)
@@ -450,7 +452,7 @@ def _detections(r: dict) -> Detections:
 
 
 def _envelope(r: dict) -> Envelope:
-    body = _build(r.get("body"), (Beacon, LatencyShare, Detections))
+    body = _build(r.get("body"), (Beacon, LatencyShare, Detections), "Envelope.body")
     return Envelope(
         _str(r.get("sender"), "Envelope.sender"),
         _int(r.get("tick"), "Envelope.tick", 0),
@@ -462,7 +464,7 @@ def _envelope(r: dict) -> Envelope:
 def _envelopes(v: Any, what: str) -> tuple[Envelope, ...]:
     out = []
     for item in _list(v, what, 256):
-        out.append(_build(item, (Envelope,)))
+        out.append(_build(item, (Envelope,), what))
     return tuple(out)
 
 
@@ -587,7 +589,7 @@ def _run_file(r: dict) -> RunFile:
 def _run_spec(r: dict) -> RunSpec:
     files = []
     for item in _list(r.get("files", []), "RunSpec.files", 16):
-        files.append(_build(item, (RunFile,)))
+        files.append(_build(item, (RunFile,), "RunSpec.files"))
     return RunSpec(
         _str(r.get("run"), "RunSpec.run"),
         _text(r.get("scenario_json"), "RunSpec.scenario_json"),

@@ -166,6 +166,28 @@ def test_bad_payloads_are_rejected(payload):
         decode(payload)
 
 
+def _observation_with(inbox) -> bytes:
+    observation = {"__kind__": "Observation", "agent": "ugv-0", "tick": 1, "position": [0, 0]}
+    return msgpack.packb({"v": 1, "m": {**observation, "inbox": inbox}})
+
+
+@pytest.mark.parametrize(
+    ("inbox", "error"),
+    [
+        ([{"__kind__": "Ack", "tick": 1}], "Observation.inbox: expected Envelope, got Ack"),
+        ([7], "Observation.inbox: expected a message object"),
+        (
+            [{"__kind__": "Envelope", "sender": "ugv-1", "tick": 0, "body": {"__kind__": "Ack"}}],
+            "Envelope.body: expected Beacon or LatencyShare or Detections, got Ack",
+        ),
+    ],
+)
+def test_a_message_of_the_wrong_kind_inside_another_names_the_field(inbox, error):
+    with pytest.raises(BadMessage) as e:
+        decode(_observation_with(inbox))
+    assert str(e.value) == error
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=300))
 def test_random_bytes_never_escape_as_other_errors(data):
