@@ -345,10 +345,14 @@ def _run(args: argparse.Namespace) -> int:
     if live:
         print(f"vpm: streaming the recording to {live}", flush=True)
     if args.inprocess:
-        from deploy.runtime.local import run_inprocess
+        from deploy.runtime.local import AgentOutputError, run_inprocess
 
         print(f"vpm: running {sc.name} (seed {sc.seed}, {sc.ticks} ticks) in-process", flush=True)
-        summary = run_inprocess(sc, out, progress=progress, live=live)
+        try:
+            summary = run_inprocess(sc, out, progress=progress, live=live)
+        except AgentOutputError as e:
+            print(f"vpm: error: {e}", file=sys.stderr)
+            return 1
     else:
         from deploy.runtime.distributed import default_endpoint
 

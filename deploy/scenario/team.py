@@ -234,6 +234,11 @@ def make_lockstep(team: Team) -> Lockstep:
     )
 
 
+def is_plugin_agent(sc: Scenario, name: str) -> bool:
+    """Whether `make_agent` builds `name` from a plug-in planner (a user's code)."""
+    return ugv_index(name) is not None and is_plugin(sc.ugv.planner)
+
+
 def make_agent(team: Team, name: str) -> Agent:
     """The agent called `name`, exactly as every runner builds it."""
     sc = team.scenario

@@ -54,6 +54,19 @@ def nameless(ctx, rng):
     agent = Pendulum(ctx, rng)
     agent.name = "someone-else"
     return agent
+
+
+class Scribbler(Pendulum):  # its plan is not a list of (row, col) cells
+    def telemetry(self):
+        import numpy as np
+
+        return Telemetry(self.name, self.tick, path=np.zeros((3, 3), np.int32))
+
+
+class Leaper(Pendulum):  # moves past the five there are, from tick 5
+    def step(self, obs):
+        command = super().step(obs)
+        return Command(self.name, obs.tick, (7,)) if obs.tick >= 5 else command
 '''
 
 
@@ -117,6 +130,26 @@ def test_user_planner_distributed_equals_in_process(user_module, tmp_path):
     assert dist["latency_per_tick"] == local["latency_per_tick"]
     assert dist["restarts"] == 0
     assert np.isfinite(dist["avg_latency"])
+
+
+@pytest.mark.parametrize(
+    ("factory", "says"),
+    [
+        ("Scribbler", "ugv-0, tick 0: its Telemetry is refused: Telemetry: path and particles"),
+        ("Leaper", "ugv-0, tick 5: its Command is refused: Command.moves: expected an integer"),
+    ],
+)
+def test_in_process_what_the_wire_refuses_stops_the_run_in_one_line(
+    user_module, factory, says, tmp_path, capsys
+):
+    """A distributed run's receivers drop such messages; in-process, where a plug-in is tried
+    first, the run stops with the agent, the tick and the field, not numpy's error from deep in
+    the recorder (telemetry) or the codec's with no agent named (a command)."""
+    args = ["run", "paper-ugv", "--inprocess", "--no-progress", "--out", str(tmp_path / "o")]
+    sets = [*SMALL, f'ugv.planner="{user_module}:{factory}"', "uav.enabled=false"]
+    assert main([*args, *(a for s in sets for a in ("--set", s))]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"vpm: error: {says}"), err
 
 
 def test_factory_that_raises_is_one_scenario_error(user_module):
