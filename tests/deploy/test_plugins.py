@@ -21,7 +21,7 @@ EXAMPLE = "agents.ugv.examples:GreedyLatencyUGV"
 SMALL = ["map.rows=24", "map.cols=24", "map.obstacles=3", "ugv.count=3", "ticks=40"]
 
 # A user's planner in a module of their own: walks east until it cannot, then west, and so on.
-USER_MODULE = '''
+USER_MODULE = """
 from comms.messages import Beacon, Command, Envelope, Telemetry
 from world.grid import apply_move
 
@@ -67,7 +67,7 @@ class Leaper(Pendulum):  # moves past the five there are, from tick 5
     def step(self, obs):
         command = super().step(obs)
         return Command(self.name, obs.tick, (7,)) if obs.tick >= 5 else command
-'''
+"""
 
 
 @pytest.fixture

@@ -78,8 +78,11 @@ def test_bad_params(kwargs):
 
 
 @settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 2**31), rate=st.sampled_from([0.02, 0.07, 0.5]),
-       initial=st.sampled_from([0.0, 0.33, 1.0]))
+@given(
+    seed=st.integers(0, 2**31),
+    rate=st.sampled_from([0.02, 0.07, 0.5]),
+    initial=st.sampled_from([0.0, 0.33, 1.0]),
+)
 def test_random_walks_over_many_ticks(seed, rate, initial):
     """Unit steps (the incremental path) past the saturation time, with a start observation."""
     from world.grid import apply_move

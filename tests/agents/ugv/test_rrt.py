@@ -28,8 +28,17 @@ def test_rrt_edges_clear_and_paths_walk_free_cells(seed, edge):
     params = PlannerParams(tp=5, tq=20, rrt_nodes=30, rrt_edge=edge)
     root = int(rng.integers(pm.n_free))
     samples = rng.integers(0, pm.n_free, 600)
-    nodes, parent = build_rrt(root, samples, 30, edge, pm.free_rc, pm.free_index_grid,
-                              pm.edge_masks, pm.offset_k, pm.reach)
+    nodes, parent = build_rrt(
+        root,
+        samples,
+        30,
+        edge,
+        pm.free_rc,
+        pm.free_index_grid,
+        pm.edge_masks,
+        pm.offset_k,
+        pm.reach,
+    )
     assert nodes[0] == root and parent[0] == -1 and len(set(nodes.tolist())) == len(nodes)
     for q in range(1, len(nodes)):
         a, b = pm.free_rc[nodes[parent[q]]], pm.free_rc[nodes[q]]
