@@ -22,6 +22,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "soak": ("deploy.bench.soak", "bench_soak"),
     "scale": ("deploy.bench.scale", "bench_scale"),
     "marl": ("deploy.bench.marl", "bench_marl"),
+    "shm": ("deploy.bench.shm", "bench_shm"),
 }
 
 
