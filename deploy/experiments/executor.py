@@ -197,42 +197,90 @@ def code_digest() -> str:
 # Where workers unpack what a sweep ships by value (its map, a policy file), one folder per content
 # digest: under the temp folder, private to the user (see `unpacked`).
 FILES_ROOT = "vpm-sweep-files-{uid}"
+MANIFEST = ".manifest.json"  # in each unpacked folder: every file's sha256, written last
+_LEFTOVER_S = 3600.0  # a scratch or stale folder this old was left by a process that was killed
+_PRIVATE: list[tempfile.TemporaryDirectory] = []  # this process's own folders (see _files_root)
+log = logging.getLogger(__name__)
 
 
 def _files_root() -> Path:
-    """This user's folder of unpacked sweep files, made private (0700) if new; refused if it is a
-    link, another user's, or open to others (its contents are run as given)."""
+    """This user's folder of unpacked sweep files, made private (0700) if new. One that is a link,
+    another user's, or open to others is not used (its contents would be run as given): this
+    process then unpacks into a private folder of its own, removed when it exits."""
     root = Path(tempfile.gettempdir()) / FILES_ROOT.format(uid=os.getuid())
     with contextlib.suppress(FileExistsError):
         root.mkdir(mode=0o700)
     st = os.lstat(root)
-    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o077:
-        raise SweepError(f"{root} is not a private folder of this user: remove it and run again")
-    return root
+    if stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and not st.st_mode & 0o077:
+        return root
+    if not _PRIVATE:
+        log.warning("%s is not a private folder of this user: unpacking into one of this process "
+                    "(set TMPDIR to a folder of your own to share one between processes)", root)  # fmt: skip
+        _PRIVATE.append(tempfile.TemporaryDirectory(prefix="vpm-sweep-files-"))
+    return Path(_PRIVATE[0].name)
+
+
+def _digests(folder: Path) -> dict[str, str]:
+    """Every file under `folder` but the manifest, by its path there: its sha256."""
+    return {
+        path.relative_to(folder).as_posix(): hashlib.sha256(path.read_bytes()).hexdigest()
+        for path in sorted(folder.rglob("*"))
+        if path.is_file() and path.name != MANIFEST
+    }
+
+
+def _whole(folder: Path) -> bool:
+    """Whether `folder` holds what its manifest says, byte for byte (a temp cleaner may have
+    taken some of it since)."""
+    try:
+        return json.loads((folder / MANIFEST).read_text()) == _digests(folder)
+    except (OSError, ValueError):
+        return False
+
+
+def _sweep_leftovers(root: Path) -> None:
+    """Remove scratch and stale folders that killed processes left behind."""
+    for path in [*root.glob(".unpacking-*"), *root.glob(".stale-*")]:
+        with contextlib.suppress(OSError):
+            if time.time() - path.lstat().st_mtime > _LEFTOVER_S:
+                shutil.rmtree(path)
 
 
 def unpacked(digest: str, fill: Callable[[Path], None]) -> Path:
-    """The folder holding what `fill(folder)` writes for content `digest`, made once per machine and
-    user and shared by every process that asks for the same digest: a sweep's workers, and later
-    sweeps of the same scenario.
+    """The folder holding what `fill(folder)` writes for content `digest` (a sha256, in hex),
+    made once per machine and user and shared by every process that asks for the same digest: a
+    sweep's workers, and later sweeps of the same scenario.
 
     A folder per process (a TemporaryDirectory) was removed only when its process exited cleanly,
     which a Dask worker does not, and a killed one never does: every worker of every sweep left
-    one behind. `fill` writes into a fresh private folder that is then renamed into place, so no
-    process sees a half-written one; when two fill the same digest at once, the later copy is
-    dropped. What is left is one folder per distinct content, in the temp folder."""
+    one behind. `fill` writes into a fresh private folder, which gets a manifest of its files'
+    digests and is then renamed into place, so no process sees a half-written one; when two fill
+    the same digest at once, the later copy is dropped. A folder found damaged (its files no longer
+    what its manifest says) is moved aside and filled again. What is left is one folder per
+    distinct content, in the temp folder."""
+    if not re.fullmatch(r"[0-9a-f]{64}", digest):
+        raise ValueError(f"expected a sha256 in hex, got {digest!r}")
     root = _files_root()
     final = root / digest
-    if not final.is_dir():
-        scratch = Path(tempfile.mkdtemp(prefix=".unpacking-", dir=root))
-        try:
-            fill(scratch)
-            os.rename(scratch, final)
-        except OSError:
-            if not final.is_dir():  # not just another process having been first
-                raise
-        finally:
-            shutil.rmtree(scratch, ignore_errors=True)
+    if final.is_dir() and _whole(final):
+        return final
+    _sweep_leftovers(root)
+    if final.is_dir():  # damaged: out of the way of the new copy (whoever moves it first)
+        log.warning("%s is not whole any more: unpacking it again", final)
+        stale = tempfile.mkdtemp(prefix=".stale-", dir=root)
+        with contextlib.suppress(OSError):
+            os.rename(final, stale)  # onto the empty folder just made
+        shutil.rmtree(stale, ignore_errors=True)
+    scratch = Path(tempfile.mkdtemp(prefix=".unpacking-", dir=root))
+    try:
+        fill(scratch)
+        (scratch / MANIFEST).write_text(json.dumps(_digests(scratch)))
+        os.rename(scratch, final)
+    except OSError:
+        if not (final.is_dir() and _whole(final)):  # not just another process having been first
+            raise
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
     return final
 
 

@@ -8,11 +8,13 @@ import subprocess
 import sys
 import tempfile
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
 
-from deploy.experiments.executor import FILES_ROOT, SweepError, unpacked
+from deploy.experiments import executor
+from deploy.experiments.executor import FILES_ROOT, MANIFEST, unpacked
 
 # Unpacks the small horizon sweep's scenario (its map shipped by value) in a process of its own,
 # as a worker does, prints where the map is and waits to be killed.
@@ -32,6 +34,7 @@ def temp(tmp_path, monkeypatch) -> Path:
     """A temp folder of this test's own, for this process and the ones it starts."""
     monkeypatch.setenv("TMPDIR", str(tmp_path))
     monkeypatch.setattr(tempfile, "tempdir", None)  # read TMPDIR again
+    monkeypatch.setattr(executor, "_PRIVATE", [])
     return tmp_path
 
 
@@ -39,19 +42,27 @@ def _root(temp: Path) -> Path:
     return temp / FILES_ROOT.format(uid=os.getuid())
 
 
+D = "ab" * 32  # a digest
+
+
+def _grid(where: Path) -> None:
+    (where / "map.npy").write_bytes(b"grid")
+
+
 def test_one_folder_per_digest_whole_and_private(temp):
     calls = []
 
     def fill(where: Path) -> None:
         calls.append(where)
-        (where / "map.npy").write_bytes(b"grid")
+        _grid(where)
 
-    first = unpacked("abc", fill)
-    again = unpacked("abc", fill)
-    assert first == again == _root(temp) / "abc"
+    first = unpacked(D, fill)
+    again = unpacked(D, fill)
+    assert first == again == _root(temp) / D
     assert len(calls) == 1 and not calls[0].exists()  # filled elsewhere, then renamed into place
     assert (first / "map.npy").read_bytes() == b"grid"
-    assert sorted(p.name for p in _root(temp).iterdir()) == ["abc"]
+    assert sorted(p.name for p in first.iterdir()) == [MANIFEST, "map.npy"]
+    assert sorted(p.name for p in _root(temp).iterdir()) == [D]
     assert _root(temp).stat().st_mode & 0o777 == 0o700
 
 
@@ -61,15 +72,65 @@ def test_a_fill_that_fails_leaves_nothing(temp):
         raise OSError("disk full")
 
     with pytest.raises(OSError, match="disk full"):
-        unpacked("abc", fill)
+        unpacked(D, fill)
     assert list(_root(temp).iterdir()) == []
 
 
-def test_a_root_others_can_write_is_refused(temp):
+def test_the_first_of_two_processes_wins(temp):
+    """Another process renames its copy into place while this one fills: this one's is dropped
+    and the other's used."""
+
+    def fill(where: Path) -> None:
+        (where / "map.npy").write_bytes(b"mine")
+        unpacked(D, _grid)  # the other process, done first
+
+    folder = unpacked(D, fill)
+    assert (folder / "map.npy").read_bytes() == b"grid"
+    assert sorted(p.name for p in _root(temp).iterdir()) == [D]
+
+
+def test_a_damaged_folder_is_filled_again(temp):
+    calls = []
+
+    def fill(where: Path) -> None:
+        calls.append(where)
+        _grid(where)
+
+    folder = unpacked(D, fill)
+    (folder / "map.npy").unlink()  # a temp cleaner's doing
+    assert unpacked(D, fill) == folder and len(calls) == 2
+    assert (folder / "map.npy").read_bytes() == b"grid"
+    (folder / "map.npy").write_bytes(b"grit")
+    assert unpacked(D, fill) == folder and len(calls) == 3
+    assert (folder / "map.npy").read_bytes() == b"grid"
+    assert sorted(p.name for p in _root(temp).iterdir()) == [D]
+
+
+def test_what_killed_fills_left_is_swept_once_old(temp):
+    _root(temp).mkdir(mode=0o700)
+    old, recent = _root(temp) / ".unpacking-old", _root(temp) / ".stale-recent"
+    for path in (old, recent):
+        path.mkdir()
+        (path / "map.npy").write_bytes(b"half")
+    os.utime(old, (time.time() - 2 * 3600,) * 2)
+    unpacked(D, _grid)
+    assert sorted(p.name for p in _root(temp).iterdir()) == [".stale-recent", D]
+
+
+def test_a_digest_that_is_not_one_is_refused(temp):
+    with pytest.raises(ValueError, match="sha256"):
+        unpacked("../escape", _grid)
+    assert not (temp / "escape").exists()
+
+
+def test_a_root_others_can_write_is_not_used(temp, caplog):
     _root(temp).mkdir(mode=0o777)
     os.chmod(_root(temp), 0o777)
-    with pytest.raises(SweepError, match="not a private folder"):
-        unpacked("abc", lambda where: None)
+    folder = unpacked(D, _grid)
+    assert not folder.is_relative_to(_root(temp)) and (folder / "map.npy").read_bytes() == b"grid"
+    assert folder.parent.stat().st_mode & 0o777 == 0o700
+    assert list(_root(temp).iterdir()) == []
+    assert "not a private folder" in caplog.text
 
 
 def test_workers_of_one_sweep_share_one_folder(temp):
