@@ -2,11 +2,12 @@
 
 Every observation and command goes through the same codec as on the wire, so this run and the
 distributed one see identical bytes and produce bit-identical per-tick latency; so does a plug-in
-planner's telemetry when it is recorded (the built-in agents' is known to pass, and its round trip
-would add about 0.15 s to a recorded paper-ugv run of 4-5 s). What an agent sends that the wire would refuse (a
-command with a move out of range, telemetry whose plan is not a list of cells) stops the run with
-an AgentOutputError naming the agent, the tick and the field, where a distributed run's receivers
-would drop it.
+planner's telemetry when the run is recorded, and the recording is made from the decoded copy, as
+a distributed run's is (the built-in agents' telemetry is known to pass, and its round trip would
+add about 0.15 s to a recorded paper-ugv run of 4-5 s). What an agent sends that the wire would
+refuse or cannot carry (a move out of range, a plan that is not a list of cells, a value msgpack
+cannot encode) stops the run with an AgentOutputError naming the agent and the tick, where a
+distributed run's receivers would drop it.
 """
 
 from __future__ import annotations
@@ -29,7 +30,13 @@ class AgentOutputError(ValueError):
 def _on_the_wire(message, kind: type, name: str, tick: int):
     """`message` as a receiver would decode it, or AgentOutputError."""
     try:
-        return decode(encode(message), kind)
+        payload = encode(message)
+    except (TypeError, ValueError, OverflowError) as e:  # what msgpack raises for what it cannot
+        raise AgentOutputError(
+            f"{name}, tick {tick}: its {kind.__name__} cannot be encoded: {type(e).__name__}: {e}"
+        ) from e
+    try:
+        return decode(payload, kind)
     except BadMessage as e:
         raise AgentOutputError(f"{name}, tick {tick}: its {kind.__name__} is refused: {e}") from e
 

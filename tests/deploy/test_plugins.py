@@ -67,6 +67,11 @@ class Leaper(Pendulum):  # moves past the five there are, from tick 5
     def step(self, obs):
         command = super().step(obs)
         return Command(self.name, obs.tick, (7,)) if obs.tick >= 5 else command
+
+
+class Setter(Pendulum):  # its moves are a set, which msgpack cannot encode
+    def step(self, obs):
+        return Command(self.name, obs.tick, {super().step(obs).moves[0]})
 """
 
 
@@ -137,6 +142,7 @@ def test_user_planner_distributed_equals_in_process(user_module, tmp_path):
     [
         ("Scribbler", "ugv-0, tick 0: its Telemetry is refused: Telemetry: path and particles"),
         ("Leaper", "ugv-0, tick 5: its Command is refused: Command.moves: expected an integer"),
+        ("Setter", "ugv-0, tick 0: its Command cannot be encoded: TypeError: can not serialize"),
     ],
 )
 def test_in_process_what_the_wire_refuses_stops_the_run_in_one_line(
