@@ -408,15 +408,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--live", metavar="URL", help="also stream to the viewer at this gRPC URL")
     args = parser.parse_args(argv)
     start_child("coordinator")
-    # Recording is off the lockstep's critical path: let the world and the agents go first, and
-    # catch up (every report waits in the channel) whenever a core is free.
-    os.nice(RECORDER_NICENESS)
     t0 = args.t0 or time.time()
     sc = read_scenario(args.scenario)
     secure = credentials(args, COORDINATOR)
     with open_client(args.endpoint, CONNECT_TIMEOUT_MS, secure) as session:
         coord = Coordinator(sc, session, Keys(args.run), args.out, args.run, args.live)
         log.info("up: recording to %s", args.out / "run.rrd")
+        # Recording is off the lockstep's critical path: let the world and the agents go first,
+        # and catch up (every report waits in the channel) whenever a core is free. Only from
+        # here: the world starts when the coordinator is up, and niced from the start it came up
+        # last, 0.25 s after the agents of a paper-ugv run, starved by the zygote's preparation.
+        os.nice(RECORDER_NICENESS)
         bar = tqdm(
             total=sc.ticks,
             desc=f"{sc.name} distributed",
