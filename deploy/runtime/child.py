@@ -88,6 +88,22 @@ def _terminate(signum: int, frame: object) -> None:
     raise SystemExit(128 + signum)
 
 
+def lower_priority(by: int) -> None:
+    """Lower this process's priority by `by` nice steps, in every thread it has. On Linux a nice
+    value belongs to a thread (`os.nice` changes the caller's alone), and threads take their
+    starter's when they start: those Zenoh and Rerun have started by now would keep theirs."""
+    tasks = Path("/proc/self/task")
+    if not tasks.is_dir():  # not Linux: the nice value is the process's
+        os.nice(by)
+        return
+    target = os.getpriority(os.PRIO_PROCESS, 0) + by
+    for _ in range(2):  # again, for a thread started while the first pass ran
+        for tid in os.listdir(tasks):
+            with contextlib.suppress(OSError):  # a thread that has ended since
+                if os.getpriority(os.PRIO_PROCESS, int(tid)) < target:
+                    os.setpriority(os.PRIO_PROCESS, int(tid), target)
+
+
 def start_child(name: str) -> None:
     """Log to stderr, turn SIGTERM into a clean exit, exit if the supervisor dies, and beat the
     heart the supervisor watches (a file touched every HEARTBEAT_S; a stopped or hung process

@@ -18,7 +18,6 @@ import argparse
 import dataclasses
 import json
 import logging
-import os
 import shutil
 import sys
 import time
@@ -46,6 +45,7 @@ from deploy.runtime.child import (
     agent_names,
     credentials,
     exit_now,
+    lower_priority,
     read_scenario,
     run_main,
     start_child,
@@ -418,7 +418,8 @@ def main(argv: list[str] | None = None) -> int:
         # and catch up (every report waits in the channel) whenever a core is free. Only from
         # here: the world starts when the coordinator is up, and niced from the start it came up
         # last, 0.25 s after the agents of a paper-ugv run, starved by the zygote's preparation.
-        os.nice(RECORDER_NICENESS)
+        # Every thread (Zenoh's and Rerun's are running by now).
+        lower_priority(RECORDER_NICENESS)
         bar = tqdm(
             total=sc.ticks,
             desc=f"{sc.name} distributed",
