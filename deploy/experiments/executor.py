@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import fcntl
 import hashlib
 import importlib
 import io
@@ -214,8 +215,9 @@ def _files_root() -> Path:
     if stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and not st.st_mode & 0o077:
         return root
     if not _PRIVATE:
-        log.warning("%s is not a private folder of this user: unpacking into one of this process "
-                    "(set TMPDIR to a folder of your own to share one between processes)", root)  # fmt: skip
+        log.warning("%s is not a private folder of this user: unpacking into one of this process, "
+                    "which a killed process leaves behind (set TMPDIR to a folder of your own to "
+                    "share one between processes)", root)  # fmt: skip
         _PRIVATE.append(tempfile.TemporaryDirectory(prefix="vpm-sweep-files-"))
     return Path(_PRIVATE[0].name)
 
@@ -254,34 +256,44 @@ def unpacked(digest: str, fill: Callable[[Path], None]) -> Path:
     A folder per process (a TemporaryDirectory) was removed only when its process exited cleanly,
     which a Dask worker does not, and a killed one never does: every worker of every sweep left
     one behind. `fill` writes into a fresh private folder, which gets a manifest of its files'
-    digests and is then renamed into place, so no process sees a half-written one; when two fill
-    the same digest at once, the later copy is dropped. A folder found damaged (its files no longer
-    what its manifest says) is moved aside and filled again. What is left is one folder per
-    distinct content, in the temp folder."""
+    digests and is then renamed into place, so no process sees a half-written one; processes fill
+    one at a time, and one that waited takes what the first made. A folder found damaged (its files
+    no longer what its manifest says: a temp cleaner's doing) is moved aside and filled again. The
+    manifest checks a folder against itself, not against `digest`: the root is private to the user.
+    What is left is one folder per distinct content, in the temp folder."""
     if not re.fullmatch(r"[0-9a-f]{64}", digest):
         raise ValueError(f"expected a sha256 in hex, got {digest!r}")
     root = _files_root()
     final = root / digest
     if final.is_dir() and _whole(final):
         return final
-    _sweep_leftovers(root)
-    if final.is_dir():  # damaged: out of the way of the new copy (whoever moves it first)
-        log.warning("%s is not whole any more: unpacking it again", final)
-        stale = tempfile.mkdtemp(prefix=".stale-", dir=root)
-        with contextlib.suppress(OSError):
-            os.rename(final, stale)  # onto the empty folder just made
-        shutil.rmtree(stale, ignore_errors=True)
-    scratch = Path(tempfile.mkdtemp(prefix=".unpacking-", dir=root))
+    # Filling and repairing hold the root's lock (the kernel lets go of it for a killed holder):
+    # two processes that both found a folder damaged would otherwise each move the other's new
+    # copy aside.
+    lock = os.open(root, os.O_RDONLY)
     try:
-        fill(scratch)
-        (scratch / MANIFEST).write_text(json.dumps(_digests(scratch)))
-        os.rename(scratch, final)
-    except OSError:
-        if not (final.is_dir() and _whole(final)):  # not just another process having been first
-            raise
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if final.is_dir() and _whole(final):  # made (or mended) while this process waited
+            return final
+        _sweep_leftovers(root)
+        if final.is_dir():
+            log.warning("%s is not whole any more: unpacking it again", final)
+            stale = tempfile.mkdtemp(prefix=".stale-", dir=root)
+            os.rename(final, stale)  # onto the empty folder just made
+            shutil.rmtree(stale, ignore_errors=True)
+        scratch = Path(tempfile.mkdtemp(prefix=".unpacking-", dir=root))
+        try:
+            fill(scratch)
+            (scratch / MANIFEST).write_text(json.dumps(_digests(scratch)))
+            os.rename(scratch, final)
+        except OSError:
+            if not (final.is_dir() and _whole(final)):  # not a process that took no lock first
+                raise
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+        return final
     finally:
-        shutil.rmtree(scratch, ignore_errors=True)
-    return final
+        os.close(lock)  # and with it the lock
 
 
 def _where() -> str:

@@ -3,6 +3,8 @@ sweep share one folder per content digest, whole or not at all, and leave nothin
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import subprocess
 import sys
@@ -76,16 +78,61 @@ def test_a_fill_that_fails_leaves_nothing(temp):
     assert list(_root(temp).iterdir()) == []
 
 
-def test_the_first_of_two_processes_wins(temp):
-    """Another process renames its copy into place while this one fills: this one's is dropped
-    and the other's used."""
+def test_a_copy_renamed_in_first_wins(temp):
+    """A copy that lands while this process fills (one that took no lock) is the one used."""
 
     def fill(where: Path) -> None:
         (where / "map.npy").write_bytes(b"mine")
-        unpacked(D, _grid)  # the other process, done first
+        other = _root(temp) / D
+        other.mkdir()
+        _grid(other)
+        (other / MANIFEST).write_text(json.dumps({"map.npy": hashlib.sha256(b"grid").hexdigest()}))
 
     folder = unpacked(D, fill)
     assert (folder / "map.npy").read_bytes() == b"grid"
+    assert sorted(p.name for p in _root(temp).iterdir()) == [D]
+
+
+# Mends the folder of digest D, if it needs it, in a process of its own, slowly, counting fills.
+MENDER = textwrap.dedent(
+    """
+    import sys, time
+    from pathlib import Path
+    from deploy.experiments.executor import unpacked
+
+    def fill(where):
+        with open(sys.argv[1], "a") as fills:
+            fills.write("fill\\n")
+        time.sleep(0.5)
+        (where / "map.npy").write_bytes(b"grid")
+
+    folder = unpacked(sys.argv[2], fill)
+    print((folder / "map.npy").read_bytes().decode())
+    """
+)
+
+
+def test_processes_that_find_one_damaged_folder_mend_it_once(temp):
+    """Each found the folder damaged: without the lock each moved the others' new copy aside."""
+    folder = unpacked(D, _grid)
+    (folder / "map.npy").write_bytes(b"grit")
+    fills = temp / "fills.txt"
+    env = {**os.environ, "TMPDIR": str(temp)}
+    cwd = Path(__file__).resolve().parents[2]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", MENDER, str(fills), D],
+            env=env,
+            cwd=cwd,
+            stdout=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        for _ in range(3)
+    ]
+    outs = [p.communicate(timeout=60)[0].strip() for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0]
+    assert outs == ["grid"] * 3
+    assert fills.read_text().splitlines() == ["fill"]
     assert sorted(p.name for p in _root(temp).iterdir()) == [D]
 
 
