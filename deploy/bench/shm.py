@@ -1,18 +1,17 @@
 """`vpm bench shm`: what Zenoh's shared memory does for this project's messages on one host.
 
-Zenoh 1.x puts messages of 3072 bytes or more between two processes of one host through shared
-memory on its own (`transport/shared_memory`, on by default; this project's sessions keep the
-default), and a sender may also put a shared-memory buffer of its own making (`zenoh.shm`). A
-router (as the world's session) puts payloads to a client in another process (as an agent's or the
+Zenoh (1.10, as measured) puts messages of 3072 bytes or more between two processes of one host
+through shared memory on its own (`transport/shared_memory`, on by default; this project's sessions
+keep the default), and a sender may also put a shared-memory buffer of its own making (`zenoh.shm`).
+A router (as the world's session) puts payloads to a client in another process (as an agent's or the
 coordinator's), which takes each out as bytes (as the codec needs them) and answers with its length
 and whether it came through shared memory. Three ways, per payload size: `off` (shared memory
 disabled in both sessions), `default` (the sessions as a run opens them) and `buffer` (the sender
 copies each payload into a shared-memory buffer and puts that). Printed as JSON: the median round
 trip, the sender's CPU per message and the share of payloads that came through shared memory (after
-a few untimed ones: Zenoh makes its pool at first need), then
-each way's round trip over `off`'s. The sizes bracket what a run sends: a paper-ugv report is about
-3 KB, and the largest message of a 40-UGV run on 250x250 (a report) about 14 KB
-(docs/distributed.md, A sixth pass).
+a few untimed ones: Zenoh makes its pool at first need), then each way's round trip over `off`'s.
+The sizes bracket what a run sends: a paper-ugv report is about 3 KB, and the largest message of a
+40-UGV run on 250x250 (a report) about 14 KB (docs/distributed.md, A sixth pass).
 
 Figures, never asserted (a test runs it small, as a smoke test).
 """
@@ -59,7 +58,8 @@ class _Arrivals(Channel):
     taken out as bytes first, as the codec would take it."""
 
     def on_sample(self, sample: zenoh.Sample) -> None:
-        arrived = len(sample.payload.to_bytes()), sample.payload.as_shm() is not None
+        as_shm = getattr(sample.payload, "as_shm", None)  # zenoh-python builds without shm lack it
+        arrived = len(sample.payload.to_bytes()), as_shm is not None and as_shm() is not None
         self._queue.put_nowait(arrived)
 
 

@@ -6,8 +6,9 @@ planner's telemetry when the run is recorded, and the recording is made from the
 a distributed run's is (the built-in agents' telemetry is known to pass, and its round trip would
 add about 0.15 s to a recorded paper-ugv run of 4-5 s). What an agent sends that the wire would
 refuse or cannot carry (a move out of range, a plan that is not a list of cells, a value msgpack
-cannot encode) stops the run with an AgentOutputError naming the agent and the tick, where a
-distributed run's receivers would drop it.
+cannot encode) stops the run with an AgentOutputError naming the agent and the tick. A distributed
+run's receivers drop and count what they refuse; what cannot be encoded at all fails in the agent's
+own process.
 """
 
 from __future__ import annotations

@@ -148,9 +148,10 @@ def test_user_planner_distributed_equals_in_process(user_module, tmp_path):
 def test_in_process_what_the_wire_refuses_stops_the_run_in_one_line(
     user_module, factory, says, tmp_path, capsys
 ):
-    """A distributed run's receivers drop such messages; in-process, where a plug-in is tried
-    first, the run stops with the agent, the tick and the field, not numpy's error from deep in
-    the recorder (telemetry) or the codec's with no agent named (a command)."""
+    """A distributed run's receivers drop what they refuse (and an agent whose command cannot be
+    encoded fails in its process); in-process, where a plug-in is tried first, the run stops with
+    the agent, the tick and what is wrong, not numpy's error from deep in the recorder
+    (telemetry), the codec's with no agent named or msgpack's traceback (a command)."""
     args = ["run", "paper-ugv", "--inprocess", "--no-progress", "--out", str(tmp_path / "o")]
     sets = [*SMALL, f'ugv.planner="{user_module}:{factory}"', "uav.enabled=false"]
     assert main([*args, *(a for s in sets for a in ("--set", s))]) == 1
