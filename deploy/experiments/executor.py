@@ -199,6 +199,8 @@ def code_digest() -> str:
 # digest: under the temp folder, private to the user (see `unpacked`).
 FILES_ROOT = "vpm-sweep-files-{uid}"
 MANIFEST = ".manifest.json"  # in each unpacked folder: every file's sha256, written last
+LOCK = ".lock"  # in the root: held while a folder is filled or mended
+_filling = threading.local()  # `now`: this thread is running a fill (see unpacked)
 _LEFTOVER_S = 3600.0  # a scratch or stale folder this old was left by a process that was killed
 _PRIVATE: list[tempfile.TemporaryDirectory] = []  # this process's own folders (see _files_root)
 log = logging.getLogger(__name__)
@@ -267,12 +269,18 @@ def unpacked(digest: str, fill: Callable[[Path], None]) -> Path:
     final = root / digest
     if final.is_dir() and _whole(final):
         return final
-    # Filling and repairing hold the root's lock (the kernel lets go of it for a killed holder):
-    # two processes that both found a folder damaged would otherwise each move the other's new
-    # copy aside.
-    lock = os.open(root, os.O_RDONLY)
+    if getattr(_filling, "now", False):  # the lock below is taken per open: it would wait for ever
+        raise RuntimeError("a fill given to unpacked must not call unpacked")
+    # Filling and repairing hold the root's lock file (the kernel lets go of it for a killed
+    # holder; a regular file opened for writing, which NFS's emulation of flock needs): two
+    # processes that both found a folder damaged would otherwise each move the other's new copy
+    # aside.
+    lock = os.open(root / LOCK, os.O_RDWR | os.O_CREAT, 0o600)
     try:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        except OSError as e:  # a filesystem without locks: as before them, a race at worst
+            log.warning("cannot lock %s (%s): unpacking without the lock", root / LOCK, e)
         if final.is_dir() and _whole(final):  # made (or mended) while this process waited
             return final
         _sweep_leftovers(root)
@@ -283,7 +291,11 @@ def unpacked(digest: str, fill: Callable[[Path], None]) -> Path:
             shutil.rmtree(stale, ignore_errors=True)
         scratch = Path(tempfile.mkdtemp(prefix=".unpacking-", dir=root))
         try:
-            fill(scratch)
+            _filling.now = True
+            try:
+                fill(scratch)
+            finally:
+                _filling.now = False
             (scratch / MANIFEST).write_text(json.dumps(_digests(scratch)))
             os.rename(scratch, final)
         except OSError:

@@ -1,4 +1,5 @@
-"""What every child process shares (deploy/runtime/child.py): the profile hook, /proc reading and\nlowering a process's priority."""
+"""What every child process shares (deploy/runtime/child.py): the profile hook, /proc reading and
+lowering a process's priority."""
 
 from __future__ import annotations
 
@@ -44,11 +45,11 @@ from pathlib import Path
 from deploy.runtime.child import lower_priority
 
 stop = threading.Event()
-threads = [threading.Thread(target=stop.wait) for _ in range(3)]
+threads = [threading.Thread(target=stop.wait, daemon=True) for _ in range(3)]
 for t in threads:
     t.start()
 lower_priority(4)
-late = threading.Thread(target=stop.wait)  # started after: it takes its starter's
+late = threading.Thread(target=stop.wait, daemon=True)  # started after: it takes its starter's
 late.start()
 print(sorted({os.getpriority(os.PRIO_PROCESS, int(t)) for t in os.listdir("/proc/self/task")}))
 stop.set()

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from deploy.experiments import executor
-from deploy.experiments.executor import FILES_ROOT, MANIFEST, unpacked
+from deploy.experiments.executor import FILES_ROOT, LOCK, MANIFEST, unpacked
 
 # Unpacks the small horizon sweep's scenario (its map shipped by value) in a process of its own,
 # as a worker does, prints where the map is and waits to be killed.
@@ -64,7 +64,7 @@ def test_one_folder_per_digest_whole_and_private(temp):
     assert len(calls) == 1 and not calls[0].exists()  # filled elsewhere, then renamed into place
     assert (first / "map.npy").read_bytes() == b"grid"
     assert sorted(p.name for p in first.iterdir()) == [MANIFEST, "map.npy"]
-    assert sorted(p.name for p in _root(temp).iterdir()) == [D]
+    assert sorted(p.name for p in _root(temp).iterdir()) == [LOCK, D]
     assert _root(temp).stat().st_mode & 0o777 == 0o700
 
 
@@ -75,7 +75,7 @@ def test_a_fill_that_fails_leaves_nothing(temp):
 
     with pytest.raises(OSError, match="disk full"):
         unpacked(D, fill)
-    assert list(_root(temp).iterdir()) == []
+    assert [p.name for p in _root(temp).iterdir()] == [LOCK]
 
 
 def test_a_copy_renamed_in_first_wins(temp):
@@ -90,7 +90,7 @@ def test_a_copy_renamed_in_first_wins(temp):
 
     folder = unpacked(D, fill)
     assert (folder / "map.npy").read_bytes() == b"grid"
-    assert sorted(p.name for p in _root(temp).iterdir()) == [D]
+    assert sorted(p.name for p in _root(temp).iterdir()) == [LOCK, D]
 
 
 # Mends the folder of digest D, if it needs it, in a process of its own, slowly, counting fills.
@@ -129,11 +129,16 @@ def test_processes_that_find_one_damaged_folder_mend_it_once(temp):
         )  # fmt: skip
         for _ in range(3)
     ]
-    outs = [p.communicate(timeout=60)[0].strip() for p in procs]
+    try:
+        outs = [p.communicate(timeout=60)[0].strip() for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait(10)
     assert [p.returncode for p in procs] == [0, 0, 0]
     assert outs == ["grid"] * 3
     assert fills.read_text().splitlines() == ["fill"]
-    assert sorted(p.name for p in _root(temp).iterdir()) == [D]
+    assert sorted(p.name for p in _root(temp).iterdir()) == [LOCK, D]
 
 
 def test_a_damaged_folder_is_filled_again(temp):
@@ -150,7 +155,7 @@ def test_a_damaged_folder_is_filled_again(temp):
     (folder / "map.npy").write_bytes(b"grit")
     assert unpacked(D, fill) == folder and len(calls) == 3
     assert (folder / "map.npy").read_bytes() == b"grid"
-    assert sorted(p.name for p in _root(temp).iterdir()) == [D]
+    assert sorted(p.name for p in _root(temp).iterdir()) == [LOCK, D]
 
 
 def test_what_killed_fills_left_is_swept_once_old(temp):
@@ -161,7 +166,13 @@ def test_what_killed_fills_left_is_swept_once_old(temp):
         (path / "map.npy").write_bytes(b"half")
     os.utime(old, (time.time() - 2 * 3600,) * 2)
     unpacked(D, _grid)
-    assert sorted(p.name for p in _root(temp).iterdir()) == [".stale-recent", D]
+    assert sorted(p.name for p in _root(temp).iterdir()) == [LOCK, ".stale-recent", D]
+
+
+def test_a_fill_that_calls_unpacked_is_an_error_not_a_hang(temp):
+    with pytest.raises(RuntimeError, match="must not call unpacked"):
+        unpacked(D, lambda where: unpacked("cd" * 32, _grid))
+    unpacked("cd" * 32, _grid)  # and the lock was let go
 
 
 def test_a_digest_that_is_not_one_is_refused(temp):
@@ -199,6 +210,6 @@ def test_workers_of_one_sweep_share_one_folder(temp):
             p.wait(10)
             p.stdout.close()
     assert len(maps) == 1
-    (folder,) = _root(temp).iterdir()  # no scratch left beside it
+    (folder,) = (p for p in _root(temp).iterdir() if p.name != LOCK)  # no scratch beside it
     assert Path(maps.pop()).is_relative_to(folder)
     assert sorted(p.name for p in temp.iterdir()) == [_root(temp).name]
