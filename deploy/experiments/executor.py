@@ -48,6 +48,7 @@ DEFAULT_CONNECT_TIMEOUT = 10.0
 # The packages whose code and data decide an episode's result (fingerprinted on every worker).
 _PACKAGES = ("agents", "comms", "deploy", "world")
 _FINGERPRINTED = (".py", ".pt", ".toml", ".map")
+log = logging.getLogger(__name__)
 
 
 class SweepError(Exception):
@@ -203,7 +204,6 @@ LOCK = ".lock"  # in the root: held while a folder is filled or mended
 _filling = threading.local()  # `now`: this thread is running a fill (see unpacked)
 _LEFTOVER_S = 3600.0  # a scratch or stale folder this old was left by a process that was killed
 _PRIVATE: list[tempfile.TemporaryDirectory] = []  # this process's own folders (see _files_root)
-log = logging.getLogger(__name__)
 
 
 def _files_root() -> Path:

@@ -3,6 +3,7 @@ sweep share one folder per content digest, whole or not at all, and leave nothin
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -38,6 +39,27 @@ def temp(tmp_path, monkeypatch) -> Path:
     monkeypatch.setattr(tempfile, "tempdir", None)  # read TMPDIR again
     monkeypatch.setattr(executor, "_PRIVATE", [])
     return tmp_path
+
+
+@contextlib.contextmanager
+def _three(temp: Path, *script: str):
+    """Three processes of `python -c SCRIPT...` with this test's temp folder, killed and reaped
+    however the test ends."""
+    env = {**os.environ, "TMPDIR": str(temp)}
+    cwd = Path(__file__).resolve().parents[2]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", *script], env=env, cwd=cwd, stdout=subprocess.PIPE, text=True
+        )
+        for _ in range(3)
+    ]
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait(10)
+            p.stdout.close()
 
 
 def _root(temp: Path) -> Path:
@@ -117,24 +139,8 @@ def test_processes_that_find_one_damaged_folder_mend_it_once(temp):
     folder = unpacked(D, _grid)
     (folder / "map.npy").write_bytes(b"grit")
     fills = temp / "fills.txt"
-    env = {**os.environ, "TMPDIR": str(temp)}
-    cwd = Path(__file__).resolve().parents[2]
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", MENDER, str(fills), D],
-            env=env,
-            cwd=cwd,
-            stdout=subprocess.PIPE,
-            text=True,
-        )  # fmt: skip
-        for _ in range(3)
-    ]
-    try:
+    with _three(temp, MENDER, str(fills), D) as procs:
         outs = [p.communicate(timeout=60)[0].strip() for p in procs]
-    finally:
-        for p in procs:
-            p.kill()
-            p.wait(10)
     assert [p.returncode for p in procs] == [0, 0, 0]
     assert outs == ["grid"] * 3
     assert fills.read_text().splitlines() == ["fill"]
@@ -194,21 +200,8 @@ def test_a_root_others_can_write_is_not_used(temp, caplog):
 def test_workers_of_one_sweep_share_one_folder(temp):
     """Three processes unpacking the same spec at once, then killed: one folder, every one reading
     from it. A TemporaryDirectory per process, as before, stayed behind for each of them."""
-    env = {**os.environ, "TMPDIR": str(temp)}
-    cwd = Path(__file__).resolve().parents[2]
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", WORKER], env=env, cwd=cwd, stdout=subprocess.PIPE, text=True
-        )
-        for _ in range(3)
-    ]
-    try:
+    with _three(temp, WORKER) as procs:
         maps = {p.stdout.readline().strip() for p in procs}
-    finally:
-        for p in procs:
-            p.kill()
-            p.wait(10)
-            p.stdout.close()
     assert len(maps) == 1
     (folder,) = (p for p in _root(temp).iterdir() if p.name != LOCK)  # no scratch beside it
     assert Path(maps.pop()).is_relative_to(folder)
