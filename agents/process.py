@@ -6,6 +6,11 @@ agent and the link. A fresh process (a restart) takes whatever tick the world is
 takes only newer ticks, and never one past the end of the run, so a forged far-future observation
 cannot derail it.
 
+A plug-in's command and telemetry (`check`) are checked in its own process as their receivers
+would decode them: what cannot be encoded, or would be refused, or is a command not its own for
+this tick, ends the process with AGENT_OUTPUT and the reason in its log. A restart would step the
+same way again, and the world, dropping what it refuses, would wait for an answer that never came.
+
 With a checkpoint store, every step is saved (the observation logged, or the whole state) before
 its command is sent; a process restarted from them resumes at the step it last took, and answers
 the world asking again for that tick with the same command: it never steps twice.
@@ -24,11 +29,37 @@ import time
 from typing import Protocol
 
 from agents.base import Agent
-from comms.messages import Command, Observation, Telemetry
+from comms.messages import BadMessage, Command, Observation, Telemetry, decode, encode
 
 log = logging.getLogger(__name__)
 
 WORLD_LOST = 3  # exit code: the world went away mid-run and did not come back
+AGENT_OUTPUT = 5  # exit code: the agent's own output cannot go on the wire (AgentOutputError)
+
+
+class AgentOutputError(ValueError):
+    """An agent's command or telemetry that is not a valid message on the wire."""
+
+
+def on_the_wire(message, kind: type, name: str, tick: int):
+    """`message` as its receiver would decode it, or AgentOutputError naming the agent and the
+    tick: for what msgpack cannot encode, what the codec refuses, and a command that is not
+    `name`'s for `tick` (one the world would drop, and then wait on)."""
+    try:
+        payload = encode(message)
+    except (TypeError, ValueError, OverflowError) as e:  # what msgpack raises for what it cannot
+        raise AgentOutputError(
+            f"{name}, tick {tick}: its {kind.__name__} cannot be encoded: {type(e).__name__}: {e}"
+        ) from e
+    try:
+        decoded = decode(payload, kind)
+    except BadMessage as e:
+        raise AgentOutputError(f"{name}, tick {tick}: its {kind.__name__} is refused: {e}") from e
+    if kind is Command and (decoded.agent, decoded.tick) != (name, tick):
+        raise AgentOutputError(
+            f"{name}, tick {tick}: its Command is for {decoded.agent} at tick {decoded.tick}"
+        )
+    return decoded
 
 
 class Store(Protocol):
@@ -56,6 +87,16 @@ class Link(Protocol):
     def world_gone(self) -> bool: ...
 
 
+def _refused(message, kind: type, name: str, tick: int) -> bool:
+    """Whether `on_the_wire` refuses `message`; logs why."""
+    try:
+        on_the_wire(message, kind, name, tick)
+    except AgentOutputError as e:
+        log.error("%s", e)
+        return True
+    return False
+
+
 def usable(obs: Observation, name: str, last: int, ticks: int) -> bool:
     """An observation this agent should act on: its own, newer than the last, inside the run."""
     return obs.agent == name and last < obs.tick < ticks
@@ -70,12 +111,15 @@ def run_agent(
     rejoin_timeout_s: float = 300.0,
     store: Store | None = None,
     resume: tuple[int, Command] | None = None,
+    check: bool = False,
 ) -> int:
     """Step `agent` on every observation until the run is over, then return 0.
 
-    `resume` is (tick, command) of the step a restored agent last took. Returns 1 if the world
-    never showed up within `world_timeout_s`, and WORLD_LOST if it went away before the run's last
-    tick and stayed away for `rejoin_timeout_s`.
+    `resume` is (tick, command) of the step a restored agent last took; `check`: pass each
+    command and telemetry through `on_the_wire` first (for a plug-in's). Returns 1 if the world
+    never showed up within `world_timeout_s`, WORLD_LOST if it went away before the run's last
+    tick and stayed away for `rejoin_timeout_s`, and AGENT_OUTPUT (after logging why) if a
+    check failed.
     """
     last, answered = resume if resume is not None else (-1, None)
     started = time.monotonic()
@@ -99,13 +143,17 @@ def run_agent(
             for stale in good:
                 link.ignore(f"superseded observation for tick {stale.tick}")
             answered = agent.step(obs)
+            if check and _refused(answered, Command, agent.name, obs.tick):
+                return AGENT_OUTPUT
             last = obs.tick
             if store is not None:
                 store.save(agent, obs, answered)  # before it is sent: exactly once
             again = True
         if again:
-            link.send_command(answered)
             telemetry = dataclasses.replace(agent.telemetry(), rejected_bad=link.rejected)
+            if check and _refused(telemetry, Telemetry, agent.name, last):
+                return AGENT_OUTPUT
+            link.send_command(answered)
             link.send_telemetry(telemetry)
             continue
         now = time.monotonic()

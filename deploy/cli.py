@@ -345,7 +345,8 @@ def _run(args: argparse.Namespace) -> int:
     if live:
         print(f"vpm: streaming the recording to {live}", flush=True)
     if args.inprocess:
-        from deploy.runtime.local import AgentOutputError, run_inprocess
+        from agents.process import AgentOutputError
+        from deploy.runtime.local import run_inprocess
 
         print(f"vpm: running {sc.name} (seed {sc.seed}, {sc.ticks} ticks) in-process", flush=True)
         try:

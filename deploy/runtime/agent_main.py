@@ -21,7 +21,7 @@ from deploy.runtime.child import (
     run_main,
     start_child,
 )
-from deploy.scenario.team import Team, build_team, make_agent
+from deploy.scenario.team import Team, build_team, is_plugin_agent, make_agent
 
 log = logging.getLogger(__name__)
 # After the run, how long telemetry is kept for a coordinator that has not recorded it all yet
@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
         link = AgentLink(session, Keys(args.run), args.name)
         log.info("up: %s on %s", args.name, args.endpoint)
         try:
-            rc = run_agent(agent, link, sc.ticks, store=store, resume=resume)
+            check = is_plugin_agent(sc, args.name)  # the built-in agents' output is known to pass
+            rc = run_agent(agent, link, sc.ticks, store=store, resume=resume, check=check)
             if rc == 0 and not link.settle(sc.ticks, SETTLE_S):
                 log.warning("the coordinator did not record the run's end within %g s", SETTLE_S)
             return rc

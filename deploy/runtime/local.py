@@ -6,9 +6,9 @@ planner's telemetry when the run is recorded, and the recording is made from the
 a distributed run's is (the built-in agents' telemetry is known to pass, and its round trip would
 add about 0.15 s to a recorded paper-ugv run of 4-5 s). What an agent sends that the wire would
 refuse or cannot carry (a move out of range, a plan that is not a list of cells, a value msgpack
-cannot encode) stops the run with an AgentOutputError naming the agent and the tick. A distributed
-run's receivers drop and count what they refuse; what cannot be encoded at all fails in the agent's
-own process.
+cannot encode, a command for another tick) stops the run with an AgentOutputError naming the agent
+and the tick. A distributed run checks a plug-in's output the same way, in the plug-in's process
+(agents/process.py), and stops.
 """
 
 from __future__ import annotations
@@ -18,28 +18,11 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from comms.messages import BadMessage, Command, Observation, Telemetry, decode, encode
+from agents.process import on_the_wire
+from comms.messages import Command, Observation, Telemetry, decode, encode
 from deploy.runtime.summary import make_summary, write_summary
 from deploy.scenario.config import Scenario
 from deploy.scenario.team import build_team, is_plugin_agent, make_agent, make_lockstep
-
-
-class AgentOutputError(ValueError):
-    """An agent's command or telemetry that is not a valid message on the wire."""
-
-
-def _on_the_wire(message, kind: type, name: str, tick: int):
-    """`message` as a receiver would decode it, or AgentOutputError."""
-    try:
-        payload = encode(message)
-    except (TypeError, ValueError, OverflowError) as e:  # what msgpack raises for what it cannot
-        raise AgentOutputError(
-            f"{name}, tick {tick}: its {kind.__name__} cannot be encoded: {type(e).__name__}: {e}"
-        ) from e
-    try:
-        return decode(payload, kind)
-    except BadMessage as e:
-        raise AgentOutputError(f"{name}, tick {tick}: its {kind.__name__} is refused: {e}") from e
 
 
 def run_id(sc: Scenario, mode: str) -> str:
@@ -88,13 +71,13 @@ def run_inprocess(
             commands = {}
             for name in lock.names:
                 obs = decode(encode(lock.observation(name)), Observation)
-                commands[name] = _on_the_wire(agents[name].step(obs), Command, name, obs.tick)
+                commands[name] = on_the_wire(agents[name].step(obs), Command, name, obs.tick)
             report = lock.advance(commands)
             per_tick.append(report.avg_latency)
             if recorder is not None:
                 telemetry = [agents[n].telemetry() for n in lock.names]
                 for i in plugins:
-                    telemetry[i] = _on_the_wire(telemetry[i], Telemetry, lock.names[i], obs.tick)
+                    telemetry[i] = on_the_wire(telemetry[i], Telemetry, lock.names[i], obs.tick)
                 recorder.log_tick(report, telemetry)
             bar.update(1)
             bar.set_postfix(latency=f"{report.avg_latency:.3f}", refresh=False)

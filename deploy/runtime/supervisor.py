@@ -35,7 +35,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agents.process import WORLD_LOST
+from agents.process import AGENT_OUTPUT, WORLD_LOST
 from comms.secure import tls_endpoint
 from deploy.output.segments import SEGMENTS_DIR
 from deploy.runtime.checkpoint import CHECKPOINTS_DIR
@@ -113,6 +113,15 @@ def _failed(child: Child, what: str) -> SupervisorError:
     if tail is not None:
         text += ": " + tail
     return SupervisorError(f"{text} (log: {path})")
+
+
+def _refused(child: Child) -> SupervisorError:
+    """The error of an agent whose output the wire refused: the reason it logged last, which
+    names the agent and the tick, as an in-process run's AgentOutputError does."""
+    if child.log_path is None:
+        return SupervisorError(f"{child.name}'s output cannot go on the wire; see its output above")
+    tail = log_tail(child.log_path, 1) or f"{child.name}'s output cannot go on the wire"
+    return SupervisorError(f"{tail.split(' ERROR ', 1)[-1]} (log: {child.log_path})")
 
 
 class ProcessGroup:
@@ -275,6 +284,8 @@ class ProcessGroup:
             return
         if rc == WORLD_LOST:  # a restart would only wait again
             raise _failed(child, f"{child.name} lost the world before the run ended")
+        if rc == AGENT_OUTPUT:  # a restart would step the same way again
+            raise _refused(child)
         child.exits.append(rc)
         if child.restarts >= self.params.max_restarts:  # a run without it would mean nothing
             raise _failed(child, f"{child.name} kept failing ({child.restarts} restarts)")

@@ -72,7 +72,21 @@ class Leaper(Pendulum):  # moves past the five there are, from tick 5
 class Setter(Pendulum):  # its moves are a set, which msgpack cannot encode
     def step(self, obs):
         return Command(self.name, obs.tick, {super().step(obs).moves[0]})
+
+
+class Laggard(Pendulum):  # answers for the tick before, from tick 5
+    def step(self, obs):
+        command = super().step(obs)
+        return Command(self.name, obs.tick - 1, command.moves) if obs.tick >= 5 else command
 """
+
+# What each faulty planner above is stopped with, in-process and distributed alike.
+REFUSED = [
+    ("Scribbler", "ugv-0, tick 0: its Telemetry is refused: Telemetry: path and particles"),
+    ("Leaper", "ugv-0, tick 5: its Command is refused: Command.moves: expected an integer"),
+    ("Setter", "ugv-0, tick 0: its Command cannot be encoded: TypeError: can not serialize"),
+    ("Laggard", "ugv-0, tick 5: its Command is for ugv-0 at tick 4"),
+]
 
 
 @pytest.fixture
@@ -137,21 +151,13 @@ def test_user_planner_distributed_equals_in_process(user_module, tmp_path):
     assert np.isfinite(dist["avg_latency"])
 
 
-@pytest.mark.parametrize(
-    ("factory", "says"),
-    [
-        ("Scribbler", "ugv-0, tick 0: its Telemetry is refused: Telemetry: path and particles"),
-        ("Leaper", "ugv-0, tick 5: its Command is refused: Command.moves: expected an integer"),
-        ("Setter", "ugv-0, tick 0: its Command cannot be encoded: TypeError: can not serialize"),
-    ],
-)
+@pytest.mark.parametrize(("factory", "says"), REFUSED)
 def test_in_process_what_the_wire_refuses_stops_the_run_in_one_line(
     user_module, factory, says, tmp_path, capsys
 ):
-    """A distributed run's receivers drop what they refuse (and an agent whose command cannot be
-    encoded fails in its process); in-process, where a plug-in is tried first, the run stops with
-    the agent, the tick and what is wrong, not numpy's error from deep in the recorder
-    (telemetry), the codec's with no agent named or msgpack's traceback (a command)."""
+    """In-process, where a plug-in is tried first, the run stops with the agent, the tick and
+    what is wrong, not numpy's error from deep in the recorder (telemetry), the codec's with no
+    agent named or msgpack's traceback (a command), nor a robot that silently stays."""
     args = ["run", "paper-ugv", "--inprocess", "--no-progress", "--out", str(tmp_path / "o")]
     sets = [*SMALL, f'ugv.planner="{user_module}:{factory}"', "uav.enabled=false"]
     assert main([*args, *(a for s in sets for a in ("--set", s))]) == 1
@@ -231,3 +237,20 @@ def test_distributed_run_with_a_bad_plugin_is_a_scenario_error(tmp_path):
                 'ugv.planner="no_such_planner_module:P"')  # fmt: skip
     assert done.returncode == 2, done.stderr
     assert "ugv.planner" in done.stderr and "--listen" not in done.stderr
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(("factory", "says"), REFUSED)
+def test_distributed_what_the_wire_refuses_stops_the_run_in_one_line(
+    user_module, factory, says, tmp_path, capsys
+):
+    """The same, distributed: the plug-in's process checks its output as the world and the
+    coordinator would decode it, and the run stops at once. The world drops a command it
+    refuses, and waited for another that never came (120 s a tick); a command that cannot be
+    encoded crashed the agent at every restart."""
+    args = ["run", "paper-ugv", "--no-progress", "--out", str(tmp_path / "o")]
+    sets = [*SMALL, f'ugv.planner="{user_module}:{factory}"', "uav.enabled=false"]
+    assert main([*args, *(a for s in sets for a in ("--set", s))]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"vpm: error: {says}"), err
+    assert "(log: " in err and "restarting" not in err
