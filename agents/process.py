@@ -45,6 +45,10 @@ def on_the_wire(message, kind: type, name: str, tick: int):
     """`message` as its receiver would decode it, or AgentOutputError naming the agent and the
     tick: for what msgpack cannot encode, what the codec refuses, and a command that is not
     `name`'s for `tick` (one the world would drop, and then wait on)."""
+    if not isinstance(message, kind):
+        raise AgentOutputError(
+            f"{name}, tick {tick}: it gave a {type(message).__name__}, not a {kind.__name__}"
+        )
     try:
         payload = encode(message)
     except (TypeError, ValueError, OverflowError) as e:  # what msgpack raises for what it cannot
@@ -150,9 +154,10 @@ def run_agent(
                 store.save(agent, obs, answered)  # before it is sent: exactly once
             again = True
         if again:
-            telemetry = dataclasses.replace(agent.telemetry(), rejected_bad=link.rejected)
+            telemetry = agent.telemetry()
             if check and _refused(telemetry, Telemetry, agent.name, last):
                 return AGENT_OUTPUT
+            telemetry = dataclasses.replace(telemetry, rejected_bad=link.rejected)
             link.send_command(answered)
             link.send_telemetry(telemetry)
             continue

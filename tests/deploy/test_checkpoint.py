@@ -7,7 +7,7 @@ import logging
 import numpy as np
 import pytest
 
-from agents.process import run_agent
+from agents.process import AGENT_OUTPUT, run_agent
 from comms.messages import Command, Observation, encode
 from deploy.runtime import checkpoint
 from deploy.runtime.checkpoint import (
@@ -160,6 +160,31 @@ class Counting:
         from comms.messages import Telemetry
 
         return Telemetry("a", self.steps[-1] if self.steps else 0)
+
+
+def test_a_checked_agent_whose_command_the_wire_refuses_saves_and_sends_nothing():
+    """With `check` (a plug-in's process), a command the world's codec would refuse ends the loop
+    with AGENT_OUTPUT before it is saved or sent; unchecked, it went out (and the world dropped it,
+    then waited for another)."""
+
+    class Leaper(Counting):  # a move past the five there are, at tick 2
+        def step(self, obs: Observation) -> Command:
+            command = super().step(obs)
+            return Command("a", obs.tick, (7,)) if obs.tick == 2 else command
+
+    def run(check: bool) -> tuple[int, list[int], list[int]]:
+        saved: list[int] = []
+
+        class Store:
+            def save(self, agent, obs, command):
+                saved.append(obs.tick)
+
+        link = Link([[Observation("a", t, (0, 0))] for t in range(3)])
+        rc = run_agent(Leaper(), link, 10, store=Store(), check=check)
+        return rc, saved, [c.tick for c in link.sent]
+
+    assert run(check=True) == (AGENT_OUTPUT, [0, 1], [0, 1])
+    assert run(check=False) == (0, [0, 1, 2], [0, 1, 2])
 
 
 def test_asked_again_it_answers_the_same_and_never_steps_twice():

@@ -78,6 +78,11 @@ class Laggard(Pendulum):  # answers for the tick before, from tick 5
     def step(self, obs):
         command = super().step(obs)
         return Command(self.name, obs.tick - 1, command.moves) if obs.tick >= 5 else command
+
+
+class Mute(Pendulum):  # its telemetry is not a Telemetry
+    def telemetry(self):
+        return None
 """
 
 # What each faulty planner above is stopped with, in-process and distributed alike.
@@ -86,6 +91,7 @@ REFUSED = [
     ("Leaper", "ugv-0, tick 5: its Command is refused: Command.moves: expected an integer"),
     ("Setter", "ugv-0, tick 0: its Command cannot be encoded: TypeError: can not serialize"),
     ("Laggard", "ugv-0, tick 5: its Command is for ugv-0 at tick 4"),
+    ("Mute", "ugv-0, tick 0: it gave a NoneType, not a Telemetry"),
 ]
 
 
@@ -249,7 +255,8 @@ def test_distributed_what_the_wire_refuses_stops_the_run_in_one_line(
     refuses, and waited for another that never came (120 s a tick); a command that cannot be
     encoded crashed the agent at every restart."""
     args = ["run", "paper-ugv", "--no-progress", "--out", str(tmp_path / "o")]
-    sets = [*SMALL, f'ugv.planner="{user_module}:{factory}"', "uav.enabled=false"]
+    # One UGV: with three, each fails at the same tick, and whichever exits first is named.
+    sets = [*SMALL, "ugv.count=1", f'ugv.planner="{user_module}:{factory}"', "uav.enabled=false"]
     assert main([*args, *(a for s in sets for a in ("--set", s))]) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith(f"vpm: error: {says}"), err
