@@ -11,6 +11,8 @@
 - the start-up time: from the supervisor starting to tick 0's observations going out;
 - where the overhead goes: each process's CPU time per tick in the 11-process run (from /proc,
   over 20-90% of its ticks), and their sum: with fewer cores than processes, a tick waits for it.
+  That sum over the cores this run may use is the tick it cannot beat while the lockstep is bound
+  by CPU (docs/distributed.md, A seventh pass: on one core and on two the median tick was that).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from comms.messages import Command, Observation, decode, encode
 from comms.session import open_client, open_router
 from comms.transport import AgentLink, Presence, Receiver, Sender
 from deploy.runtime.certs import default_names, make_certs
-from deploy.runtime.child import agent_names
+from deploy.runtime.child import agent_names, usable_cores
 from deploy.runtime.distributed import default_endpoint, run_distributed
 from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import Scenario, load_scenario, with_changes
@@ -303,6 +305,7 @@ def bench_transport(
         secure_ticks = _world_ticks(tmp / "secure")
     dist_tick = statistics.median(many_ticks)
     secure_tick = statistics.median(secure_ticks)
+    cores = usable_cores()
     figures = {
         "benchmark": "transport",
         "scenario": f"{sc.name}: {sc.ticks} ticks, {sc.ugv.count} UGVs ({sc.ugv.planner})"
@@ -324,6 +327,8 @@ def bench_transport(
         # their sum, which on a machine with fewer cores than processes is what a tick waits for.
         "cpu_ms_per_tick_by_process": cpu,
         "cpu_ms_per_tick_total": round(sum(cpu.values()), 3) if cpu else None,
+        "cores": cores,
+        "cpu_bound_tick_ms": round(sum(cpu.values()) / cores, 3) if cpu else None,
         "secure_tick_ms": round(1e3 * secure_tick, 3),
         "secure_extra_ms": round(1e3 * (secure_tick - dist_tick), 3),
         "bare_lockstep_ms": round(1e3 * bare_tick, 3),

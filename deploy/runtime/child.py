@@ -37,6 +37,13 @@ def agent_names(sc: Scenario) -> list[str]:
     return [ugv_name(i) for i in range(sc.ugv.count)] + ([UAV_NAME] if sc.uav.enabled else [])
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 def write_scenario(sc: Scenario, out_dir: Path) -> Path:
     """The scenario as every child process will rebuild it (with the file it came from)."""
     path = Path(out_dir) / SCENARIO_FILE

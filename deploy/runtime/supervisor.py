@@ -48,6 +48,7 @@ from deploy.runtime.child import (
     agent_names,
     cpu_state,
     log_tail,
+    usable_cores,
     write_scenario,
 )
 from deploy.runtime.zygote import MODULES as ZYGOTE_MODULES
@@ -142,8 +143,7 @@ class ProcessGroup:
         """Threads for each child's numba `prange` loops: the host's cores shared among the
         processes it runs, at least one. Every child with a thread per core oversubscribed the
         cores many times over (results do not depend on the thread count)."""
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-        return max(1, (cores or 1) // max(1, len(self.children)))
+        return max(1, usable_cores() // max(1, len(self.children)))
 
     def _heartbeat(self, child: Child) -> Path:
         return self.logs / f"{child.name}.heartbeat"

@@ -562,6 +562,7 @@ def test_bench_transport_smoke():
     ):
         assert isinstance(figures[key], float), key
     assert isinstance(figures["cpu_ms_per_tick_by_process"], dict)  # empty if too short to tell
+    assert figures["cores"] >= 1
     json.dumps(figures)
 
 
