@@ -27,7 +27,7 @@ from urllib.parse import urlsplit, urlunsplit
 
 from deploy.output.net import NetRecording, merge_into
 from deploy.runtime.certs import default_names, make_certs
-from deploy.runtime.child import agent_names
+from deploy.runtime.child import agent_names, log_tail
 from deploy.runtime.faults import Fault, FaultRunner, Operations, check_faults
 from deploy.runtime.local import run_id
 from deploy.runtime.netns import EmulatedNetwork, NetnsError, check_support, leftovers
@@ -286,6 +286,8 @@ class Emulation:
             ):
                 self.faults.end_next(self.last_tick)  # the clock waits for this fault to end
                 moved = time.monotonic()
+            if self.params.on_fault == "wait":
+                self._check_hosts()
             rc = self.world.poll()
             if rc is not None and self.ticks_seen.empty():
                 self.faults.finish(self.last_tick)
@@ -295,6 +297,19 @@ class Emulation:
                         f"{self.out / 'logs'})"
                     )
                 return
+
+    def _check_hosts(self) -> None:
+        """Stop the run when an agent host has given up (one of its agents kept failing, or sent
+        what the wire refuses) without a fault having killed it: under `wait` the world would
+        wait for its agents, 120 s a tick, to the end. The host's last line says why."""
+        for host in self.hosts.values():
+            rc = host.proc.poll() if host.proc is not None and not host.killed else None
+            if rc is not None and rc != 0:
+                why = log_tail(host.log, 1) or f"see {host.log}"
+                raise EmulationError(
+                    f"host {host.name} gave up at tick {self.last_tick} (exit code {rc}): "
+                    f"{why.removeprefix('vpm: error: ')} (host log: {host.log})"
+                )
 
     def _wait_hosts(self) -> dict[str, int | None]:
         """Each agent host's exit code once it has seen the end (None: still running, stopped)."""

@@ -288,3 +288,42 @@ def test_secure_emulation_equals_inprocess(tmp_path):
     assert (certs / "h2.pem").is_file() and (certs / "uav.key").is_file()
     world = next(h for h in summary["hosts"] if h["name"] == "h0")
     assert "--secure" in world["command"] and "--insecure" not in world["command"]
+
+
+@pytest.mark.timeout(180)
+def test_a_host_that_gives_up_stops_the_run_at_once(tmp_path):
+    """A plug-in on h1 sends a move the world refuses from tick 5: h1's host stops (its agent's
+    check, agents/process.py) and so does the emulation, naming the host and why. Before, under
+    `wait` the world waited 120 s a tick for h1's agents, to the end of the run."""
+    (tmp_path / "leaper.py").write_text(
+        textwrap.dedent(
+            """
+            from agents.ugv.examples import GreedyLatencyUGV
+            from comms.messages import Command
+
+            class Leaper(GreedyLatencyUGV):  # ugv-1 only; with two hosts, h1 runs every agent
+                def step(self, obs):
+                    command = super().step(obs)
+                    if self.name == "ugv-1" and obs.tick >= 5:
+                        return Command(self.name, obs.tick, (7,))
+                    return command
+            """
+        )
+    )
+    out = tmp_path / "emu"
+    sets = ["--set", 'ugv.planner="leaper:Leaper"', "--set", "ugv.count=3", "--ticks", "60"]
+    cmd = [*_vpm(), "emulate", "paper-ugv", "--hosts", "2", "--out", str(out), "--no-progress"]
+    started = time.monotonic()
+    done = subprocess.run(
+        [*cmd, *sets],
+        env={**_env(), "PYTHONPATH": str(tmp_path)},
+        capture_output=True,
+        text=True,
+        timeout=150,
+        stdin=subprocess.DEVNULL,
+    )
+    assert done.returncode == 1, done.stdout[-2000:] + done.stderr[-2000:]
+    line = done.stderr.strip().splitlines()[-1]
+    assert line.startswith("vpm: error: host h1 gave up at tick "), line
+    assert "ugv-1, tick 5: its Command is refused: Command.moves" in line, line
+    assert time.monotonic() - started < 120  # one tick's wait would have been 120 s
