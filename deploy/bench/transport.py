@@ -11,8 +11,9 @@
 - the start-up time: from the supervisor starting to tick 0's observations going out;
 - where the overhead goes: each process's CPU time per tick in the 11-process run (from /proc,
   over 20-90% of its ticks), and their sum: with fewer cores than processes, a tick waits for it.
-  That sum over the cores this run may use is the tick it cannot beat while the lockstep is bound
-  by CPU (docs/distributed.md, A seventh pass: on one core and on two the median tick was that).
+  That sum (a mean) over the cores this run may use is about the least a tick can take while the
+  lockstep is bound by CPU (docs/distributed.md, A seventh pass: on one core and on two the median
+  tick was within 7% of it). A CPU quota (a container's) is not counted in the cores.
 """
 
 from __future__ import annotations

@@ -305,10 +305,12 @@ class Emulation:
         for host in self.hosts.values():
             rc = host.proc.poll() if host.proc is not None and not host.killed else None
             if rc is not None and rc != 0:
-                why = log_tail(host.log, 1) or f"see {host.log}"
+                last = log_tail(host.log, 1) or ""  # `vpm host` ends a failure with its reason
+                why = last.removeprefix("vpm: error: ") if last.startswith("vpm: error: ") else ""
                 raise EmulationError(
-                    f"host {host.name} gave up at tick {self.last_tick} (exit code {rc}): "
-                    f"{why.removeprefix('vpm: error: ')} (host log: {host.log})"
+                    f"host {host.name} gave up at tick {self.last_tick} (exit code {rc})"
+                    + (f": {why}" if why else "")
+                    + f" (host log: {host.log})"
                 )
 
     def _wait_hosts(self) -> dict[str, int | None]:

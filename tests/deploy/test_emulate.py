@@ -160,6 +160,11 @@ OBSERVER = textwrap.dedent(
     conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/timeout_ms", "60000")  # the world may not listen yet
+    # Try often, as this project's clients do: the world listens for only the run's 2-3 s, and
+    # Zenoh's default retry (1 s, doubling to 4 s) once missed all of it.
+    conf.insert_json5(
+        "connect/retry", '{"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 2}'
+    )
     seen = set()
     wanted = int(sys.argv[3])
     with zenoh.open(conf) as s:
