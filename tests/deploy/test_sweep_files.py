@@ -12,6 +12,7 @@ import sys
 import tempfile
 import textwrap
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -73,13 +74,19 @@ def _grid(where: Path) -> None:
     (where / "map.npy").write_bytes(b"grid")
 
 
-def test_one_folder_per_digest_whole_and_private(temp):
-    calls = []
+def _counted_grid() -> tuple[Callable[[Path], None], list[Path]]:
+    """A fill that writes the grid, and the folders it has been called with."""
+    calls: list[Path] = []
 
     def fill(where: Path) -> None:
         calls.append(where)
         _grid(where)
 
+    return fill, calls
+
+
+def test_one_folder_per_digest_whole_and_private(temp):
+    fill, calls = _counted_grid()
     first = unpacked(D, fill)
     again = unpacked(D, fill)
     assert first == again == _root(temp) / D
@@ -148,12 +155,7 @@ def test_processes_that_find_one_damaged_folder_mend_it_once(temp):
 
 
 def test_a_damaged_folder_is_filled_again(temp):
-    calls = []
-
-    def fill(where: Path) -> None:
-        calls.append(where)
-        _grid(where)
-
+    fill, calls = _counted_grid()
     folder = unpacked(D, fill)
     (folder / "map.npy").unlink()  # a temp cleaner's doing
     assert unpacked(D, fill) == folder and len(calls) == 2
