@@ -70,6 +70,11 @@ class Keys:
         return f"{self.root}/ack"
 
     @property
+    def gave_up(self) -> str:
+        """Agent host -> world: a GaveUp, the host's supervisor has stopped some agents for good."""
+        return f"{self.root}/gaveup"
+
+    @property
     def all_cmd(self) -> str:
         return f"{self.root}/cmd/*"
 

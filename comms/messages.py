@@ -150,6 +150,18 @@ class Ack:
     tick: int
 
 
+@dataclass(frozen=True)
+class GaveUp:
+    """Agent host -> world: this host's supervisor has given up on `agents` (one kept failing, or
+    its output was refused), stopped them, and will not bring them back; `reason` is its error.
+    Without it, a world on another machine would only see their liveliness tokens go, and under
+    the `wait` fault policy wait for them, `fault_timeout_s` a tick."""
+
+    host: str  # the host's name (its certificate's under --secure; the machine's name otherwise)
+    agents: tuple[str, ...]
+    reason: str
+
+
 # --- World -> hosts (what a host needs to run its agents) ---------------------------------------
 
 
@@ -191,6 +203,7 @@ _KINDS: dict[str, type] = {
         TickReport,
         Telemetry,
         Ack,
+        GaveUp,
         RunFile,
         RunSpec,
     )
@@ -561,6 +574,15 @@ def _ack(r: dict) -> Ack:
     return Ack(_int(r.get("tick"), "Ack.tick", 0))
 
 
+def _gave_up(r: dict) -> GaveUp:
+    agents = tuple(_str(a, "GaveUp.agents") for a in _list(r.get("agents"), "GaveUp.agents"))
+    return GaveUp(
+        _text(r.get("host"), "GaveUp.host", 255),
+        agents,
+        _text(r.get("reason"), "GaveUp.reason", 4096),
+    )
+
+
 def _text(v: Any, what: str, max_len: int = _MAX_TEXT) -> str:
     if not isinstance(v, str) or len(v) > max_len:
         raise BadMessage(f"{what}: expected a string of at most {max_len} characters")
@@ -608,6 +630,7 @@ _VALIDATORS = {
     Command: _command,
     TickReport: _tick_report,
     Ack: _ack,
+    GaveUp: _gave_up,
     Telemetry: _telemetry,
     RunFile: _run_file,
     RunSpec: _run_spec,

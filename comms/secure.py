@@ -138,6 +138,7 @@ def _reader_rules(prefix: str, own_token: str | None) -> list[dict]:
 def _host_rules(prefix: str, agents: Iterable[str]) -> list[dict]:
     spec = [f"{_ANY_RUN}/spec"]
     return _agent_rules(prefix, agents) + [
+        _rule(f"{prefix}-gave-up", "ingress", _PUB, [f"{_ANY_RUN}/gaveup"]),
         _rule(f"{prefix}-ask", "ingress", ["query"], spec),
         _rule(f"{prefix}-answer", "egress", ["reply"], spec),
     ]

@@ -13,6 +13,10 @@ segment of the recording) and sent again whenever a coordinator comes up, so a c
 crashed and was restarted misses nothing. The world runs at most `ahead_max` ticks past the last
 ack, which bounds the journal and the coordinator's backlog, and finishes once the last tick is
 acked.
+
+An agent host on another machine whose supervisor gives up on its agents says so (a GaveUp):
+under `wait` the run stops with the host's reason, since the clock would otherwise wait for agents
+that will not come back; under `skip` their robots stay, as for any absent agent.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from comms.keys import COORDINATOR, WORLD, Keys
-from comms.messages import Ack, Command, TickReport
+from comms.messages import Ack, Command, GaveUp, TickReport
 from comms.transport import Presence, Receiver, Sender
 from world.lockstep import Lockstep
 
@@ -40,7 +44,7 @@ TICK_S_LAST = 1_000
 
 
 class ServerError(RuntimeError):
-    """The run cannot go on (an agent or the coordinator never came up)."""
+    """The run cannot go on (an agent or the coordinator never came up, or a host gave up)."""
 
 
 @dataclass(frozen=True)
@@ -161,15 +165,12 @@ class WorldServer:
         self._shared_tick, self._shared = -1, {}  # see _publish
         self._metrics_out = Sender(session, keys.metrics, express=False)
         self._acks_in = Receiver(session, keys.ack, Ack)
+        self._gave_up_in = Receiver(session, keys.gave_up, GaveUp)
         self.presence = Presence(session, keys, WORLD)
 
     def run(self, ticks: int) -> ServerStats:
         """Wait for everyone, run `ticks` ticks, wait for the coordinator to finish."""
-        missing = self.presence.wait_for([COORDINATOR, *self._names], self.params.start_timeout_s)
-        if missing:
-            raise ServerError(
-                f"not up after {self.params.start_timeout_s:g} s: {', '.join(sorted(missing))}"
-            )
+        self._wait_start()
         self.stats.ready_at = self.stats.ready_at or time.time()
         self.presence.poll()  # the start is not a rejoin
         self._resend()  # restarted: what the coordinator may not have had
@@ -181,7 +182,10 @@ class WorldServer:
                 self.stats.first_tick_at = time.time()
             commands, payloads = self._collect()
             self.stats.rejected = (
-                self._rejected_before + self._commands_in.rejected + self._acks_in.rejected
+                self._rejected_before
+                + self._commands_in.rejected
+                + self._acks_in.rejected
+                + self._gave_up_in.rejected
             )
             report = advance(self.lock, commands, self.stats.rejected)
             if self._checkpoint is not None:
@@ -195,6 +199,37 @@ class WorldServer:
         self._announce_end()
         self._wait_recorded(ticks)
         return self.stats
+
+    def _wait_start(self) -> None:
+        """Wait for the coordinator and every agent to be up, for `start_timeout_s`."""
+        wanted = [COORDINATOR, *self._names]
+        deadline = time.monotonic() + self.params.start_timeout_s
+        while missing := self.presence.wait_for(wanted, 0.1):
+            self._take_gave_up(self.lock.tick, starting=True)
+            if time.monotonic() >= deadline:
+                raise ServerError(
+                    f"not up after {self.params.start_timeout_s:g} s: {', '.join(sorted(missing))}"
+                )
+
+    def _take_gave_up(self, tick: int, starting: bool = False) -> None:
+        """Act on a host that gave up on its agents (a GaveUp): stop under `wait`, or before the
+        start (the run could not begin without them); under `skip` say so, their robots stay."""
+        while (got := self._gave_up_in.recv(0)) is not None:
+            key, msg = got
+            unknown = [a for a in msg.agents if a not in self._obs_out]
+            if not msg.agents or unknown:
+                self._gave_up_in.reject(
+                    key, f"GaveUp names no agent of the run: {list(msg.agents)}"
+                )
+                continue
+            host = f"host {msg.host}" if msg.host else "an agent host"
+            agents = ", ".join(msg.agents)
+            if starting or self.params.on_fault == "wait":
+                raise ServerError(
+                    f"{host} gave up on {agents} at tick {tick}, saying: {msg.reason}"
+                )
+            log.warning("%s gave up on %s at tick %d: %s; their robots stay", host, agents, tick,
+                        msg.reason)  # fmt: skip
 
     def _resend(self) -> None:
         """Send every report not yet acknowledged again (a coordinator came up)."""
@@ -280,6 +315,7 @@ class WorldServer:
         and takes its answer, for up to `fault_timeout_s` before counting a miss."""
         tick = self.lock.tick
         self._tend_coordinator(self._changes(tick))
+        self._take_gave_up(tick)
         wait = self.params.on_fault == "wait"
         # Under "wait" a live agent that does not answer is waited for as long as an absent one:
         # a hung process is its supervisor's to notice, kill and restart from its checkpoint.
@@ -311,6 +347,8 @@ class WorldServer:
                         log.warning("%s is gone at tick %d: waiting for it", name, tick)
                     else:
                         del due[name]
+            if wait and not due.keys() <= self.presence.alive:  # waiting for an absent agent
+                self._take_gave_up(tick)
             for name in [n for n, at in due.items() if at <= now]:
                 del due[name]
                 if wait:
@@ -336,5 +374,6 @@ class WorldServer:
         self.presence.close()
         self._commands_in.close()
         self._acks_in.close()
+        self._gave_up_in.close()
         for sender in (*self._obs_out.values(), self._metrics_out):
             sender.close()

@@ -30,6 +30,9 @@ PROFILE_ENV = "VPM_PROFILE"  # a folder: each child writes its cProfile stats th
 HEARTBEAT_S = 0.5
 ORPHAN_GRACE_S = 5.0  # an orphan that has not stopped on its own this long after SIGTERM exits
 INCOMPLETE = 4  # coordinator exit code: done, but some ticks never came (a restart would not help)
+# World exit code: the run cannot go on (world.server.ServerError: someone never came up, or a host
+# gave up on its agents); a restart would wait for the same processes again.
+STOPPED = 6
 
 
 def agent_names(sc: Scenario) -> list[str]:

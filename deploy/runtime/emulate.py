@@ -38,6 +38,7 @@ from deploy.scenario.config import Scenario
 WORLD_HOST = "h0"
 WORLD_PORT = 7447
 HOST_EXIT_S = 60.0  # how long hosts may take to notice the end of the run and exit
+HOST_SETTLE_S = 2.0  # how long hosts may take to exit once the world has failed
 # Under --on-fault wait the world's clock stops while a host is cut off or down, so a fault's end,
 # counted in ticks, would never come: once the clock has stood still this long, it comes now.
 STALL_S = 2.0
@@ -292,6 +293,9 @@ class Emulation:
             if rc is not None and self.ticks_seen.empty():
                 self.faults.finish(self.last_tick)
                 if rc != 0:
+                    # A host that gave up told the world, and exits just after: its reason first.
+                    self._settle_hosts()
+                    self._check_hosts()
                     raise EmulationError(
                         f"the world on {WORLD_HOST} failed (exit code {rc}; logs: "
                         f"{self.out / 'logs'})"
@@ -312,6 +316,13 @@ class Emulation:
                     + (f": {why}" if why else "")
                     + f" (host log: {host.log})"
                 )
+
+    def _settle_hosts(self) -> None:
+        """Give the agent hosts up to HOST_SETTLE_S to exit (after the world stopped)."""
+        deadline = time.monotonic() + HOST_SETTLE_S
+        running = [h.proc for h in self.hosts.values() if h.proc is not None and not h.killed]
+        while any(p.poll() is None for p in running) and time.monotonic() < deadline:
+            time.sleep(0.05)
 
     def _wait_hosts(self) -> dict[str, int | None]:
         """Each agent host's exit code once it has seen the end (None: still running, stopped)."""

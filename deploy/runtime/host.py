@@ -5,11 +5,14 @@ digests) and writes it to its run folder. Then it opens this machine's one Zenoh
 on loopback for the host's agent processes and connects to the world's router (retrying for as long
 as it lives, so a partitioned host rejoins by itself); under --secure its access-control list is
 built from the spec's agents, which is why the spec comes first. It supervises its agents there,
-restarting a crashed one with backoff, and exits 0 once every agent has seen the run end.
+restarting a crashed one with backoff, and exits 0 once every agent has seen the run end. If its
+supervisor gives up (an agent kept failing, or sent what the wire refuses), it tells the world why
+(a GaveUp) before it exits, so that the world does not wait for agents that will not come back.
 """
 
 from __future__ import annotations
 
+import socket
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -17,6 +20,8 @@ from pathlib import Path
 
 import zenoh
 
+from comms.keys import Keys
+from comms.messages import GaveUp
 from comms.secure import Credentials, access_control
 from comms.session import (
     endpoint_address,
@@ -25,7 +30,7 @@ from comms.session import (
     open_client,
     open_host_router,
 )
-from comms.transport import SpecError, fetch_spec
+from comms.transport import Sender, SpecError, fetch_spec
 from deploy.runtime.certs import check_credentials, check_team
 from deploy.runtime.child import agent_names
 from deploy.runtime.distributed import warm_kernels
@@ -101,7 +106,7 @@ def run_host(
     )
     warm_kernels(sc, params.progress)
     acl = access_control(agent_names(sc), world_peer=True) if secure else None
-    with open_host_router(listen, connect, secure, acl):
+    with open_host_router(listen, connect, secure, acl) as session:
         supervisor = HostSupervisor(
             sc,
             out,
@@ -113,9 +118,34 @@ def run_host(
             ),
             spec.instance,
         )
-        record = supervisor.run()
+        try:
+            record = supervisor.run()
+        except SupervisorError as e:
+            _tell_world(
+                session, Keys(spec.run), GaveUp(params.name or _host_name(), tuple(names), str(e))
+            )
+            raise
     say(f"host: the run is over ({record['restarts']} restarts)")
     return record
+
+
+GAVE_UP_FLUSH_S = 0.5  # for the GaveUp to leave before the router closes (Zenoh puts are async)
+
+
+def _tell_world(session: zenoh.Session, keys: Keys, message: GaveUp) -> None:
+    """Tell the world this host has given up on its agents; a world out of reach is not told."""
+    try:
+        sender = Sender(session, keys.gave_up)
+        sender.send(message)
+        time.sleep(GAVE_UP_FLUSH_S)
+        sender.close()
+    except zenoh.ZError as e:
+        say(f"host: could not tell the world it gave up ({e})")
+
+
+def _host_name() -> str:
+    """This machine's name, for the world's message when --name was not given."""
+    return socket.gethostname()[:255]
 
 
 def _fetch(connect: str, wait_s: float, secure: Credentials | None):

@@ -45,6 +45,7 @@ from deploy.runtime.child import (
     PROCESSES_FILE,
     READY_FILE,
     STATS_FILE,
+    STOPPED,
     agent_names,
     cpu_state,
     log_tail,
@@ -116,12 +117,13 @@ def _failed(child: Child, what: str) -> SupervisorError:
     return SupervisorError(f"{text} (log: {path})")
 
 
-def _refused(child: Child) -> SupervisorError:
-    """The error of an agent whose output the wire refused: the reason it logged last, which
-    names the agent and the tick, as an in-process run's AgentOutputError does."""
+def _stopped(child: Child, what: str) -> SupervisorError:
+    """The error of a child that stopped the run for a reason a restart would not change (an
+    agent whose output the wire refused, a world that cannot go on): the reason it logged last,
+    which names who and the tick (as an in-process run's AgentOutputError does), else `what`."""
     if child.log_path is None:
-        return SupervisorError(f"{child.name}'s output cannot go on the wire; see its output above")
-    tail = log_tail(child.log_path, 1) or f"{child.name}'s output cannot go on the wire"
+        return SupervisorError(f"{what}; see its output above")
+    tail = log_tail(child.log_path, 1) or what
     return SupervisorError(f"{tail.split(' ERROR ', 1)[-1]} (log: {child.log_path})")
 
 
@@ -285,7 +287,9 @@ class ProcessGroup:
         if rc == WORLD_LOST:  # a restart would only wait again
             raise _failed(child, f"{child.name} lost the world before the run ended")
         if rc == AGENT_OUTPUT:  # a restart would step the same way again
-            raise _refused(child)
+            raise _stopped(child, f"{child.name}'s output cannot go on the wire")
+        if rc == STOPPED:  # the world: a restart would wait for the same processes again
+            raise _stopped(child, f"{child.name} stopped the run")
         child.exits.append(rc)
         if child.restarts >= self.params.max_restarts:  # a run without it would mean nothing
             raise _failed(child, f"{child.name} kept failing ({child.restarts} restarts)")

@@ -23,6 +23,7 @@ from deploy.runtime.checkpoint import (
 from deploy.runtime.child import (
     READY_FILE,
     STATS_FILE,
+    STOPPED,
     add_child_arguments,
     credentials,
     read_scenario,
@@ -86,7 +87,7 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
             stats = server.run(sc.ticks)
         except ServerError as e:
             log.error("%s", e)
-            return 1
+            return STOPPED
         finally:
             server.close()
             specs.close()

@@ -32,6 +32,7 @@ from comms.messages import (
     Ack,
     BadMessage,
     Beacon,
+    GaveUp,
     LatencyShare,
     RunFile,
     RunSpec,
@@ -74,6 +75,7 @@ def _examples() -> list:
         Beacon((3, 4), ((0, 3, 4, 7), (1, 9, 9, 6))),
         wide_share,
         Ack(7),
+        GaveUp("h1", ("ugv-0", "uav"), "ugv-0 kept failing (3 restarts)"),
         file,
         RunSpec("run-1", '{"seed": 1}', (file,), "0" * 64, "start-1"),
     ]

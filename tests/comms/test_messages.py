@@ -16,6 +16,7 @@ from comms.messages import (
     Beacon,
     Command,
     Envelope,
+    GaveUp,
     LatencyShare,
     Observation,
     Telemetry,
@@ -57,6 +58,20 @@ def test_messages_with_arrays_compare_by_identity(message):
 def test_expected_kind_is_enforced():
     with pytest.raises(BadMessage, match="expected a Command"):
         decode(encode(examples()[0]), Command)
+
+
+def test_a_host_s_gave_up_round_trips_and_its_fields_are_checked():
+    message = GaveUp("h1", ("ugv-0", "uav"), "ugv-0 kept failing (3 restarts)")
+    assert decode(encode(message), GaveUp) == message
+    for bad in (
+        GaveUp("h1", ("",), "why"),  # not an agent's name
+        GaveUp("h1", ("x" * 65,), "why"),
+        GaveUp("h" * 256, ("ugv-0",), "why"),
+        GaveUp("h1", ("ugv-0",), "y" * 4097),
+        GaveUp("h1", "ugv-0", "why"),  # a string, not a list of names
+    ):
+        with pytest.raises(BadMessage, match="GaveUp"):
+            decode(encode(bad))
 
 
 def test_size_cap():

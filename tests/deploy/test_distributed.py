@@ -547,6 +547,47 @@ def test_world_waits_for_everyone_then_gives_up():
     assert lock.tick == 0
 
 
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("on_fault", ["wait", "skip"])
+def test_a_host_that_gives_up_before_the_start_stops_the_world(on_fault):
+    """A GaveUp naming agents the run does not have is dropped and counted; one naming the run's
+    agents stops a world still waiting for them, whatever the fault policy (the run could not
+    start without them), instead of waiting out its start timeout."""
+    from comms.keys import Keys
+    from comms.messages import GaveUp
+    from comms.session import free_port, loopback_endpoint, open_client, open_router
+    from comms.transport import Sender
+    from deploy.scenario.team import build_team, make_lockstep
+    from world.server import ServerError, ServerParams, WorldServer
+
+    lock = make_lockstep(build_team(load_scenario("paper-ugv", QUICK)))
+    endpoint = loopback_endpoint(free_port())
+    params = ServerParams(start_timeout_s=30, on_fault=on_fault)
+    with open_router(endpoint) as session, open_client(endpoint) as host:
+        server = WorldServer(lock, session, Keys("t"), params)
+        sender = Sender(host, Keys("t").gave_up)
+
+        def give_up() -> None:
+            time.sleep(0.5)
+            sender.send(GaveUp("h9", ("ugv-7",), "not ours"))
+            time.sleep(0.5)
+            sender.send(GaveUp("h1", ("ugv-1", "uav"), "ugv-1 kept failing (3 restarts)"))
+
+        thread = threading.Thread(target=give_up)
+        thread.start()
+        started = time.monotonic()
+        with pytest.raises(ServerError) as e:
+            server.run(3)
+        thread.join()
+        assert str(e.value) == (
+            "host h1 gave up on ugv-1, uav at tick 0, saying: ugv-1 kept failing (3 restarts)"
+        )
+        assert time.monotonic() - started < 20
+        assert server._gave_up_in.rejected == 1
+        sender.close()
+        server.close()
+
+
 @pytest.mark.timeout(300)
 def test_bench_transport_smoke():
     from deploy.bench.transport import bench_transport

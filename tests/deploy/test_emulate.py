@@ -295,18 +295,15 @@ def test_secure_emulation_equals_inprocess(tmp_path):
     assert "--secure" in world["command"] and "--insecure" not in world["command"]
 
 
-@pytest.mark.timeout(180)
-def test_a_host_that_gives_up_stops_the_run_at_once(tmp_path):
-    """A plug-in on h1 sends a move the world refuses from tick 5: h1's host stops (its agent's
-    check, agents/process.py) and so does the emulation, naming the host and why. Before, under
-    `wait` the world waited 120 s a tick for h1's agents, to the end of the run."""
-    (tmp_path / "leaper.py").write_text(
+def _leaper(folder: Path) -> dict:
+    """A plug-in whose ugv-1 sends a move the wire refuses from tick 5; the env that finds it."""
+    (folder / "leaper.py").write_text(
         textwrap.dedent(
             """
             from agents.ugv.examples import GreedyLatencyUGV
             from comms.messages import Command
 
-            class Leaper(GreedyLatencyUGV):  # ugv-1 only; with two hosts, h1 runs every agent
+            class Leaper(GreedyLatencyUGV):  # ugv-1 only
                 def step(self, obs):
                     command = super().step(obs)
                     if self.name == "ugv-1" and obs.tick >= 5:
@@ -315,13 +312,24 @@ def test_a_host_that_gives_up_stops_the_run_at_once(tmp_path):
             """
         )
     )
+    return {**_env(), "PYTHONPATH": str(folder)}
+
+
+LEAPER = ["--set", 'ugv.planner="leaper:Leaper"', "--set", "ugv.count=3", "--ticks", "60"]
+
+
+@pytest.mark.timeout(180)
+def test_a_host_that_gives_up_stops_the_run_at_once(tmp_path):
+    """A plug-in on h1 sends a move the world refuses from tick 5: h1's host stops (its agent's
+    check, agents/process.py) and so does the emulation, naming the host and why. Before, under
+    `wait` the world waited 120 s a tick for h1's agents, to the end of the run."""
+    env = _leaper(tmp_path)
     out = tmp_path / "emu"
-    sets = ["--set", 'ugv.planner="leaper:Leaper"', "--set", "ugv.count=3", "--ticks", "60"]
     cmd = [*_vpm(), "emulate", "paper-ugv", "--hosts", "2", "--out", str(out), "--no-progress"]
     started = time.monotonic()
     done = subprocess.run(
-        [*cmd, *sets],
-        env={**_env(), "PYTHONPATH": str(tmp_path)},
+        [*cmd, *LEAPER],
+        env=env,
         capture_output=True,
         text=True,
         timeout=150,
@@ -331,4 +339,54 @@ def test_a_host_that_gives_up_stops_the_run_at_once(tmp_path):
     line = done.stderr.strip().splitlines()[-1]
     assert line.startswith("vpm: error: host h1 gave up at tick "), line
     assert "ugv-1, tick 5: its Command is refused: Command.moves" in line, line
+    assert time.monotonic() - started < 120  # one tick's wait would have been 120 s
+
+
+@pytest.mark.timeout(180)
+def test_the_world_is_told_when_a_host_on_another_machine_gives_up(tmp_path):
+    """`vpm world` on h0 and `vpm host` on h1 typed by hand, under --secure: when h1's supervisor
+    gives up (ugv-1's refused move), the host tells the world across the two routers (a GaveUp,
+    let through by the access control), and the world stops at once with the host's reason.
+    Before, a world on another machine saw only the agents' tokens go, and waited 120 s a tick."""
+    env = _leaper(tmp_path)
+    certs = tmp_path / "certs"
+    made = subprocess.run(
+        [*_vpm(), "certs", str(certs), "paper-ugv", "--hosts", "1", "--set", "ugv.count=3"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert made.returncode == 0, made.stderr
+    with netns.EmulatedNetwork(2) as net:
+        endpoint = f"tcp/{net.host('h0').address}:7447"
+        started = time.monotonic()
+        world = net.popen(
+            "h0",
+            [*_vpm(), "world", "paper-ugv", "--listen", endpoint, "--secure", str(certs), *LEAPER]
+            + ["--out", str(tmp_path / "w"), "--no-progress"],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        host = net.popen(
+            "h1",
+            [*_vpm(), "host", "--connect", endpoint, "--agents", "all", "--secure", str(certs)]
+            + ["--name", "h1", "--out", str(tmp_path / "h"), "--no-progress"],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        world_out, _ = world.communicate(timeout=150)
+        host_out, _ = host.communicate(timeout=60)
+    assert host.returncode == 1, host_out[-3000:]
+    assert world.returncode == 1, world_out[-3000:]
+    line = world_out.strip().splitlines()[-1]
+    assert line.startswith(
+        "vpm: error: host h1 gave up on ugv-0, ugv-1, ugv-2, uav at tick 5, saying: ugv-1, tick 5: "
+        "its Command is refused: Command.moves"
+    ), line
+    assert "restarting world" not in world_out  # a restart would only wait for them again
     assert time.monotonic() - started < 120  # one tick's wait would have been 120 s
