@@ -13,7 +13,8 @@
   over 20-90% of its ticks), and their sum: with fewer cores than processes, a tick waits for it.
   That sum (a mean) over the cores this run may use is about the least a tick can take while the
   lockstep is bound by CPU (docs/distributed.md, A seventh pass: on one core and on two the median
-  tick was within 7% of it). A CPU quota (a container's) is not counted in the cores.
+  tick was within 7% of it). The cores are its CPU affinity, or a cgroup's CPU quota (a
+  container's `--cpus`) rounded up where that is less.
 """
 
 from __future__ import annotations

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -40,11 +41,71 @@ def agent_names(sc: Scenario) -> list[str]:
     return [ugv_name(i) for i in range(sc.ugv.count)] + ([UAV_NAME] if sc.uav.enabled else [])
 
 
+CGROUP_ROOT = Path("/sys/fs/cgroup")
+
+
 def usable_cores() -> int:
-    """The cores this process may run on (its CPU affinity, where the OS has one)."""
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0))
-    return os.cpu_count() or 1
+    """The cores this process may use: its CPU affinity (where the OS has one), or fewer where
+    its cgroup's CPU quota says so (a container's `--cpus`), rounded up."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    quota = cpu_quota()
+    if quota is not None:
+        cores = min(cores or 1, math.ceil(quota))
+    return max(1, cores or 1)
+
+
+def cpu_quota(
+    root: Path = CGROUP_ROOT, membership: Path = Path("/proc/self/cgroup")
+) -> float | None:
+    """CPUs' worth of time a period this process's cgroup and its ancestors allow (the least
+    of them), from cgroup v2's `cpu.max` or v1's `cpu.cfs_quota_us` over `cpu.cfs_period_us`;
+    None where none is set or none can be read."""
+    try:
+        lines = membership.read_text().splitlines()
+    except OSError:
+        return None
+    quotas = []
+    for line in lines:
+        _, controllers, path = (line.split(":", 2) + ["", ""])[:3]
+        if controllers == "":  # v2: one hierarchy, mounted at the root
+            quotas += _quotas_up(root, path, _v2_quota)
+        elif "cpu" in controllers.split(","):  # v1: the cpu controller's own hierarchy
+            for mount in (root / controllers, root / "cpu", root / "cpu,cpuacct"):
+                if mount.is_dir():
+                    quotas += _quotas_up(mount, path, _v1_quota)
+                    break
+    return min(quotas) if quotas else None
+
+
+def _quotas_up(mount: Path, path: str, read: Callable[[Path], float | None]) -> list[float]:
+    """The quota of `path`'s cgroup and of each one above it, up to the mount (a container
+    sees its own cgroup as the mount's root)."""
+    out = []
+    folder = mount / path.strip("/")
+    while True:
+        quota = read(folder)
+        if quota is not None:
+            out.append(quota)
+        if folder == mount or mount not in folder.parents:
+            return out
+        folder = folder.parent
+
+
+def _v2_quota(folder: Path) -> float | None:
+    try:
+        quota, period = (folder / "cpu.max").read_text().split()[:2]
+        return None if quota == "max" else int(quota) / int(period)
+    except (OSError, ValueError):
+        return None
+
+
+def _v1_quota(folder: Path) -> float | None:
+    try:
+        quota = int((folder / "cpu.cfs_quota_us").read_text())
+        period = int((folder / "cpu.cfs_period_us").read_text())
+    except (OSError, ValueError):
+        return None
+    return None if quota <= 0 or period <= 0 else quota / period
 
 
 def write_scenario(sc: Scenario, out_dir: Path) -> Path:

@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from agents.process import on_the_wire
 from comms.messages import Command, Observation, Telemetry, decode, encode
+from deploy.runtime.child import usable_cores
 from deploy.runtime.summary import make_summary, write_summary
 from deploy.scenario.config import Scenario
 from deploy.scenario.team import build_team, is_plugin_agent, make_agent, make_lockstep
@@ -27,6 +28,16 @@ from deploy.scenario.team import build_team, is_plugin_agent, make_agent, make_l
 
 def run_id(sc: Scenario, mode: str) -> str:
     return f"{sc.name}-s{sc.seed}-{mode}"
+
+
+def _fit_threads() -> None:
+    """No more numba threads than the cores this process may use: numba starts one per core of
+    the machine, which a container's CPU quota does not lower (results do not depend on it)."""
+    import numba
+
+    cores = usable_cores()
+    if numba.get_num_threads() > cores:
+        numba.set_num_threads(cores)
 
 
 def run_inprocess(
@@ -43,6 +54,7 @@ def run_inprocess(
     from deploy.output.recorder import Recorder
 
     t0 = time.perf_counter()
+    _fit_threads()
     team = build_team(sc)
     lock = make_lockstep(team)
     agents = {name: make_agent(team, name) for name in lock.names}

@@ -1,5 +1,5 @@
-"""What every child process shares (deploy/runtime/child.py): the profile hook, /proc reading and
-lowering a process's priority."""
+"""What every child process shares (deploy/runtime/child.py): the profile hook, /proc reading,
+lowering a process's priority, and the cores it may use (affinity and cgroup CPU quota)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from deploy.runtime.child import PROFILE_ENV, cpu_state, run_main
+from deploy.runtime import child
+from deploy.runtime.child import PROFILE_ENV, cpu_quota, cpu_state, run_main
 
 
 def _work(n: int, fail: bool = False) -> int:
@@ -66,3 +67,58 @@ def test_lower_priority_lowers_every_thread_not_only_the_caller():
         cwd=Path(__file__).resolve().parents[2],
     )  # fmt: skip
     assert done.stdout.strip() == f"[{min(base + 4, 19)}]"
+
+
+def _cgroup(tmp_path, membership: str, files: dict[str, str]):
+    """A fake /sys/fs/cgroup under tmp_path and a /proc/self/cgroup naming the process's place."""
+    for name, text in files.items():
+        path = tmp_path / "cg" / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    (tmp_path / "cgroup").write_text(membership)
+    return tmp_path / "cg", tmp_path / "cgroup"
+
+
+@pytest.mark.parametrize(
+    "membership, files, quota",
+    [
+        ("0::/\n", {"cpu.max": "max 100000\n"}, None),  # v2, no limit
+        ("0::/\n", {"cpu.max": "150000 100000\n"}, 1.5),  # v2 in a container (--cpus 1.5)
+        # v2 on a host: the least of the process's cgroup and those above it
+        ("0::/a/b\n", {"a/cpu.max": "300000 100000", "a/b/cpu.max": "max 100000"}, 3.0),
+        ("0::/a/b\n", {"a/cpu.max": "300000 100000", "a/b/cpu.max": "50000 100000"}, 0.5),
+        # v1: the cpu controller's hierarchy, under the name it is mounted with
+        (
+            "4:memory:/x\n2:cpu,cpuacct:/d\n",
+            {
+                "cpu,cpuacct/d/cpu.cfs_quota_us": "200000",
+                "cpu,cpuacct/d/cpu.cfs_period_us": "100000",
+            },
+            2.0,
+        ),
+        (
+            "1:cpu:/d\n",
+            {"cpu/d/cpu.cfs_quota_us": "-1", "cpu/d/cpu.cfs_period_us": "100000"},
+            None,
+        ),
+        ("0::/\n", {}, None),  # nothing to read
+        ("0::/\n", {"cpu.max": "garbage"}, None),
+    ],
+)
+def test_cpu_quota_reads_cgroup_v1_and_v2(tmp_path, membership, files, quota):
+    root, member = _cgroup(tmp_path, membership, files)
+    assert cpu_quota(root, member) == quota
+
+
+def test_cpu_quota_without_cgroups_is_none(tmp_path):
+    assert cpu_quota(tmp_path / "none", tmp_path / "no-such-file") is None
+
+
+def test_usable_cores_takes_the_quota_rounded_up(monkeypatch):
+    affinity = len(os.sched_getaffinity(0))
+    monkeypatch.setattr(child, "cpu_quota", lambda: None)
+    assert child.usable_cores() == affinity
+    monkeypatch.setattr(child, "cpu_quota", lambda: 0.5)
+    assert child.usable_cores() == 1
+    monkeypatch.setattr(child, "cpu_quota", lambda: 1000.0)
+    assert child.usable_cores() == affinity
