@@ -230,6 +230,19 @@ class VPMAgent:
             self.particles[who] = self.pm.free_index_grid[cells[:, 0], cells[:, 1]]
             self.belief_tick[who] = t
 
+    def load_kernels(self) -> None:
+        """Load (from numba's cache) the one kernel a later step needs that the first does not:
+        the teammates' random walk (`_age_beliefs`). The agent is left as it was. A host's zygote
+        calls it before it forks the agents, which then share the loaded kernel instead of each
+        loading it (about 3 ms) at its first aging of a belief."""
+        cells = self.pm.cells(self.particles[self.index, :1])
+        motion_kernel(
+            self.pm.table.occupancy,
+            cells,
+            random_walk_moves(np.random.default_rng(0), (1, 1)),
+            DELTAS,
+        )
+
     def step(self, obs: Observation) -> Command:
         t = obs.tick
         self._tick = t

@@ -60,7 +60,10 @@ def _prepare(scenario: Path):
     commands = {}
     if team.ugv_names:
         name = team.ugv_names[0]
-        commands[name] = make_agent(team, name).step(lock.observation(name))
+        agent = make_agent(team, name)
+        commands[name] = agent.step(lock.observation(name))
+        if hasattr(agent, "load_kernels"):  # the VPM planner: what its later steps need
+            agent.load_kernels()
     lock.advance(commands)
     return team
 

@@ -126,6 +126,29 @@ def test_same_seed_same_latency_and_vpm_t_knows_every_true_position():
         lock.advance(cmds)
 
 
+def test_loading_the_kernels_leaves_the_agent_and_its_map_as_they_were():
+    """What a host's zygote does before it forks (deploy/runtime/zygote.py): the run goes on the
+    same, and the planner map its children share is not written."""
+    sc = small("vpm", ticks=40, **{"ugv.count": 3})
+    runs = []
+    for warm in (False, True):
+        team = build_team(sc)
+        lock = make_lockstep(team)
+        agents = {name: make_agent(team, name) for name in team.ugv_names}
+        free_rc = agents["ugv-0"].pm.free_rc.copy()
+        moves = []
+        for tick in range(sc.ticks):
+            cmds = {name: agent.step(lock.observation(name)) for name, agent in agents.items()}
+            if warm and tick == 0:
+                for agent in agents.values():
+                    agent.load_kernels()
+            moves.append([cmds[name].moves for name in sorted(cmds)])
+            lock.advance(cmds)
+        np.testing.assert_array_equal(agents["ugv-0"].pm.free_rc, free_rc)
+        runs.append(moves)
+    assert runs[0] == runs[1]
+
+
 def test_greedy_never_worse_than_staying_put():
     # The round's gain, recomputed by simulating the whole latency map tick by tick against the
     # simulations' teammate paths: it is the drop of that objective for the chosen path, and it
