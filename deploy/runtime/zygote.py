@@ -68,9 +68,23 @@ def _prepare(scenario: Path):
     return team
 
 
+def _own_numba_lock() -> None:
+    """Give this forked child a numba start-up lock of its own. numba makes a multiprocessing
+    lock (a semaphore) the first time its threading layer is asked for, and takes it on every
+    `numba.get_num_threads()` from Python, as the planner does once a round. Made in the zygote,
+    it was one semaphore for every agent of the host: at a 40-UGV round start their planners
+    waited for it 8 ms a call, and an agent killed while holding it would have hung every other
+    at its next round. Cleared here, numba makes a new one in this process when next asked."""
+    from numba.np.ufunc import parallel
+
+    if getattr(parallel, "_backend_init_process_lock", None) is not None:
+        parallel._backend_init_process_lock = None
+
+
 def _child(request: dict, team, fds: tuple[int, ...]) -> int:
     """In the forked child: become the agent process the request describes; returns its exit code."""
     os.setsid()
+    _own_numba_lock()
     signal.set_wakeup_fd(-1)
     for fd in fds:
         os.close(fd)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -76,3 +78,63 @@ def test_a_zygote_that_cannot_prepare_says_why(tmp_path):
     with pytest.raises(ZygoteError, match="zygote ended before it was ready"):
         z.start(60)
     z.close()
+
+
+# A process whose numba lock is held by a child killed while holding it, then two more children:
+# one that takes a lock of its own after the fork (as the zygote's children do), one that does
+# not. Prints how each ended: "ok", or "hung" after 3 s.
+_HELD_BY_THE_DEAD = """
+import os, signal, time
+import numba
+from numba.np.ufunc import parallel
+from deploy.runtime.zygote import _own_numba_lock
+
+numba.get_num_threads()  # makes numba's lock, as the zygote's planning step does
+
+def fork(body):
+    pid = os.fork()
+    if pid == 0:
+        body()
+        os._exit(0)
+    return pid
+
+def dies_holding_it():
+    parallel._backend_init_process_lock.acquire()
+    os.kill(os.getpid(), signal.SIGKILL)
+
+def asks(own):
+    def body():
+        if own:
+            _own_numba_lock()
+        numba.get_num_threads()
+    return body
+
+os.waitpid(fork(dies_holding_it), 0)
+for own in (True, False):
+    pid = fork(asks(own))
+    deadline = time.monotonic() + 3
+    while os.waitpid(pid, os.WNOHANG) == (0, 0) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if time.monotonic() >= deadline:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        print("hung", flush=True)
+    else:
+        print("ok", flush=True)
+"""
+
+
+@pytest.mark.timeout(60)
+def test_a_forked_child_does_not_share_numba_s_lock_with_its_siblings():
+    """numba takes a multiprocessing lock on every `get_num_threads()` from Python; made in the
+    zygote, every child shared it, and one killed while holding it hung the rest. A child that
+    takes its own (deploy.runtime.zygote._own_numba_lock) carries on; one that does not hangs."""
+    done = subprocess.run(
+        [sys.executable, "-c", _HELD_BY_THE_DEAD],
+        env={**os.environ, "NUMBA_THREADING_LAYER": "workqueue"},
+        capture_output=True,
+        text=True,
+        timeout=45,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["ok", "hung"]
