@@ -28,7 +28,7 @@ import logging
 import time
 from typing import Protocol
 
-from agents.base import Agent
+from agents.base import UAV_NAME, Agent
 from comms.messages import BadMessage, Command, Observation, Telemetry, decode, encode
 
 log = logging.getLogger(__name__)
@@ -41,10 +41,12 @@ class AgentOutputError(ValueError):
     """An agent's command or telemetry that is not a valid message on the wire."""
 
 
-def on_the_wire(message, kind: type, name: str, tick: int):
+def on_the_wire(message, kind: type, name: str, tick: int, max_moves: int | None = None):
     """`message` as its receiver would decode it, or AgentOutputError naming the agent and the
-    tick: for what msgpack cannot encode, what the codec refuses, and a command that is not
-    `name`'s for `tick` (one the world would drop, and then wait on)."""
+    tick: for what msgpack cannot encode, what the codec refuses, and a command the world would
+    drop (world.lockstep): one that is not `name`'s for `tick` (under `wait` the world would then
+    wait on it), or has more than `max_moves` moves, or sends an envelope not from `name` at
+    `tick` (the robot would stay, or the envelope vanish, counted only in `rejected_bad`)."""
     if not isinstance(message, kind):
         raise AgentOutputError(
             f"{name}, tick {tick}: it gave a {type(message).__name__}, not a {kind.__name__}"
@@ -59,11 +61,28 @@ def on_the_wire(message, kind: type, name: str, tick: int):
         decoded = decode(payload, kind)
     except BadMessage as e:
         raise AgentOutputError(f"{name}, tick {tick}: its {kind.__name__} is refused: {e}") from e
-    if kind is Command and (decoded.agent, decoded.tick) != (name, tick):
-        raise AgentOutputError(
-            f"{name}, tick {tick}: its Command is for {decoded.agent} at tick {decoded.tick}"
-        )
+    if kind is Command:
+        _commanded(decoded, name, tick, max_moves)
     return decoded
+
+
+def _commanded(command: Command, name: str, tick: int, max_moves: int | None) -> None:
+    """AgentOutputError for a decoded command the world would drop, in whole or in part."""
+    if (command.agent, command.tick) != (name, tick):
+        raise AgentOutputError(
+            f"{name}, tick {tick}: its Command is for {command.agent} at tick {command.tick}"
+        )
+    if max_moves is not None and len(command.moves) > max_moves:
+        raise AgentOutputError(
+            f"{name}, tick {tick}: its Command has {len(command.moves)} moves, and {name} makes "
+            f"at most {max_moves} a tick" + ("" if name == UAV_NAME else " (ugv.speed)")
+        )
+    for envelope in command.outbox:
+        if (envelope.sender, envelope.tick) != (name, tick):
+            raise AgentOutputError(
+                f"{name}, tick {tick}: its outbox holds an envelope from {envelope.sender} at "
+                f"tick {envelope.tick} (an agent sends only its own, of this tick)"
+            )
 
 
 class Store(Protocol):
@@ -91,10 +110,10 @@ class Link(Protocol):
     def world_gone(self) -> bool: ...
 
 
-def _refused(message, kind: type, name: str, tick: int) -> bool:
+def _refused(message, kind: type, name: str, tick: int, max_moves: int | None = None) -> bool:
     """Whether `on_the_wire` refuses `message`; logs why."""
     try:
-        on_the_wire(message, kind, name, tick)
+        on_the_wire(message, kind, name, tick, max_moves)
     except AgentOutputError as e:
         log.error("%s", e)
         return True
@@ -116,11 +135,13 @@ def run_agent(
     store: Store | None = None,
     resume: tuple[int, Command] | None = None,
     check: bool = False,
+    max_moves: int | None = None,
 ) -> int:
     """Step `agent` on every observation until the run is over, then return 0.
 
     `resume` is (tick, command) of the step a restored agent last took; `check`: pass each
-    command and telemetry through `on_the_wire` first (for a plug-in's). Returns 1 if the world
+    command and telemetry through `on_the_wire` first (for a plug-in's), with `max_moves` the
+    robot's moves a tick. Returns 1 if the world
     never showed up within `world_timeout_s`, WORLD_LOST if it went away before the run's last
     tick and stayed away for `rejoin_timeout_s`, and AGENT_OUTPUT (after logging why) if a
     check failed.
@@ -147,7 +168,7 @@ def run_agent(
             for stale in good:
                 link.ignore(f"superseded observation for tick {stale.tick}")
             answered = agent.step(obs)
-            if check and _refused(answered, Command, agent.name, obs.tick):
+            if check and _refused(answered, Command, agent.name, obs.tick, max_moves):
                 return AGENT_OUTPUT
             last = obs.tick
             if store is not None:

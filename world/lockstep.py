@@ -86,11 +86,15 @@ class Lockstep:
             self.deadline_misses += 1
             self.misses[member.name] += 1
             return None
-        limit = 1 if member.aerial else self.world.params.ugv_speed
+        limit = self.move_limit(member.name)
         if cmd.agent != member.name or cmd.tick != self.tick or len(cmd.moves) > limit:
             self.rejected += 1
             return None
         return cmd
+
+    def move_limit(self, name: str) -> int:
+        """How many unit moves agent `name`'s robot makes a tick: the UGVs' speed, the UAV's 1."""
+        return 1 if name == self.uav_name else self.world.params.ugv_speed
 
     def _outbox(self, member: Member, cmd: Command | None) -> list[Envelope]:
         if cmd is None:

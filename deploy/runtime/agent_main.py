@@ -8,6 +8,7 @@ import logging
 import sys
 from pathlib import Path
 
+from agents.base import UAV_NAME
 from agents.process import run_agent
 from comms.keys import Keys
 from comms.session import open_client
@@ -57,7 +58,10 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
         log.info("up: %s on %s", args.name, args.endpoint)
         try:
             check = is_plugin_agent(sc, args.name)  # the built-in agents' output is known to pass
-            rc = run_agent(agent, link, sc.ticks, store=store, resume=resume, check=check)
+            moves = 1 if args.name == UAV_NAME else sc.ugv.speed  # as world.lockstep allows
+            rc = run_agent(
+                agent, link, sc.ticks, store=store, resume=resume, check=check, max_moves=moves
+            )
             if rc == 0 and not link.settle(sc.ticks, SETTLE_S):
                 log.warning("the coordinator did not record the run's end within %g s", SETTLE_S)
             return rc

@@ -83,7 +83,9 @@ def run_inprocess(
             commands = {}
             for name in lock.names:
                 obs = decode(encode(lock.observation(name)), Observation)
-                commands[name] = on_the_wire(agents[name].step(obs), Command, name, obs.tick)
+                commands[name] = on_the_wire(
+                    agents[name].step(obs), Command, name, obs.tick, lock.move_limit(name)
+                )
             report = lock.advance(commands)
             per_tick.append(report.avg_latency)
             if recorder is not None:

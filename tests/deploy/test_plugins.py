@@ -83,6 +83,21 @@ class Laggard(Pendulum):  # answers for the tick before, from tick 5
 class Mute(Pendulum):  # its telemetry is not a Telemetry
     def telemetry(self):
         return None
+
+
+class Sprinter(Pendulum):  # two moves a tick, from tick 5, at ugv.speed 1
+    def step(self, obs):
+        command = super().step(obs)
+        return Command(self.name, obs.tick, command.moves * 2) if obs.tick >= 5 else command
+
+
+class Forger(Pendulum):  # radios a beacon in a teammate's name, from tick 5
+    def step(self, obs):
+        command = super().step(obs)
+        if obs.tick < 5:
+            return command
+        forged = Envelope("ugv-9", obs.tick, Beacon(obs.position))
+        return Command(self.name, obs.tick, command.moves, (forged,))
 """
 
 # What each faulty planner above is stopped with, in-process and distributed alike.
@@ -92,6 +107,8 @@ REFUSED = [
     ("Setter", "ugv-0, tick 0: its Command cannot be encoded: TypeError: can not serialize"),
     ("Laggard", "ugv-0, tick 5: its Command is for ugv-0 at tick 4"),
     ("Mute", "ugv-0, tick 0: it gave a NoneType, not a Telemetry"),
+    ("Sprinter", "ugv-0, tick 5: its Command has 2 moves, and ugv-0 makes at most 1 a tick"),
+    ("Forger", "ugv-0, tick 5: its outbox holds an envelope from ugv-9 at tick 5"),
 ]
 
 
