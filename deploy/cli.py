@@ -662,8 +662,8 @@ def _emulate_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="HOST:AT:RESTART_AFTER",
-        help="SIGKILL every process of HOST at tick AT, start vpm host again RESTART_AFTER "
-        "ticks later; repeatable",
+        help="SIGKILL every process of HOST at tick AT, start it again RESTART_AFTER ticks "
+        "later (vpm host; on h0, the world's host, vpm run --resume); repeatable",
     )
     parser.add_argument("--delay", metavar="MS", help=argparse.SUPPRESS)
     parser.add_argument("--loss", metavar="P", help=argparse.SUPPRESS)

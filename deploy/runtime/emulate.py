@@ -6,7 +6,9 @@ machines: `vpm world ... --listen tcp/<h0>:7447` on h0 (the world server and the
 `vpm host --connect tcp/<h0>:7447 --agents ...` on every other host that has agents. A watcher
 client in h0 reports the world's ticks through a pipe; the FaultRunner cuts links, heals them, kills
 hosts and restarts them at the scheduled ticks, and the bytes each host's interface moves are
-recorded per tick. Whatever happens (normal end, Ctrl-C, SIGTERM, a child crashing), the network
+recorded per tick. An agent host comes back as `vpm host` again; the world's host h0 as
+`vpm run --resume DIR`, the command that resumes a world host's run on a real machine, and a new
+watcher. Whatever happens (normal end, Ctrl-C, SIGTERM, a child crashing), the network
 object removes every namespace, link and process it made.
 """
 
@@ -39,8 +41,9 @@ WORLD_HOST = "h0"
 WORLD_PORT = 7447
 HOST_EXIT_S = 60.0  # how long hosts may take to notice the end of the run and exit
 HOST_SETTLE_S = 2.0  # how long hosts may take to exit once the world has failed
-# Under --on-fault wait the world's clock stops while a host is cut off or down, so a fault's end,
-# counted in ticks, would never come: once the clock has stood still this long, it comes now.
+# Under --on-fault wait the world's clock stops while a host is cut off or down, and under either
+# policy while h0, where the clock is, is down; so a fault's end, counted in ticks, would never
+# come: once the clock has stood still this long, it comes now.
 STALL_S = 2.0
 WATCH_READY_S = 120.0
 
@@ -163,6 +166,8 @@ class Emulation:
                     name, self.placement[name], argv, self.out / "hosts" / f"{name}.log"
                 )
         self.world: subprocess.Popen | None = None
+        self.world_down = False  # h0 killed by a fault, not yet resumed
+        self.world_restarts = 0
         self.watcher: subprocess.Popen | None = None
         self.ticks_seen: queue.Queue[int] = queue.Queue()
         self.last_tick = 0
@@ -173,6 +178,9 @@ class Emulation:
     # --- processes ---------------------------------------------------------------------------
 
     def _start_host(self, name: str) -> None:
+        if name == WORLD_HOST:
+            self._resume_world()
+            return
         host = self.hosts.get(name)
         if host is None:  # a host without agents runs nothing
             return
@@ -186,10 +194,26 @@ class Emulation:
         host = self.hosts.get(name)
         if host is not None:
             host.killed = True
+        if name == WORLD_HOST:
+            self.world_down = True  # its exit is expected
         killed = self.net.kill_host(name)
         if host is not None and host.proc is not None:
             host.exit_codes.append(host.proc.wait())
+        if name == WORLD_HOST:
+            self.world.wait()
+            self.watcher.wait()
         return killed
+
+    def _resume_world(self) -> None:
+        """Start h0's run again where its processes left it in the run folder (every agent host
+        waits for the world meanwhile), then a watcher for its ticks."""
+        argv = [*_vpm(), "run", "--resume", str(self.out)]
+        if not self.params.progress:
+            argv.append("--no-progress")
+        self.world = self.net.popen(WORLD_HOST, argv, stdin=subprocess.DEVNULL)
+        self.world_restarts += 1
+        self._start_watcher()
+        self.world_down = False
 
     def _start_watcher(self) -> None:
         argv = [sys.executable, "-m", "deploy.runtime.watch", "--endpoint", self.endpoint]
@@ -275,13 +299,15 @@ class Emulation:
                 tick = self.ticks_seen.get(timeout=0.05)
             except queue.Empty:
                 tick = None
+            if tick is not None and tick <= self.last_tick:
+                tick = None  # a resumed world sends again what the coordinator had not acked
             if tick is not None:
                 self.last_tick, moved = tick, time.monotonic()
                 for h in self.net.hosts:
                     recording.log(tick, h.name, *self.net.counters(h.name))
                 self.faults.on_tick(tick)
             elif (
-                self.params.on_fault == "wait"
+                (self.params.on_fault == "wait" or self.world_down)
                 and self.faults.ends_pending()
                 and time.monotonic() - moved > STALL_S
             ):
@@ -289,6 +315,8 @@ class Emulation:
                 moved = time.monotonic()
             if self.params.on_fault == "wait":
                 self._check_hosts()
+            if self.world_down:
+                continue
             rc = self.world.poll()
             if rc is not None and self.ticks_seen.empty():
                 self.faults.finish(self.last_tick)
@@ -366,6 +394,8 @@ class Emulation:
                     entry["restarts"] = json.loads(record.read_text()).get("restarts", 0)
             elif name == WORLD_HOST:
                 entry["command"] = self.world_argv[len(_vpm()) :]
+            if name == WORLD_HOST and self.world_restarts:
+                entry["restarts"] = self.world_restarts  # each as vpm run --resume DIR
             summary["hosts"].append(entry)
         summary["faults"] = self.faults.done
         summary["wall_s"] = round(time.time() - t0, 3)
@@ -388,7 +418,7 @@ def emulate(sc: Scenario, scenario_arg: str, overrides: Sequence[str], out: Path
     """Carry out one emulated run; returns its summary. Raises NetnsError (this machine cannot
     emulate), PlacementError, FaultError or EmulationError."""
     check_support()
-    check_faults(params.faults, host_names(params.hosts), WORLD_HOST, sc.ticks)
+    check_faults(params.faults, host_names(params.hosts), sc.ticks)
     if params.secure is not None and not Path(params.secure).exists():
         made = make_certs(params.secure, default_names(agent_names(sc), params.hosts - 1))
         say(f"emulate: made {len(made)} certificates in {params.secure}")

@@ -30,7 +30,7 @@ class Partition:
 class KillHost:
     host: str
     at: int  # tick every process of the host is killed
-    restart_after: int  # ticks until `vpm host` is started again
+    restart_after: int  # ticks until it is started again (`vpm host`; h0: `vpm run --resume`)
 
     kind = "kill-host"
 
@@ -61,22 +61,14 @@ def parse_kill(text: str) -> KillHost:
     return KillHost(host, at, after)
 
 
-def check_faults(
-    faults: Sequence[Fault], hosts: Sequence[str], world_host: str, ticks: int
-) -> None:
-    """Every fault names an emulated host and falls inside the run; the world's host is not killed
-    (it holds the emulator's watcher too, and would need `vpm world --resume`; docs/distributed.md)."""
+def check_faults(faults: Sequence[Fault], hosts: Sequence[str], ticks: int) -> None:
+    """Every fault names an emulated host and falls inside the run."""
     for f in faults:
         option = f"--{f.kind}"
         if f.host not in hosts:
             raise FaultError(f"{option}: no host {f.host!r} (the hosts are {', '.join(hosts)})")
         if f.at >= ticks:
             raise FaultError(f"{option} {f.host}:{f.at}: tick {f.at} is past the run's {ticks}")
-        if isinstance(f, KillHost) and f.host == world_host:
-            raise FaultError(
-                f"{option} {f.host}: {world_host} runs the world and the emulator's watcher, "
-                "and cannot be killed whole yet"
-            )
 
 
 @dataclass(frozen=True)
@@ -135,7 +127,7 @@ class FaultRunner:
             self.ops.say(f"tick {tick}: {f.host} is back on the network")
         else:
             self.ops.start_host(f.host)
-            self.ops.say(f"tick {tick}: started vpm host on {f.host} again")
+            self.ops.say(f"tick {tick}: started {f.host} again")
         if action.what in ("cut", "kill"):
             record = {"kind": f.kind, "host": f.host, "tick": tick, "ticks": None}
             self._open[f] = record

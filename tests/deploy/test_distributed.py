@@ -19,7 +19,16 @@ import pytest
 import zenoh
 from launching import kill_run, vpm_command
 
-from comms.messages import Ack, BadMessage, Command, Observation, TickReport, decode, encode
+from comms.messages import (
+    Ack,
+    BadMessage,
+    Command,
+    GaveUp,
+    Observation,
+    TickReport,
+    decode,
+    encode,
+)
 from comms.session import free_port
 from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import load_scenario
@@ -427,7 +436,8 @@ def test_a_stopped_agent_is_detected_restarted_and_changes_nothing(launch):
 
 
 def _garbage(agent_keys: list[str], run: str) -> list[tuple[str, bytes]]:
-    """Bad payloads for every key of the run: random, truncated, oversized, wrong kind, future."""
+    """Bad payloads for every key of the run: random, truncated, oversized, wrong kind, future,
+    a host giving up on agents the run does not have."""
     rng = np.random.default_rng(0)
     good_cmd = encode(Command("ugv-0", 10**6, (1,)))
     good_obs = encode(Observation("ugv-0", 10**6, (0, 0)))  # another agent's, far in the future
@@ -454,9 +464,11 @@ def _garbage(agent_keys: list[str], run: str) -> list[tuple[str, bytes]]:
         encode(Ack(10**6)),  # "recorded" far ahead: the world must not forget its reports
     ]
     out = []
-    for key in agent_keys + [f"vpm/{run}/metrics", f"vpm/{run}/ack"]:
+    for key in agent_keys + [f"vpm/{run}/metrics", f"vpm/{run}/ack", f"vpm/{run}/gaveup"]:
         for payload in junk:
             out.append((key, payload))
+        if key.endswith("/gaveup"):  # well-formed, but for agents the run does not have
+            out.append((key, encode(GaveUp("h9", ("ugv-9", "robot"), "not this run's"))))
         if "/cmd/" in key:  # well-formed, but for a far-future tick
             out.append((key, encode(Command(key.rsplit("/", 1)[1], 10**6, (1,)))))
         if "/obs/" in key:

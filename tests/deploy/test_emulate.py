@@ -152,6 +152,35 @@ def test_faults_under_wait_leave_the_result_bit_identical(tmp_path):
     assert resumed == _agents_of(summary, "h1")
 
 
+@pytest.mark.timeout(300)
+def test_the_world_s_host_killed_whole_is_resumed_to_the_same_result(tmp_path):
+    """Every process of h0 (the world's supervisor, the world, the coordinator, an agent placed
+    there, the watcher) is SIGKILLed at tick 40. The agent hosts wait; h0 comes back as
+    `vpm run --resume DIR`, which a person would type on the world's machine, and the run equals
+    the clean in-process run, its recording whole."""
+    placement = tmp_path / "place.toml"
+    placement.write_text(
+        'h0 = ["ugv-0"]\nh1 = ["ugv-1", "ugv-2", "uav"]\nh2 = ["ugv-3", "ugv-4"]\n'
+    )
+    summary = _emulate(
+        tmp_path, "--hosts", "3", "--ticks", "120", "--rate", "25", "--placement", str(placement),
+        "--kill-host", "h0:40:10",
+    )  # fmt: skip
+    assert summary["latency_per_tick"] == _inprocess(120)
+    assert summary["deadline_misses"] == 0 and summary["resumes"] == 1
+    (fault,) = summary["faults"]
+    assert (fault["kind"], fault["host"]) == ("kill-host", "h0") and fault["tick"] >= 40
+    assert fault["ended_by"] == "the world's clock waiting for it"
+    h0 = next(h for h in summary["hosts"] if h["name"] == "h0")
+    assert h0["restarts"] == 1
+    logs = tmp_path / "emu" / "logs"
+    assert "resumed the world from its checkpoint" in (logs / "world.log").read_text()
+    assert "resumed ugv-0" in (logs / "ugv-0.log").read_text()
+    rerun = Path(sys.executable).with_name("rerun")
+    rrd = tmp_path / "emu" / "run.rrd"
+    assert subprocess.run([str(rerun), "rrd", "verify", str(rrd)], timeout=120).returncode == 0
+
+
 OBSERVER = textwrap.dedent(
     """
     import json, sys, time, zenoh
@@ -264,7 +293,7 @@ def test_a_signal_mid_run_removes_every_namespace_and_process(tmp_path, sig):
 @pytest.mark.timeout(60)
 def test_bad_emulations_fail_with_one_line(tmp_path):
     cases = {
-        ("--hosts", "3", "--kill-host", "h0:5:5"): "h0 runs the world",
+        ("--hosts", "3", "--kill-host", "h3:5:5"): "no host 'h3'",
         ("--hosts", "3", "--partition", "h7:5:5"): "no host 'h7'",
         ("--hosts", "3", "--partition", "h1:5"): "--partition 'h1:5': expected HOST:FROM:TICKS",
         ("--hosts", "0"): "--hosts",

@@ -34,13 +34,11 @@ def test_parse_faults():
 
 
 def test_check_faults():
-    check_faults([Partition("h0", 5, 5), KillHost("h1", 10, 5)], HOSTS, "h0", 100)
+    check_faults([Partition("h0", 5, 5), KillHost("h1", 10, 5), KillHost("h0", 5, 5)], HOSTS, 100)
     with pytest.raises(FaultError, match="no host 'h9'"):
-        check_faults([Partition("h9", 5, 5)], HOSTS, "h0", 100)
+        check_faults([Partition("h9", 5, 5)], HOSTS, 100)
     with pytest.raises(FaultError, match="past the run"):
-        check_faults([Partition("h1", 100, 5)], HOSTS, "h0", 100)
-    with pytest.raises(FaultError, match="runs the world"):
-        check_faults([KillHost("h0", 5, 5)], HOSTS, "h0", 100)
+        check_faults([Partition("h1", 100, 5)], HOSTS, 100)
 
 
 def test_schedule_orders_by_tick_heals_first():
