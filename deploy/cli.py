@@ -417,6 +417,11 @@ def _distributed(sc, out, endpoint, args, progress, local_agents, start_timeout_
 
 
 def _report(summary: dict, out: Path) -> None:
+    for gone in summary.get("hosts_gave_up", []):  # under --on-fault skip: the run went on
+        print(
+            f"vpm: host {gone['host']} gave up on {', '.join(gone['agents'])} at tick "
+            f"{gone['tick']}; their robots stayed from then on: {gone['reason']}"
+        )
     print(
         f"vpm: average latency {summary['avg_latency']:.4f} over {summary['ticks']} ticks "
         f"in {summary['wall_s']:.1f} s; wrote {out / 'run.rrd'} and {out / 'summary.json'}"

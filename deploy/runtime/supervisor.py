@@ -475,6 +475,7 @@ class Supervisor(ProcessGroup):
             summary["rejoined"] = world["rejoined"]
             summary["late_commands"] = world["late"]
             summary["deadline_misses_by_agent"] = world["misses"]
+            summary["hosts_gave_up"] = world.get("gave_up", [])
         except (OSError, ValueError, KeyError):
             pass
         summary["wall_s"] = round(time.time() - t0, 3)

@@ -372,11 +372,14 @@ def test_a_host_that_gives_up_stops_the_run_at_once(tmp_path):
 
 
 @pytest.mark.timeout(180)
-def test_the_world_is_told_when_a_host_on_another_machine_gives_up(tmp_path):
+@pytest.mark.parametrize("on_fault", ["wait", "skip"])
+def test_the_world_is_told_when_a_host_on_another_machine_gives_up(tmp_path, on_fault):
     """`vpm world` on h0 and `vpm host` on h1 typed by hand, under --secure: when h1's supervisor
     gives up (ugv-1's refused move), the host tells the world across the two routers (a GaveUp,
-    let through by the access control), and the world stops at once with the host's reason.
-    Before, a world on another machine saw only the agents' tokens go, and waited 120 s a tick."""
+    let through by the access control). Under `wait` the world stops at once with the host's
+    reason; under `skip` it runs on without h1's robots, and says so in its summary and its last
+    lines. Before, a world on another machine saw only the agents' tokens go, and under `wait`
+    waited 120 s a tick."""
     env = _leaper(tmp_path)
     certs = tmp_path / "certs"
     made = subprocess.run(
@@ -393,7 +396,8 @@ def test_the_world_is_told_when_a_host_on_another_machine_gives_up(tmp_path):
         world = net.popen(
             "h0",
             [*_vpm(), "world", "paper-ugv", "--listen", endpoint, "--secure", str(certs), *LEAPER]
-            + ["--out", str(tmp_path / "w"), "--no-progress"],
+            + ["--out", str(tmp_path / "w"), "--no-progress", "--on-fault", on_fault]
+            + ["--deadline", "1"],
             env=env,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -411,11 +415,22 @@ def test_the_world_is_told_when_a_host_on_another_machine_gives_up(tmp_path):
         world_out, _ = world.communicate(timeout=150)
         host_out, _ = host.communicate(timeout=60)
     assert host.returncode == 1, host_out[-3000:]
+    reason = "ugv-1, tick 5: its Command is refused: Command.moves"
+    if on_fault == "skip":
+        assert world.returncode == 0, world_out[-3000:]
+        summary = json.loads((tmp_path / "w" / "summary.json").read_text())
+        (gone,) = summary["hosts_gave_up"]
+        assert gone["host"] == "h1" and gone["agents"] == ["ugv-0", "ugv-1", "ugv-2", "uav"]
+        assert gone["tick"] >= 5 and gone["reason"].startswith(reason)
+        assert summary["complete"] and summary["deadline_misses_by_agent"]["ugv-0"] > 0
+        assert (
+            f"vpm: host h1 gave up on ugv-0, ugv-1, ugv-2, uav at tick {gone['tick']}" in world_out
+        )
+        return
     assert world.returncode == 1, world_out[-3000:]
     line = world_out.strip().splitlines()[-1]
     assert line.startswith(
-        "vpm: error: host h1 gave up on ugv-0, ugv-1, ugv-2, uav at tick 5, saying: ugv-1, tick 5: "
-        "its Command is refused: Command.moves"
+        f"vpm: error: host h1 gave up on ugv-0, ugv-1, ugv-2, uav at tick 5, saying: {reason}"
     ), line
     assert "restarting world" not in world_out  # a restart would only wait for them again
     assert time.monotonic() - started < 120  # one tick's wait would have been 120 s
