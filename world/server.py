@@ -103,8 +103,9 @@ class ServerStats:
     late: int = 0  # commands for a past tick (their agent missed its deadline)
     rejected: int = 0  # bad payloads and commands for a future tick, a duplicate or no agent
     rejoined: list[tuple[str, int]] = field(default_factory=list)  # (agent, tick) of each rejoin
-    # Under "skip", each host that gave up on its agents: {host, agents, tick, reason}.
-    gave_up: list[dict] = field(default_factory=list)
+    # Under "skip", each host that gave up on its agents: {host, agents, tick, reason}. A tuple
+    # with a class default, so that a world checkpointed before the field existed loads with ().
+    gave_up: tuple[dict, ...] = ()
 
     def for_checkpoint(self) -> ServerStats:
         """The counters a restarted world goes on from, without the wall-time samples."""
@@ -232,9 +233,8 @@ class WorldServer:
                 )
             log.warning("%s gave up on %s at tick %d: %s; their robots stay", host, agents, tick,
                         msg.reason)  # fmt: skip
-            self.stats.gave_up.append(
-                {"host": msg.host, "agents": list(msg.agents), "tick": tick, "reason": msg.reason}
-            )
+            gone = {"host": msg.host, "agents": list(msg.agents), "tick": tick, "reason": msg.reason}
+            self.stats.gave_up = (*self.stats.gave_up, gone)
 
     def _resend(self) -> None:
         """Send every report not yet acknowledged again (a coordinator came up)."""

@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
                 "late": stats.late,
                 "rejected": stats.rejected,
                 "rejoined": stats.rejoined,
-                "gave_up": stats.gave_up,
+                "gave_up": list(stats.gave_up),
                 "misses": lock.misses,
             }
         )
