@@ -141,10 +141,9 @@ def run_agent(
 
     `resume` is (tick, command) of the step a restored agent last took; `check`: pass each
     command and telemetry through `on_the_wire` first (for a plug-in's), with `max_moves` the
-    robot's moves a tick. Returns 1 if the world
-    never showed up within `world_timeout_s`, WORLD_LOST if it went away before the run's last
-    tick and stayed away for `rejoin_timeout_s`, and AGENT_OUTPUT (after logging why) if a
-    check failed.
+    robot's moves a tick. Returns 1 if the world never showed up within `world_timeout_s`,
+    WORLD_LOST if it went away before the run's last tick and stayed away for
+    `rejoin_timeout_s`, and AGENT_OUTPUT (after logging why) if a check failed.
     """
     last, answered = resume if resume is not None else (-1, None)
     started = time.monotonic()
