@@ -71,7 +71,9 @@ FLUSH_BATCH = 4
 RRD_FLUSH_S = 1.0
 # A segment is sealed (and acked) after this many ticks or seconds, whichever comes first: what a
 # crash can cost is re-recording one segment, and what the world and agents keep is about that much.
-SEGMENT_TICKS = 250
+# Under the world's ahead_max (1000), and above a paper episode's 500 ticks: a run of one segment
+# needs no `rerun rrd merge` at its end, which with 250 took 0.13-0.50 s of a 7-9 s `vpm run`.
+SEGMENT_TICKS = 600
 SEGMENT_S = 10.0
 WORLD_GONE_S = 300.0  # how long a world gone mid-run is waited for (a restart, a partition)
 TELEMETRY_WAIT_S = 0.2  # how long a report waits for the telemetry of its step

@@ -336,8 +336,9 @@ def test_kill_9_of_agents_leaves_the_result_bit_identical(launch):
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize(
     "name, ticks, rate",
-    # The coordinator's run is longer than a segment (250 ticks), so a kill may fall after a seal.
-    [("world", 120, "25"), ("coordinator", 400, "50")],
+    # The coordinator's run is longer than a segment (600 ticks or 10 s), so a kill may fall
+    # after a seal.
+    [("world", 120, "25"), ("coordinator", 1000, "100")],
 )
 def test_kill_9_of_the_world_or_the_coordinator_loses_nothing(launch, name, ticks, rate):
     """Killed at a random tick, the world is restarted from its checkpoint of the last tick on
