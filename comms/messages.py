@@ -159,7 +159,11 @@ class GaveUp:
 
     host: str  # the host's name (its certificate's under --secure; the machine's name otherwise)
     agents: tuple[str, ...]
-    reason: str
+    reason: str  # at most GAVE_UP_REASON_MAX characters
+
+
+GAVE_UP_HOST_MAX = 255
+GAVE_UP_REASON_MAX = 4096
 
 
 # --- World -> hosts (what a host needs to run its agents) ---------------------------------------
@@ -577,9 +581,9 @@ def _ack(r: dict) -> Ack:
 def _gave_up(r: dict) -> GaveUp:
     agents = tuple(_str(a, "GaveUp.agents") for a in _list(r.get("agents"), "GaveUp.agents"))
     return GaveUp(
-        _text(r.get("host"), "GaveUp.host", 255),
+        _text(r.get("host"), "GaveUp.host", GAVE_UP_HOST_MAX),
         agents,
-        _text(r.get("reason"), "GaveUp.reason", 4096),
+        _text(r.get("reason"), "GaveUp.reason", GAVE_UP_REASON_MAX),
     )
 
 

@@ -222,7 +222,7 @@ class WorldServer:
             unknown = [a for a in msg.agents if a not in self._obs_out]
             if not msg.agents or unknown:
                 self._gave_up_in.reject(
-                    key, f"GaveUp names no agent of the run: {list(msg.agents)}"
+                    key, f"GaveUp for agents not all of the run: {list(msg.agents)}"
                 )
                 continue
             host = f"host {msg.host}" if msg.host else "an agent host"
@@ -233,7 +233,12 @@ class WorldServer:
                 )
             log.warning("%s gave up on %s at tick %d: %s; their robots stay", host, agents, tick,
                         msg.reason)  # fmt: skip
-            gone = {"host": msg.host, "agents": list(msg.agents), "tick": tick, "reason": msg.reason}
+            gone = {
+                "host": msg.host,
+                "agents": list(msg.agents),
+                "tick": tick,
+                "reason": msg.reason,
+            }
             self.stats.gave_up = (*self.stats.gave_up, gone)
 
     def _resend(self) -> None:

@@ -21,7 +21,7 @@ from pathlib import Path
 import zenoh
 
 from comms.keys import Keys
-from comms.messages import GaveUp
+from comms.messages import GAVE_UP_HOST_MAX, GAVE_UP_REASON_MAX, GaveUp
 from comms.secure import Credentials, access_control
 from comms.session import (
     endpoint_address,
@@ -121,12 +121,17 @@ def run_host(
         try:
             record = supervisor.run()
         except SupervisorError as e:
-            _tell_world(
-                session, Keys(spec.run), GaveUp(params.name or _host_name(), tuple(names), str(e))
-            )
+            _tell_world(session, Keys(spec.run), gave_up(params.name, names, e))
             raise
     say(f"host: the run is over ({record['restarts']} restarts)")
     return record
+
+
+def gave_up(name: str | None, agents: Sequence[str], error: Exception) -> GaveUp:
+    """What the host tells the world: its name (this machine's without --name) and its error, cut
+    to what the world's codec takes (a longer one would be refused there, and never heard)."""
+    host = (name or socket.gethostname())[:GAVE_UP_HOST_MAX]
+    return GaveUp(host, tuple(agents), str(error)[:GAVE_UP_REASON_MAX])
 
 
 GAVE_UP_FLUSH_S = 0.5  # for the GaveUp to leave before the router closes (Zenoh puts are async)
@@ -141,11 +146,6 @@ def _tell_world(session: zenoh.Session, keys: Keys, message: GaveUp) -> None:
         sender.close()
     except zenoh.ZError as e:
         say(f"host: could not tell the world it gave up ({e})")
-
-
-def _host_name() -> str:
-    """This machine's name, for the world's message when --name was not given."""
-    return socket.gethostname()[:255]
 
 
 def _fetch(connect: str, wait_s: float, secure: Credentials | None):

@@ -601,6 +601,15 @@ def test_a_host_that_gives_up_before_the_start_stops_the_world(on_fault):
         server.close()
 
 
+def test_a_host_s_long_error_is_cut_to_what_the_world_decodes():
+    """A GaveUp the world's codec would refuse would never be heard: the host cuts it to fit."""
+    from deploy.runtime.host import gave_up
+
+    message = gave_up(None, ["ugv-0"], RuntimeError("x" * 10_000))
+    assert decode(encode(message), GaveUp) == message
+    assert message.host and message.reason == "x" * 4096
+
+
 @pytest.mark.timeout(300)
 def test_bench_transport_smoke():
     from deploy.bench.transport import bench_transport
