@@ -10,8 +10,10 @@ passed in: RRT samples are drawn here and handed to the kernels.
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass
+from fractions import Fraction
 from typing import NamedTuple
 
 import numba
@@ -56,7 +58,7 @@ class PlannerParams:
     l_max: float = 1.0
     # Beyond the paper: add a greedy rollout to every RRT's candidates (False: the paper's set).
     rollout: bool = True
-    prune: bool = True  # skip simulated teammates too far to matter (see `interaction_reach`)
+    prune: bool = True  # skip simulated teammates too far to matter (see `reach_limits`)
 
     def __post_init__(self) -> None:
         if not 1 <= self.tp <= self.tq <= MAX_TQ:
@@ -143,16 +145,40 @@ def grow_rrt(pm: PlannerMap, root: int, params: PlannerParams, rng: np.random.Ge
     return paths[distinct_candidates(parent, length, params.tq)]
 
 
-def interaction_reach(vis_range: float, tq: int) -> float:
-    """How far apart two robots' positions can be and still see a common cell within the horizon.
+def reach_limits(vis_range: float, tq: int) -> tuple[int, int]:
+    """The interaction reach of robots with vision `vis_range` over a horizon of `tq` ticks, as
+    the two integers `apart` compares with: (2 tq, the largest integer <= 2 (2 vis_range)^2).
 
-    A robot stands on cells at most tq unit moves from where it starts (RRT paths and rollouts are
-    4-connected walks, and a Euclidean distance is at most the number of unit moves), and sees
-    cells at most `vis_range` from where it stands. So two robots whose starts are more than
-    2 (vis_range + tq) apart never see a common cell in the horizon: the path one of them chooses
-    changes no cell the other could see, and so none of the other's gains.
+    A robot stands, at ticks 1..tq, on cells at most tq unit moves from where it starts (RRT paths
+    and rollouts are 4-connected walks): inside the L1 ball of radius tq around its start. It sees
+    cells at most `vis_range` (Euclidean) from where it stands. Two robots starting at a and b see
+    a common cell only if two of their standing cells are at most 2 vis_range apart, and the
+    differences of their standing cells all lie in the L1 ball of radius 2 tq around b - a. So if
+    that ball is farther than 2 vis_range from the origin, no cell is seen by both within the
+    horizon: the path one of them chooses changes none of the other's gains. See `beyond_reach`.
     """
-    return 2.0 * (vis_range + tq)
+    return 2 * int(tq), int(math.floor(2 * (2 * Fraction(vis_range)) ** 2))
+
+
+@njit(cache=True)
+def apart(dr: int, dc: int, two_tq: int) -> int:
+    """Twice the squared Euclidean distance from the offset (dr, dc) to the nearest point of the
+    L1 ball of radius two_tq around the origin (0 inside it); an integer, so compared exactly."""
+    x, y = abs(dr), abs(dc)
+    if x + y <= two_tq:
+        return 0
+    if x - y > two_tq:  # nearest to the corner (two_tq, 0)
+        return 2 * ((x - two_tq) ** 2 + y * y)
+    if y - x > two_tq:  # nearest to the corner (0, two_tq)
+        return 2 * (x * x + (y - two_tq) ** 2)
+    d = x + y - two_tq  # nearest to the side x + y = two_tq, at distance d / sqrt(2)
+    return d * d
+
+
+def beyond_reach(dr: int, dc: int, vis_range: float, tq: int) -> bool:
+    """Robots whose starts are (dr, dc) apart cannot see a common cell within the horizon."""
+    two_tq, limit = reach_limits(vis_range, tq)
+    return apart(dr, dc, two_tq) > limit
 
 
 def sample(position_belief: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -162,12 +188,14 @@ def sample(position_belief: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 @njit(cache=True)
-def _too_far(x, j, me, free_rc, reach2) -> bool:
-    """Teammate j, sampled on x[j], is beyond the interaction reach of robot `me` (reach2 is the
-    reach squared; negative: nobody is)."""
+def _too_far(x, j, me, free_rc, two_tq, limit) -> bool:
+    """Teammate j, sampled on x[j], is beyond the interaction reach of robot `me` (two_tq and
+    limit from `reach_limits`; a negative two_tq: nobody is)."""
+    if two_tq < 0 or j == me:
+        return False
     dr = free_rc[x[j], 0] - free_rc[x[me], 0]
     dc = free_rc[x[j], 1] - free_rc[x[me], 1]
-    return reach2 >= 0 and j != me and dr * dr + dc * dc > reach2
+    return apart(dr, dc, two_tq) > limit
 
 
 class Work(NamedTuple):
@@ -218,15 +246,15 @@ def _work(n_free: int, slots: int) -> Work:
 
 @njit(cache=True)
 def _simulate_one(
-    x, samples, order, me, n_nodes, edge, rollout, reach2, sight, rrt, h, l0, l0_cost, positions,
-    team, work, slot,
+    x, samples, order, me, n_nodes, edge, rollout, two_tq, limit, sight, rrt, h, l0, l0_cost,
+    positions, team, work, slot,
 ):  # fmt: skip
     """One simulation: RRTs from the sampled positions x (N,), then robot by robot in `order`
     the path that lowers the objective most given those already given. Fills `positions`
     (N, tq) and `team` (n_free,): the ticks on which robot `me`'s teammates see each cell.
-    A teammate beyond the interaction reach (`reach2`, squared) is not simulated: it stays on
-    x[j] and sees nothing. Uses row `slot` of the scratch `work` and leaves it as `Work` says.
-    Returns how many were skipped."""
+    A teammate beyond the interaction reach (`two_tq`, `limit`: see `reach_limits`) is not
+    simulated: it stays on x[j] and sees nothing. Uses row `slot` of the scratch `work` and
+    leaves it as `Work` says. Returns how many were skipped."""
     free_rc, vis_ptr, vis_idx = sight.free_rc, sight.vis_ptr, sight.vis_idx
     step_ptr, step_idx = sight.step_ptr, sight.step_idx
     grid_index = rrt.grid_index
@@ -241,7 +269,7 @@ def _simulate_one(
     walk_seen, walk_cur = work.walk_seen[slot], work.walk_cur[slot]
     skipped = 0
     for j in order:
-        if _too_far(x, j, me, free_rc, reach2):
+        if _too_far(x, j, me, free_rc, two_tq, limit):
             positions[j] = x[j]
             skipped += 1
             continue
@@ -275,7 +303,7 @@ def _simulate_one(
 
 @njit(cache=True, parallel=True)
 def _simulate_all(
-    xs, samples, orders, me, n_nodes, edge, rollout, reach2, sight, rrt, h, l0, work
+    xs, samples, orders, me, n_nodes, edge, rollout, two_tq, limit, sight, rrt, h, l0, work
 ):  # fmt: skip
     """Every simulation, in parallel, one slot of `work` each at a time: they are independent,
     each writes only its own rows and leaves its slot as it found it, so results depend neither
@@ -290,8 +318,8 @@ def _simulate_all(
     for slot in prange(slots):
         for s in range(slot, sims, slots):
             skipped[s] = _simulate_one(
-                xs[s], samples[s], orders[s], me, n_nodes, edge, rollout, reach2, sight, rrt, h,
-                l0, l0_cost, positions[s], team[s], work, slot,
+                xs[s], samples[s], orders[s], me, n_nodes, edge, rollout, two_tq, limit, sight,
+                rrt, h, l0, l0_cost, positions[s], team[s], work, slot,
             )  # fmt: skip
     return positions, team, skipped
 
@@ -310,9 +338,9 @@ def simulate(
     objective most given the paths already given. Returns every robot's path (I, N, tq) and the
     teammates' visit masks (I, n_free) for robot `me`.
 
-    With `params.prune` (beyond the paper), a teammate sampled beyond `interaction_reach` of `me`
-    is not simulated (it stays put and sees nothing): its path could change none of `me`'s gains
-    directly. The random draws are the same either way, so when nobody is that far the result is
+    With `params.prune` (beyond the paper), a teammate sampled beyond the interaction reach of
+    `me` (`reach_limits`) is not simulated (it stays put and sees nothing): its path could change
+    none of `me`'s gains directly. The random draws are the same either way, so when nobody is that far the result is
     bit-identical to simulating everyone. `simulate_pruned` also says how many were skipped."""
     positions, team, _ = simulate_pruned(pm, xs, me, horizon, params, rng, l0)
     return positions, team
@@ -331,7 +359,7 @@ def simulate_pruned(
     sims, n = xs.shape
     samples = rng.integers(0, pm.n_free, size=(sims, n, 20 * params.rrt_nodes))
     orders = np.stack([rng.permutation(n) for _ in range(sims)])
-    reach = interaction_reach(pm.table.radius, params.tq)
+    two_tq, limit = reach_limits(pm.table.radius, params.tq) if params.prune else (-1, 0)
     slots = max(1, min(sims, numba.get_num_threads()))
     try:
         return _simulate_all(
@@ -342,7 +370,8 @@ def simulate_pruned(
             params.rrt_nodes,
             params.rrt_edge,
             params.rollout and l0 is not None,
-            reach * reach if params.prune else -1.0,
+            two_tq,
+            limit,
             pm.lists,
             pm.rrt,
             horizon,

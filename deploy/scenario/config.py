@@ -260,7 +260,7 @@ class UGVConfig:
     # false is the paper's candidate set exactly.
     rollout: bool = _key(PlannerParams.rollout, _boolean)
     # Beyond the paper: a simulated teammate sampled too far to see anything this robot could
-    # see within the horizon is not simulated (agents/ugv/planner.py interaction_reach).
+    # see within the horizon is not simulated (agents/ugv/planner.py reach_limits).
     prune: bool = _key(PlannerParams.prune, _boolean)
     start: str | tuple[tuple[int, int], ...] = _key("random", _ugv_start)
 

@@ -18,7 +18,7 @@ from agents.ugv.planner import (
     Work,
     _simulate_one,
     _work,
-    interaction_reach,
+    beyond_reach,
     new_work,
     plan_round,
     sample,
@@ -60,7 +60,7 @@ def test_simulate_is_its_simulations_one_by_one(pm, seed, rollout):
         one_positions = np.empty((n, params.tq), dtype=np.int64)
         one_team = np.zeros(pm.n_free, dtype=np.uint64)
         _simulate_one(
-            xs[s], samples[s], orders[s], me, params.rrt_nodes, params.rrt_edge, rollout, -1.0,
+            xs[s], samples[s], orders[s], me, params.rrt_nodes, params.rrt_edge, rollout, -1, 0,
             pm.lists, pm.rrt, h, l0, l0_cost, one_positions, one_team, work, 0,
         )  # fmt: skip
         np.testing.assert_array_equal(positions[s], one_positions)
@@ -208,7 +208,8 @@ def test_alone_the_round_ignores_the_teammates_beliefs(pm):
 
 @pytest.fixture(scope="module")
 def wide():
-    """A 60x60 map: wide enough, at range 3 and tq 6 (reach 18), for teammates to be out of reach."""
+    """A 60x60 map: wide enough, at range 3 and tq 6 (reach 18 along an axis), for teammates to be
+    out of reach."""
     occ = random_map(60, 60, 8, (3, 6), np.random.default_rng(4))
     return PlannerMap(VisibilityTable.build(occ, 3), 4.0)
 
@@ -220,6 +221,53 @@ def _round(pm, belief, l0, prune, me=0, **kw):
 
 def _distance(pm, a, b):
     return float(np.hypot(*(pm.free_rc[a] - pm.free_rc[b])))
+
+
+def _far(pm, a, b, tq):
+    return beyond_reach(*(pm.free_rc[b] - pm.free_rc[a]), pm.table.radius, tq)
+
+
+def _diamond(tq):
+    return [(i, j) for i in range(-tq, tq + 1) for j in range(-tq, tq + 1) if abs(i) + abs(j) <= tq]
+
+
+def _could_see(pm, c, a, tq):
+    """Cell c is within vision of some cell at most tq unit moves from a (obstacles ignored)."""
+    dr, dc = pm.free_rc[c] - pm.free_rc[a]
+    r2 = pm.table.radius**2
+    return any((dr - i) ** 2 + (dc - j) ** 2 <= r2 for i, j in _diamond(tq))
+
+
+def _common_cell(dr, dc, r, tq):
+    """Robots starting (dr, dc) apart, each walking at most tq unit moves on an open plane, could
+    both see one cell (the brute-force oracle of `beyond_reach`)."""
+    disk = [(i, j) for i, j in _diamond(2 * int(r)) if i * i + j * j <= r * r]
+    seen = {(i + a, j + b) for i, j in _diamond(tq) for a, b in disk}
+    return any((dr + i + a, dc + j + b) in seen for i, j in _diamond(tq) for a, b in disk)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    dr=st.integers(-20, 20),
+    dc=st.integers(-20, 20),
+    r=st.sampled_from([0.0, 1.0, 1.5, 2.0, 2.5, 3.0]),
+    tq=st.integers(0, 5),
+)
+def test_robots_beyond_the_reach_cannot_see_a_common_cell(dr, dc, r, tq):
+    if beyond_reach(dr, dc, r, tq):
+        assert not _common_cell(dr, dc, r, tq)
+    # It skips at least what a disk of radius 2 (r + tq) around the robot did before.
+    if dr * dr + dc * dc > (2 * (r + tq)) ** 2:
+        assert beyond_reach(dr, dc, r, tq)
+
+
+@pytest.mark.parametrize("r,tq", [(1.0, 2), (3.0, 4), (10.0, 30)])
+def test_the_reach_is_tight_along_an_axis(r, tq):
+    """Walking straight at each other, the two robots see the middle cell at 2 (r + tq) apart."""
+    edge = int(2 * (r + tq))
+    for dr, dc in [(edge, 0), (0, -edge)]:
+        assert not beyond_reach(dr, dc, r, tq)
+        assert beyond_reach(dr + (dr > 0), dc - (dc < 0), r, tq)
 
 
 def test_pruning_changes_nothing_when_every_teammate_is_within_reach(wide):
@@ -243,8 +291,7 @@ def test_a_teammate_out_of_reach_changes_none_of_the_robots_choices(wide):
     rng = np.random.default_rng(5)
     l0 = rng.random(wide.n_free)
     me = int(wide.row((8, 8)))
-    reach = interaction_reach(wide.table.radius, 6)
-    far = [r for r in range(wide.n_free) if _distance(wide, r, me) > reach]
+    far = [r for r in range(wide.n_free) if _far(wide, me, r, 6)]
     for seed in range(3):
         belief = np.random.default_rng(seed).choice(far, size=(2, 4))
         belief[0] = me
@@ -257,7 +304,7 @@ def test_a_teammate_out_of_reach_changes_none_of_the_robots_choices(wide):
         # Its simulated sightings fall beyond anything the robot could see: only there does the
         # expected latency differ.
         differs = np.flatnonzero(pruned.expected_latency != full.expected_latency)
-        assert all(_distance(wide, c, me) > 6 + wide.table.radius for c in differs)
+        assert differs.size and not any(_could_see(wide, c, me, 6) for c in differs)
 
 
 @settings(max_examples=15, deadline=None)
@@ -268,20 +315,19 @@ def test_skipped_teammates_are_those_sampled_beyond_the_reach_and_see_nothing_ne
     l0 = rng.random(wide.n_free)
     xs = rng.integers(0, wide.n_free, size=(params.simulations, n))
     h = Horizon.build(l0, params.tq, params.rate, params.l_max)
-    reach = interaction_reach(wide.table.radius, params.tq)
     state = rng.bit_generator.state
     _, _, skipped = simulate_pruned(wide, xs, 0, h, params, rng, l0)
     rng.bit_generator.state = state
     unpruned = PlannerParams(**{**params.__dict__, "prune": False})
     positions, _ = simulate(wide, xs, 0, h, unpruned, rng, l0)
     for s in range(params.simulations):
-        far = [j for j in range(1, n) if _distance(wide, xs[s, j], xs[s, 0]) > reach]
+        far = [j for j in range(1, n) if _far(wide, xs[s, 0], xs[s, j], params.tq)]
         assert skipped[s] == len(far)
         # The bound holds for the paths really simulated: what a far teammate sees lies beyond
         # every cell the robot could see in the horizon.
         for j in far:
             for c in reference_visits(positions[s, j], wide.sight):
-                assert _distance(wide, c, xs[s, 0]) > params.tq + wide.table.radius
+                assert not _could_see(wide, c, xs[s, 0], params.tq)
 
 
 class _ScriptedRng:
