@@ -188,14 +188,41 @@ def sample(position_belief: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 @njit(cache=True)
-def _too_far(x, j, me, free_rc, two_tq, limit) -> bool:
-    """Teammate j, sampled on x[j], is beyond the interaction reach of robot `me` (two_tq and
-    limit from `reach_limits`; a negative two_tq: nobody is)."""
-    if two_tq < 0 or j == me:
-        return False
-    dr = free_rc[x[j], 0] - free_rc[x[me], 0]
-    dc = free_rc[x[j], 1] - free_rc[x[me], 1]
-    return apart(dr, dc, two_tq) > limit
+def _simulated(xs, me, free_rc, two_tq, limit) -> np.ndarray:
+    """(S, N): robot j is simulated in simulation s, sampled on xs[s, j]: robot `me` always, a
+    teammate unless it is beyond the interaction reach of `me` (two_tq and limit from
+    `reach_limits`; a negative two_tq: nobody is)."""
+    sims, n = xs.shape
+    kept = np.ones((sims, n), dtype=np.bool_)
+    if two_tq < 0:
+        return kept
+    for s in range(sims):
+        for j in range(n):
+            dr = free_rc[xs[s, j], 0] - free_rc[xs[s, me], 0]
+            dc = free_rc[xs[s, j], 1] - free_rc[xs[s, me], 1]
+            kept[s, j] = j == me or apart(dr, dc, two_tq) <= limit
+    return kept
+
+
+def simulation_samples(
+    pm: PlannerMap, xs: np.ndarray, me: int, params: PlannerParams, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The RRT samples of the robots simulated in each simulation, drawn for them alone: a
+    teammate beyond the interaction reach (with `params.prune`) is not simulated, and at 40 UGVs
+    that is 84% of them, whose 10 x 40 x 1000 samples a round were drawn for nothing (6-14% of a
+    round). Returns (rows (R, 20 rrt_nodes), row (S, N)): robot j's samples in simulation s are
+    rows[row[s, j]], and row[s, j] is -1 for a teammate not simulated.
+
+    The rows come, in (s, j) order, from a generator seeded by one draw of `rng`, so `rng` moves
+    on by that one draw however many robots are simulated: what the round draws after the
+    simulations (the robot's own RRT) does not depend on the pruning."""
+    two_tq, limit = reach_limits(pm.table.radius, params.tq) if params.prune else (-1, 0)
+    kept = _simulated(xs, me, pm.free_rc, two_tq, limit)
+    row = np.full(kept.shape, -1, dtype=np.int64)
+    row[kept] = np.arange(int(kept.sum()))
+    own = np.random.default_rng(int(rng.integers(2**63)))
+    rows = own.integers(0, pm.n_free, size=(int(kept.sum()), 20 * params.rrt_nodes))
+    return rows, row
 
 
 class Work(NamedTuple):
@@ -246,15 +273,16 @@ def _work(n_free: int, slots: int) -> Work:
 
 @njit(cache=True)
 def _simulate_one(
-    x, samples, order, me, n_nodes, edge, rollout, two_tq, limit, sight, rrt, h, l0, l0_cost,
-    positions, team, work, slot,
+    x, rows, row, order, me, n_nodes, edge, rollout, sight, rrt, h, l0, l0_cost, positions, team,
+    work, slot,
 ):  # fmt: skip
     """One simulation: RRTs from the sampled positions x (N,), then robot by robot in `order`
     the path that lowers the objective most given those already given. Fills `positions`
     (N, tq) and `team` (n_free,): the ticks on which robot `me`'s teammates see each cell.
-    A teammate beyond the interaction reach (`two_tq`, `limit`: see `reach_limits`) is not
-    simulated: it stays on x[j] and sees nothing. Uses row `slot` of the scratch `work` and
-    leaves it as `Work` says. Returns how many were skipped."""
+    Robot j's RRT samples are rows[row[j]]; a teammate with none (row[j] < 0: beyond the
+    interaction reach, see `simulation_samples`) is not simulated: it stays on x[j] and sees
+    nothing. Uses row `slot` of the scratch `work` and leaves it as `Work` says. Returns how many
+    were skipped."""
     free_rc, vis_ptr, vis_idx = sight.free_rc, sight.vis_ptr, sight.vis_idx
     step_ptr, step_idx = sight.step_ptr, sight.step_idx
     grid_index = rrt.grid_index
@@ -269,12 +297,12 @@ def _simulate_one(
     walk_seen, walk_cur = work.walk_seen[slot], work.walk_cur[slot]
     skipped = 0
     for j in order:
-        if _too_far(x, j, me, free_rc, two_tq, limit):
+        if row[j] < 0:
             positions[j] = x[j]
             skipped += 1
             continue
         nodes, parent = build_rrt(
-            x[j], samples[j], n_nodes, edge, free_rc, grid_index, rrt.edge_masks, rrt.offset_k,
+            x[j], rows[row[j]], n_nodes, edge, free_rc, grid_index, rrt.edge_masks, rrt.offset_k,
             rrt.reach,
         )  # fmt: skip
         if rollout:
@@ -303,7 +331,7 @@ def _simulate_one(
 
 @njit(cache=True, parallel=True)
 def _simulate_all(
-    xs, samples, orders, me, n_nodes, edge, rollout, two_tq, limit, sight, rrt, h, l0, work
+    xs, rows, row, orders, me, n_nodes, edge, rollout, sight, rrt, h, l0, work
 ):  # fmt: skip
     """Every simulation, in parallel, one slot of `work` each at a time: they are independent,
     each writes only its own rows and leaves its slot as it found it, so results depend neither
@@ -318,8 +346,8 @@ def _simulate_all(
     for slot in prange(slots):
         for s in range(slot, sims, slots):
             skipped[s] = _simulate_one(
-                xs[s], samples[s], orders[s], me, n_nodes, edge, rollout, two_tq, limit, sight,
-                rrt, h, l0, l0_cost, positions[s], team[s], work, slot,
+                xs[s], rows, row[s], orders[s], me, n_nodes, edge, rollout, sight, rrt, h, l0,
+                l0_cost, positions[s], team[s], work, slot,
             )  # fmt: skip
     return positions, team, skipped
 
@@ -357,21 +385,19 @@ def simulate_pruned(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`simulate`, plus the number of teammates skipped in each simulation (I,)."""
     sims, n = xs.shape
-    samples = rng.integers(0, pm.n_free, size=(sims, n, 20 * params.rrt_nodes))
+    rows, row = simulation_samples(pm, xs, me, params, rng)
     orders = np.stack([rng.permutation(n) for _ in range(sims)])
-    two_tq, limit = reach_limits(pm.table.radius, params.tq) if params.prune else (-1, 0)
     slots = max(1, min(sims, numba.get_num_threads()))
     try:
         return _simulate_all(
             xs,
-            samples,
+            rows,
+            row,
             orders,
             me,
             params.rrt_nodes,
             params.rrt_edge,
             params.rollout and l0 is not None,
-            two_tq,
-            limit,
             pm.lists,
             pm.rrt,
             horizon,

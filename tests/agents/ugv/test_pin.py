@@ -1,7 +1,9 @@
 """A short paper-ugv run, pinned to the bit: refactors of the planner must not change a result.
 
 The digest is sha256 of the float64 bytes of `latency_per_tick`, taken before the reshaping of
-issue 16. A change meant to alter behaviour updates it, and says so in its commit.
+issue 16, and again when the simulations' RRT samples came to be drawn for the simulated robots
+alone (agents/ugv/planner.py simulation_samples), which changed the random numbers of every VPM
+round. A change meant to alter behaviour updates it, and says so in its commit.
 """
 
 from __future__ import annotations
@@ -15,8 +17,8 @@ from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import load_scenario
 
 PINNED = [  # (overrides on top of ticks=60, digest)
-    ((), "1db4b2ce67d62efddfce59f00e27e44c177ad170c3ebc8474b1edfc4785c1ffa"),
-    (("ugv.rollout=false",), "0eda977891a99f1a4b7698f93ef614b72c2068873d6ba89db0026fb1b9055eae"),
+    ((), "74f0790feb722a37a26966bc9296b000cf0ed237cb5424e6537059d16bf9eb23"),
+    (("ugv.rollout=false",), "b7f152ede39e661ddfef78300dfcd8f12b672a1a21c774d6832c73d8bc3c3655"),
     (('ugv.planner="vpm-o"',), "4fb27dd98fad022c7728ed588e17cd9be088eea3c71989c2c792e2ddfb0b0347"),
 ]
 

@@ -24,6 +24,7 @@ from agents.ugv.planner import (
     sample,
     simulate,
     simulate_pruned,
+    simulation_samples,
     update_latency,
     update_position,
 )
@@ -52,7 +53,7 @@ def test_simulate_is_its_simulations_one_by_one(pm, seed, rollout):
     positions, team = simulate(pm, xs, me, h, params, rng, l0)
 
     rng.bit_generator.state = state  # the same draws as simulate's
-    samples = rng.integers(0, pm.n_free, size=(sims, n, 20 * params.rrt_nodes))
+    rows, row = simulation_samples(pm, xs, me, params, rng)
     orders = np.stack([rng.permutation(n) for _ in range(sims)])
     l0_cost = h.prefix[h.tq]
     work = new_work(pm.n_free, 1)  # one slot, for every simulation in turn
@@ -60,7 +61,7 @@ def test_simulate_is_its_simulations_one_by_one(pm, seed, rollout):
         one_positions = np.empty((n, params.tq), dtype=np.int64)
         one_team = np.zeros(pm.n_free, dtype=np.uint64)
         _simulate_one(
-            xs[s], samples[s], orders[s], me, params.rrt_nodes, params.rrt_edge, rollout, -1, 0,
+            xs[s], rows, row[s], orders[s], me, params.rrt_nodes, params.rrt_edge, rollout,
             pm.lists, pm.rrt, h, l0, l0_cost, one_positions, one_team, work, 0,
         )  # fmt: skip
         np.testing.assert_array_equal(positions[s], one_positions)
@@ -388,8 +389,13 @@ def test_reference_round_chooses_the_path_plan_round_chooses(tiny, seed, n, me):
     rec = _RecordingRng(np.random.default_rng(seed))
     got = plan_round(pm, me, belief, l0, params, rec)
     sims = params.simulations
-    xs_idx, samples, orders = rec.draws[:sims], rec.draws[sims], rec.draws[sims + 1 : 2 * sims + 1]
+    xs_idx, seed, orders = rec.draws[:sims], rec.draws[sims], rec.draws[sims + 1 : 2 * sims + 1]
     final = rec.draws[-1]  # (update_position's draw comes between)
+    assert got.skipped == 0  # so every robot's RRT samples were drawn, in (simulation, robot) order
+    size = (sims * n, 20 * params.rrt_nodes)
+    samples = (
+        np.random.default_rng(int(seed)).integers(0, pm.n_free, size=size).reshape(sims, n, -1)
+    )
     script = _ScriptedRng(xs_idx, samples, orders, final)
     tree = reference._rrt
 
