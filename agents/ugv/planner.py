@@ -209,8 +209,8 @@ def simulation_samples(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The RRT samples of the robots simulated in each simulation, drawn for them alone: a
     teammate beyond the interaction reach (with `params.prune`) is not simulated, and at 40 UGVs
-    that is 84% of them, whose 10 x 40 x 1000 samples a round were drawn for nothing (6-14% of a
-    round). Returns (rows (R, 20 rrt_nodes), row (S, N)): robot j's samples in simulation s are
+    that is 84% of them, whose 10 x 40 x 1000 samples a round were drawn for nothing (1.3 ms of a
+    27 ms round). Returns (rows (R, 20 rrt_nodes), row (S, N)): robot j's samples in simulation s are
     rows[row[s, j]], and row[s, j] is -1 for a teammate not simulated.
 
     The rows come, in (s, j) order, from a generator seeded by one draw of `rng`, so `rng` moves
