@@ -118,10 +118,23 @@ def run_host(
             ),
             spec.instance,
         )
+        told: list[Sender | None] = []
+
+        def tell(error: SupervisorError) -> None:
+            if not told:  # once: by the supervisor before it stops the agents, or from here
+                told.append(
+                    _tell_world(session, Keys(spec.run), gave_up(params.name, names, error))
+                )
+
+        supervisor.on_give_up = tell
         try:
             record = supervisor.run()
         except SupervisorError as e:
-            _tell_world(session, Keys(spec.run), gave_up(params.name, names, e))
+            tell(e)
+            time.sleep(GAVE_UP_FLUSH_S)  # for the GaveUp to leave before the router closes
+            for sender in told:
+                if sender is not None:
+                    sender.close()
             raise
     say(f"host: the run is over ({record['restarts']} restarts)")
     return record
@@ -137,15 +150,18 @@ def gave_up(name: str | None, agents: Sequence[str], error: Exception) -> GaveUp
 GAVE_UP_FLUSH_S = 0.5  # for the GaveUp to leave before the router closes (Zenoh puts are async)
 
 
-def _tell_world(session: zenoh.Session, keys: Keys, message: GaveUp) -> None:
-    """Tell the world this host has given up on its agents; a world out of reach is not told."""
+def _tell_world(session: zenoh.Session, keys: Keys, message: GaveUp) -> Sender | None:
+    """Tell the world this host has given up on its agents (a world out of reach is not told);
+    returns the sender, to close once the put has had GAVE_UP_FLUSH_S to leave. It is put before
+    the agents are stopped: stopped first, their tokens went first, and a world under `skip`,
+    no longer waiting for them, could run to its end before it heard why."""
     try:
         sender = Sender(session, keys.gave_up)
         sender.send(message)
-        time.sleep(GAVE_UP_FLUSH_S)
-        sender.close()
+        return sender
     except zenoh.ZError as e:
         say(f"host: could not tell the world it gave up ({e})")
+        return None
 
 
 def _fetch(connect: str, wait_s: float, secure: Credentials | None):

@@ -31,7 +31,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -140,6 +140,10 @@ class ProcessGroup:
         self.resumes = 0  # how many times the run was resumed (vpm run --resume)
         self.zygote: Zygote | None = None
         self._zygote_failed = False
+        # Called with the error when the run is given up, before any child is stopped: an agent
+        # host tells the world then, while its agents' tokens are still there (stopped first, a
+        # world under `skip` could run to its end before it heard why they went).
+        self.on_give_up: Callable[[SupervisorError], None] | None = None
 
     def numba_threads(self) -> int:
         """Threads for each child's numba `prange` loops: the host's cores shared among the
@@ -258,6 +262,10 @@ class ProcessGroup:
             signal.signal(signal.SIGTERM, _interrupt)
         try:
             body()
+        except SupervisorError as e:
+            if self.on_give_up is not None:
+                self.on_give_up(e)
+            raise
         finally:
             self._stop_all()
             if self.zygote is not None:
