@@ -20,6 +20,12 @@ from world.sim import World
 from world.visibility import line_of_sight
 
 
+def moves_a_tick(aerial: bool, ugv_speed: int) -> int:
+    """How many unit moves a robot makes a tick: a UGV `ugv_speed`, the UAV one. A command with
+    more is dropped whole (and a plug-in's is refused before it is sent, agents.process)."""
+    return 1 if aerial else ugv_speed
+
+
 @dataclass(frozen=True)
 class Member:
     name: str
@@ -93,8 +99,8 @@ class Lockstep:
         return cmd
 
     def move_limit(self, name: str) -> int:
-        """How many unit moves agent `name`'s robot makes a tick: the UGVs' speed, the UAV's 1."""
-        return 1 if name == self.uav_name else self.world.params.ugv_speed
+        """How many unit moves agent `name`'s robot makes a tick (`moves_a_tick`)."""
+        return moves_a_tick(name == self.uav_name, self.world.params.ugv_speed)
 
     def _outbox(self, member: Member, cmd: Command | None) -> list[Envelope]:
         if cmd is None:

@@ -23,6 +23,7 @@ from deploy.runtime.child import (
     start_child,
 )
 from deploy.scenario.team import Team, build_team, is_plugin_agent, make_agent
+from world.lockstep import moves_a_tick
 
 log = logging.getLogger(__name__)
 # After the run, how long telemetry is kept for a coordinator that has not recorded it all yet
@@ -58,7 +59,7 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
         log.info("up: %s on %s", args.name, args.endpoint)
         try:
             check = is_plugin_agent(sc, args.name)  # the built-in agents' output is known to pass
-            moves = 1 if args.name == UAV_NAME else sc.ugv.speed  # as world.lockstep allows
+            moves = moves_a_tick(args.name == UAV_NAME, sc.ugv.speed)
             rc = run_agent(
                 agent, link, sc.ticks, store=store, resume=resume, check=check, max_moves=moves
             )

@@ -322,7 +322,7 @@ class Emulation:
                 self.faults.finish(self.last_tick)
                 if rc != 0:
                     # A host that gave up told the world, and exits just after: its reason first.
-                    self._settle_hosts()
+                    self._wait_hosts(HOST_SETTLE_S)
                     self._check_hosts()
                     raise EmulationError(
                         f"the world on {WORLD_HOST} failed (exit code {rc}; logs: "
@@ -345,16 +345,10 @@ class Emulation:
                     + f" (host log: {host.log})"
                 )
 
-    def _settle_hosts(self) -> None:
-        """Give the agent hosts up to HOST_SETTLE_S to exit (after the world stopped)."""
-        deadline = time.monotonic() + HOST_SETTLE_S
-        running = [h.proc for h in self.hosts.values() if h.proc is not None and not h.killed]
-        while any(p.poll() is None for p in running) and time.monotonic() < deadline:
-            time.sleep(0.05)
-
-    def _wait_hosts(self) -> dict[str, int | None]:
-        """Each agent host's exit code once it has seen the end (None: still running, stopped)."""
-        deadline = time.monotonic() + HOST_EXIT_S
+    def _wait_hosts(self, timeout_s: float = HOST_EXIT_S) -> dict[str, int | None]:
+        """Each agent host's exit code once it has seen the end, within `timeout_s` (None: still
+        running, stopped)."""
+        deadline = time.monotonic() + timeout_s
         codes: dict[str, int | None] = {}
         for host in self.hosts.values():
             if host.proc is None:
