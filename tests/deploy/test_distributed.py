@@ -567,8 +567,7 @@ def test_a_host_that_gives_up_before_the_start_stops_the_world(on_fault):
     agents stops a world still waiting for them, whatever the fault policy (the run could not
     start without them), instead of waiting out its start timeout."""
     from comms.keys import Keys
-    from comms.messages import GaveUp
-    from comms.session import free_port, loopback_endpoint, open_client, open_router
+    from comms.session import loopback_endpoint, open_client, open_router
     from comms.transport import Sender
     from deploy.scenario.team import build_team, make_lockstep
     from world.server import ServerError, ServerParams, WorldServer
