@@ -225,7 +225,6 @@ def _pack_array(a: np.ndarray) -> dict:
     return packed
 
 
-_PLAIN = (int, float, str, bool, bytes, type(None))
 _FIELD_NAMES: dict[type, tuple[str, ...]] = {}  # per message class, its fields in order
 
 
@@ -236,31 +235,46 @@ def _field_names(cls: type) -> tuple[str, ...]:
     return names
 
 
-def _to_plain(obj: Any, shared: dict[int, Any] | None = None) -> Any:
-    if type(obj) in _PLAIN:  # the common case first: this runs for every field of every message
-        return obj
-    if isinstance(obj, tuple | list):  # leaves inline: a beacon's `known` is N tuples of ints
-        return [v if type(v) in _PLAIN else _to_plain(v, shared) for v in obj]
+def _plain(obj: Any, shared: dict[int, Any] | None) -> Any:
+    """What msgpack packs in place of `obj`, which it cannot pack itself: a message as a map of
+    its kind and fields, an array as {"__nd__": ...}, a numpy scalar as its Python number.
+    msgpack walks everything else (tuples and lists as arrays, and the values this returns) in
+    C; walking the whole tree in Python first, as this codec did, was three times slower for a
+    40-UGV team's commands, whose beacons carry 40 known positions each."""
     if isinstance(obj, np.ndarray):
         return {"__nd__": _pack_array(obj)}
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         if shared is not None and type(obj) is Envelope:
             plain = shared.get(id(obj))
-            if plain is not None:
-                return plain
+            if plain is None:  # its body's arrays too: they are what is worth converting once
+                plain = shared[id(obj)] = _message_deep(obj)
+            return plain
         plain = {"__kind__": type(obj).__name__}
         for name in _field_names(type(obj)):
-            plain[name] = _to_plain(getattr(obj, name), shared)
-        if shared is not None and type(obj) is Envelope:
-            shared[id(obj)] = plain
+            plain[name] = getattr(obj, name)
         return plain
-    if isinstance(obj, dict):
-        return {str(k): _to_plain(v, shared) for k, v in obj.items()}
     if isinstance(obj, np.integer):
         return int(obj)
-    if isinstance(obj, np.floating):
+    if isinstance(obj, np.floating):  # (np.float64 is a float, which msgpack packs itself)
         return float(obj)
+    raise TypeError(f"can not serialize {type(obj).__name__!r} object")
+
+
+def _message_deep(obj: Any) -> Any:
+    """A message with the messages and arrays in its fields converted too, at any depth (what is
+    left, msgpack walks)."""
+    if isinstance(obj, np.ndarray):
+        return {"__nd__": _pack_array(obj)}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        plain = {"__kind__": type(obj).__name__}
+        for name in _field_names(type(obj)):
+            plain[name] = _message_deep(getattr(obj, name))
+        return plain
     return obj
+
+
+def _alone(obj: Any) -> Any:
+    return _plain(obj, None)
 
 
 def encode(message: Any, shared: dict[int, Any] | None = None) -> bytes:
@@ -270,7 +284,8 @@ def encode(message: Any, shared: dict[int, Any] | None = None) -> bytes:
     observations of one tick: a beacon heard by ten robots is in ten inboxes) convert each one
     once: the caller passes the same dict to each encode and keeps the envelopes alive meanwhile
     (it is keyed by object id)."""
-    return msgpack.packb({"v": SCHEMA_VERSION, "m": _to_plain(message, shared)}, use_bin_type=True)
+    default = _alone if shared is None else (lambda obj: _plain(obj, shared))
+    return msgpack.packb({"v": SCHEMA_VERSION, "m": message}, use_bin_type=True, default=default)
 
 
 def decode(payload: bytes, expect: type | None = None, max_bytes: int = DEFAULT_MAX_BYTES) -> Any:

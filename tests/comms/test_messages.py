@@ -270,3 +270,77 @@ def test_beacon_known_one_pass_agrees_with_the_checks_item_by_item(known):
         assert str(refused.value) == str(expected)
     else:
         assert decode(payload).known == expected
+
+
+def _reference_plain(obj):
+    """The conversion `encode` made before it let msgpack walk the tree: everything turned into
+    plain values in Python, depth first (its bytes are the reference)."""
+    if type(obj) in (int, float, str, bool, bytes, type(None)):
+        return obj
+    if isinstance(obj, tuple | list):
+        return [_reference_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        from comms.messages import _pack_array
+
+        return {"__nd__": _pack_array(obj)}
+    if hasattr(obj, "__dataclass_fields__") and not isinstance(obj, type):
+        plain = {"__kind__": type(obj).__name__}
+        for name in obj.__dataclass_fields__:
+            plain[name] = _reference_plain(getattr(obj, name))
+        return plain
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    return obj  # msgpack refuses it
+
+
+def _reference_encode(message) -> bytes:
+    return msgpack.packb({"v": 1, "m": _reference_plain(message)}, use_bin_type=True)
+
+
+_INT_TYPES = (int, np.int64, np.int32, np.uint8, np.int16, np.uint64, np.bool_)
+_FLOAT_TYPES = (float, np.float64, np.float32)
+
+
+@st.composite
+def _as_an_agent_might_write_it(draw, value=None):
+    """An example message, or `value` inside one, with its ints and floats as numpy scalars of
+    any width, its tuples as lists, and now and then what msgpack cannot carry (np.bool_, a set)."""
+    if value is None:
+        value = draw(st.sampled_from(examples()))
+    if isinstance(value, int):
+        kind = draw(st.sampled_from(_INT_TYPES))
+        return kind(value) if 0 <= value < 256 or kind in (int, np.int64) else value
+    if isinstance(value, float):
+        return draw(st.sampled_from(_FLOAT_TYPES))(value)
+    if isinstance(value, tuple):
+        items = [draw(_as_an_agent_might_write_it(v)) for v in value]
+        container = draw(st.sampled_from([tuple, list, tuple, list, set]))
+        try:
+            return container(items)
+        except TypeError:  # a set of what cannot be hashed
+            return items
+    if hasattr(value, "__dataclass_fields__"):
+        fields = {
+            f: draw(_as_an_agent_might_write_it(getattr(value, f)))
+            for f in value.__dataclass_fields__
+        }
+        return type(value)(**fields)
+    return value
+
+
+@settings(max_examples=300, deadline=None)
+@given(_as_an_agent_might_write_it())
+def test_encode_gives_the_bytes_of_converting_everything_first(message):
+    """msgpack walks the tuples and calls back only for messages, arrays and numpy scalars; the
+    bytes are those of converting the whole tree in Python first, and what cannot be encoded
+    raises the same exception."""
+    try:
+        expected = _reference_encode(message)
+    except (TypeError, ValueError, OverflowError) as e:
+        with pytest.raises(type(e)):
+            encode(message)
+    else:
+        assert encode(message) == expected
+        assert encode(message, {}) == expected
