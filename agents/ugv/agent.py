@@ -243,6 +243,11 @@ class VPMAgent:
             DELTAS,
         )
 
+    def plans(self, tick: int) -> bool:
+        """Whether the step of `tick` starts a planning round (what is worth a thread of its
+        own, deploy.runtime.local.Stepper)."""
+        return tick % self.params.planner_params.tp == 0
+
     def step(self, obs: Observation) -> Command:
         t = obs.tick
         self._tick = t
@@ -259,7 +264,7 @@ class VPMAgent:
         if self._targets and me == self._aimed == self._targets[0]:
             self._targets.popleft()
         tp = self.params.planner_params.tp
-        if t % tp == 0:
+        if self.plans(t):
             self._plan_round(me)
         move = self._move_toward_target(me)
         outbox = [Envelope(self.name, t, self._beacon(obs.position, t))]

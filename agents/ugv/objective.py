@@ -42,7 +42,7 @@ _STEPS = ((-1, 0), (1, 0), (0, 1), (0, -1))
 _BLOCK = 1024  # cells horizon_tables fills at a time (8 KB of each row)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def horizon_tables(l0: np.ndarray, tq: int, rate: float, l_max: float) -> np.ndarray:
     """prefix[k, c]: cell c's summed latency over ticks 1..k if unseen, from l0[c], tick by tick
     as latency grows. Cells are independent: the same for any number of threads.
@@ -65,7 +65,7 @@ def horizon_tables(l0: np.ndarray, tq: int, rate: float, l_max: float) -> np.nda
     return prefix
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def saturation(rate: float, l_max: float) -> int:
     """Ticks of growth from 0 that stay at or below l_max."""
     return 1 << 30 if rate <= 0.0 else int(np.floor(l_max / rate))
@@ -114,14 +114,14 @@ class SightArrays(NamedTuple):
         )
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _grown_sum(k: int, rate: float, l_max: float, sat: int) -> float:
     """Summed latency over k ticks after a sighting: rate, 2 rate, ... capped at l_max."""
     m = min(k, sat)
     return rate * m * (m + 1) / 2.0 + (k - m) * l_max
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _after_first_sighting(
     mask: np.uint64, k: int, tq: int, rate: float, l_max: float, sat: int
 ) -> float:
@@ -139,13 +139,13 @@ def _after_first_sighting(
     return cost
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def first_unseen(mask: np.uint64, tq: int) -> int:
     """Ticks before the first sighting (tq if never seen)."""
     return tq if mask == 0 else min(np.int64(trailing_zeros(mask)), tq)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cell_cost(
     mask: np.uint64, c: int, prefix: np.ndarray, tq: int, rate: float, l_max: float, sat: int
 ) -> float:
@@ -154,7 +154,7 @@ def cell_cost(
     return prefix[run, c] + _after_first_sighting(mask, run, tq, rate, l_max, sat)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cell_gain(base, bits, cost, c, prefix, tq, rate, l_max, sat) -> float:
     """What seeing cell c on the ticks `bits` takes off its cost `cost` = cell_cost(base, c)."""
     merged = base | bits
@@ -164,7 +164,7 @@ def cell_gain(base, bits, cost, c, prefix, tq, rate, l_max, sat) -> float:
     return cost - prefix[r0, c] - _after_first_sighting(merged, r0, tq, rate, l_max, sat)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def base_costs(base: np.ndarray, h: Horizon) -> np.ndarray:
     """cell_cost of every cell seen on the ticks `base` (n_free,) over the horizon `h`."""
     out = np.empty(base.shape[0])
@@ -173,7 +173,7 @@ def base_costs(base: np.ndarray, h: Horizon) -> np.ndarray:
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def base_costs_all(bases: np.ndarray, h: Horizon) -> np.ndarray:
     """base_costs of every row of `bases` (S, n_free), the cells shared out among threads (each
     cost is computed alone, so the result does not depend on their number)."""
@@ -185,7 +185,7 @@ def base_costs_all(bases: np.ndarray, h: Horizon) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def latency_after(mask: np.uint64, l0: float, ticks: int, rate: float, l_max: float) -> float:
     """A cell's latency after `ticks` ticks, seen on the ticks set in `mask` (closed form)."""
     low = mask & ((np.uint64(1) << np.uint64(ticks)) - np.uint64(1))
@@ -197,7 +197,7 @@ def latency_after(mask: np.uint64, l0: float, ticks: int, rate: float, l_max: fl
     return min(l_max, (ticks - 1 - last) * rate)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def run_bits(first: int, last: int) -> np.uint64:
     """Mask of ticks first+1 .. last+1 (bits first..last)."""
     width = last - first + 1
@@ -210,7 +210,7 @@ def run_bits(first: int, last: int) -> np.uint64:
 # which made these loops several times slower.
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def path_visits(
     path, tq, free_rc, vis_ptr, vis_idx, step_ptr, step_idx, visits, touched, since
 ) -> int:
@@ -256,7 +256,7 @@ def path_visits(
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def path_gain(
     path,
     free_rc,
@@ -286,7 +286,7 @@ def path_gain(
     return gain
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def add_path(
     path,
     free_rc,
@@ -316,7 +316,7 @@ def add_path(
         visits[c] = np.uint64(0)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def or_path(
     path, tq, free_rc, vis_ptr, vis_idx, step_ptr, step_idx, base, visits, touched, since
 ) -> None:

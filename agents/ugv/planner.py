@@ -160,7 +160,7 @@ def reach_limits(vis_range: float, tq: int) -> tuple[int, int]:
     return 2 * int(tq), int(math.floor(2 * (2 * Fraction(vis_range)) ** 2))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def apart(dr: int, dc: int, two_tq: int) -> int:
     """Twice the squared Euclidean distance from the offset (dr, dc) to the nearest point of the
     L1 ball of radius two_tq around the origin (0 inside it); an integer, so compared exactly."""
@@ -187,7 +187,7 @@ def sample(position_belief: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return position_belief[np.arange(n), rng.integers(0, p, size=n)]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _simulated(xs, me, free_rc, two_tq, limit) -> np.ndarray:
     """(S, N): robot j is simulated in simulation s, sampled on xs[s, j]: robot `me` always, a
     teammate unless it is beyond the interaction reach of `me` (two_tq and limit from
@@ -271,7 +271,7 @@ def _work(n_free: int, slots: int) -> Work:
     return work
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _simulate_one(
     x, rows, row, order, me, n_nodes, edge, rollout, sight, rrt, h, l0, l0_cost, positions, team,
     work, slot,
@@ -329,7 +329,7 @@ def _simulate_one(
     return skipped
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _simulate_all(
     xs, rows, row, orders, me, n_nodes, edge, rollout, sight, rrt, h, l0, work
 ):  # fmt: skip
@@ -411,7 +411,7 @@ def simulate_pruned(
         raise
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _latency_after_all(bases, l0, ticks, rate, l_max) -> np.ndarray:
     """Each cell's mean over the simulations; cells in parallel, each summed in simulation order
     (so the same sums for any number of threads)."""

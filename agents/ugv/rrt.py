@@ -16,7 +16,7 @@ from numba import njit
 from agents.ugv.objective import TICK
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _edge_ok(
     a: int, b: int, free_rc: np.ndarray, edge_masks: np.ndarray, offset_k: np.ndarray, reach: int
 ) -> bool:
@@ -30,7 +30,7 @@ def _edge_ok(
     return (edge_masks[a, k // 64] >> np.uint64(k % 64)) & np.uint64(1) == np.uint64(1)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def build_rrt(
     root: int,
     samples: np.ndarray,
@@ -83,7 +83,7 @@ def build_rrt(
     return nodes[:count], parent[:count]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def edge_walk(r0: int, c0: int, r1: int, c1: int, out: np.ndarray) -> int:
     """The cells a 4-connected walk visits crossing the segment between two cell centres.
 
@@ -112,7 +112,7 @@ def edge_walk(r0: int, c0: int, r1: int, c1: int, out: np.ndarray) -> int:
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def rrt_tree_paths(nodes, parent, tq, free_rc, free_index_grid):
     """(n, tq) paths of every node (as objective paths: the cell at ticks 1..tq) and each node's
     length in unit steps, capped at tq; row 0 is the root (staying put)."""
@@ -146,7 +146,7 @@ def distinct_candidates(parent: np.ndarray, length: np.ndarray, tq: int) -> np.n
     return keep
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _view_value(cell, k, l0, seen_at, rate, l_max, vis_ptr, vis_idx) -> float:
     """Believed latency in view of `cell` at tick k of a rollout, given what it saw already."""
     total = 0.0
@@ -157,7 +157,7 @@ def _view_value(cell, k, l0, seen_at, rate, l_max, vis_ptr, vis_idx) -> float:
     return total
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def greedy_chain(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx):
     """A greedy rollout from `root` (beyond the paper): up to `steps` unit moves, each to the
     4-neighbour whose view then holds the most believed latency (`l0` grown by `rate`; a cell
@@ -168,7 +168,7 @@ def greedy_chain(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis
                            seen_at)  # fmt: skip
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def greedy_chain_in(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx, seen_at):
     """greedy_chain with its scratch `seen_at` (n_free,) passed in, all -1, and left so."""
     chain = _greedy_chain(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx,
@@ -180,7 +180,7 @@ def greedy_chain_in(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, 
     return chain
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _greedy_chain(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx, seen_at):
     rows, cols = grid_index.shape
     for q in range(vis_ptr[root], vis_ptr[root + 1]):
@@ -207,7 +207,7 @@ def _greedy_chain(root, steps, l0, rate, l_max, free_rc, grid_index, vis_ptr, vi
     return chain
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def with_chain(nodes, parent, chain):
     """The tree with `chain` hung from its root as a path of unit edges (appended nodes)."""
     n, m = nodes.shape[0], chain.shape[0]

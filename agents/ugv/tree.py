@@ -24,7 +24,7 @@ from world.sight import step_direction
 # 2026-12-18. numba's cache of this file does not see changes there: see docs/design.md, Kernels.
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _children(parent):
     """Each node's children in CSR form (child_ptr (n + 1,), children); nodes are numbered so
     that a parent comes before its children."""
@@ -41,7 +41,7 @@ def _children(parent):
     return child_ptr, children
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _log(c, top, seen, since, cur, log_cell, log_seen, log_since, log_cur):
     """Save cell `c`'s state on the undo log; returns the new top."""
     log_cell[top] = c
@@ -52,7 +52,7 @@ def _log(c, top, seen, since, cur, log_cell, log_seen, log_since, log_cur):
     return top + 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _undo(top, to, seen, since, cur, log_cell, log_seen, log_since, log_cur):
     """Restore the cells logged above `to`, newest first; returns the new top (`to`)."""
     while top > to:
@@ -65,7 +65,7 @@ def _undo(top, to, seen, since, cur, log_cell, log_seen, log_since, log_cur):
     return top
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _step(
     a, b, k, free_rc, step_ptr, step_idx, bases, costs, prefix, tq, rate, l_max, sat,
     seen, since, cur, total, top, log_cell, log_seen, log_since, log_cur,
@@ -93,7 +93,7 @@ def _step(
     return top
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _candidate_gain(
     here, vis_ptr, vis_idx, bases, costs, prefix, tq, rate, l_max, sat, seen, since, cur, total
 ):
@@ -112,7 +112,7 @@ def _candidate_gain(
     return acc / sims
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def walk_state(n_free, sims):
     """The walk's per-cell state at the root, before the root's view opens: (since, seen, cur).
     tree_gains_in leaves it so again, so one state serves every walk of a simulation."""
@@ -122,7 +122,7 @@ def walk_state(n_free, sims):
     return since, seen, cur
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def tree_gains(
     nodes: np.ndarray,
     parent: np.ndarray,
@@ -139,7 +139,7 @@ def tree_gains(
     return tree_gains_in(nodes, parent, paths, length, sight, bases, costs, h, since, seen, cur)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def tree_gains_in(nodes, parent, paths, length, sight, bases, costs, h, since, seen, cur):
     """tree_gains in a state from walk_state, left as it was found: the walk touches only the
     cells its paths see, so a map-sized state is not made (about 1.3 MB at 250x250) for each

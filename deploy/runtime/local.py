@@ -13,11 +13,15 @@ and the tick. A distributed run checks a plug-in's output the same way, in the p
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from tqdm import tqdm
 
+from agents.base import Agent
 from agents.process import on_the_wire
 from comms.messages import Command, Observation, Telemetry, decode, encode
 from deploy.runtime.child import usable_cores
@@ -30,14 +34,105 @@ def run_id(sc: Scenario, mode: str) -> str:
     return f"{sc.name}-s{sc.seed}-{mode}"
 
 
-def _fit_threads() -> None:
+def _fit_threads() -> int:
     """No more numba threads than the cores this process may use: numba starts one per core of
-    the machine, which a container's CPU quota does not lower (results do not depend on it)."""
+    the machine, which a container's CPU quota does not lower (results do not depend on it).
+    Returns the count."""
     import numba
 
     cores = usable_cores()
     if numba.get_num_threads() > cores:
         numba.set_num_threads(cores)
+    return numba.get_num_threads()
+
+
+def _threadsafe_numba() -> bool:
+    """Whether numba's threading layer lets two threads launch parallel kernels at once (OpenMP
+    and TBB do; numba's own workqueue aborts the process)."""
+    import numba
+
+    numba.get_num_threads()  # (starts the threading layer, which is chosen only then)
+    return numba.threading_layer() != "workqueue"
+
+
+class Stepper:
+    """Every agent's step of a tick, in the order of `names`. The steps that start a VPM agent's
+    planning round run in `threads` threads at once, each with one numba thread: a round is
+    numba kernels that release the GIL, each agent's state and random generator are its own, and
+    the planner's scratch is per thread, so the commands are the same bits as one at a time
+    (tested). At 40 UGVs on two cores that took a round start from 0.71-0.93 to 0.67-0.86 s
+    (docs/distributed.md): one agent's serial parts run beside another's kernels instead of
+    leaving a core idle. The other steps (a few Python calls each: handed to a thread they
+    cost more than they take) and every other agent's (the UAV; a plug-in planner's, a user's
+    code, not known to be thread-safe) run on the calling thread, meanwhile. With one thread,
+    or numba's workqueue layer (which aborts when two threads launch kernels), everything steps
+    on the calling thread."""
+
+    def __init__(self, agents: dict[str, Agent], names: Sequence[str], threads: int) -> None:
+        from agents.ugv.agent import VPMAgent
+
+        self.agents = agents
+        self.names = list(names)
+        self._planners = [
+            (i, agents[n]) for i, n in enumerate(self.names) if isinstance(agents[n], VPMAgent)
+        ]
+        self._threads: list[threading.Thread] = []
+        self._todo: queue.SimpleQueue = queue.SimpleQueue()
+        self._done: queue.SimpleQueue = queue.SimpleQueue()
+        if threads > 1 and len(self._planners) > 1 and _threadsafe_numba():
+            for k in range(threads):
+                worker = threading.Thread(target=self._work, name=f"vpm-step-{k}", daemon=True)
+                worker.start()
+                self._threads.append(worker)
+
+    def _work(self) -> None:
+        import numba
+
+        numba.set_num_threads(1)
+        while (job := self._todo.get()) is not None:
+            i, obs, out = job
+            try:
+                out[i] = (True, self.agents[self.names[i]].step(obs))
+            except BaseException as e:  # handed to the calling thread
+                out[i] = (False, e)
+            self._done.put(i)
+
+    def step(self, observations: Sequence[Observation]) -> list:
+        """Each agent's output for its observation (`observations` in the order of `names`);
+        what a step raised is raised here, the first agent's in that order."""
+        if not self._threads:
+            return [self.agents[n].step(o) for n, o in zip(self.names, observations, strict=True)]
+        planning = [i for i, agent in self._planners if agent.plans(observations[i].tick)]
+        # Whole rounds of `threads` plans go to the threads; what is left over would leave
+        # threads idle, so it plans afterwards here, with all of numba's threads.
+        away = planning[: len(planning) - len(planning) % len(self._threads)]
+        after = planning[len(away) :]
+        out: list = [None] * len(self.names)
+        for i in away:
+            self._todo.put((i, observations[i], out))
+        for i in sorted(set(range(len(self.names))) - set(planning)):
+            self._step_here(i, observations[i], out)
+        for _ in away:
+            self._done.get()
+        for i in after:
+            self._step_here(i, observations[i], out)
+        for ok, value in out:
+            if not ok:
+                raise value
+        return [value for _, value in out]
+
+    def _step_here(self, i: int, obs: Observation, out: list) -> None:
+        try:
+            out[i] = (True, self.agents[self.names[i]].step(obs))
+        except Exception as e:  # raised by `step`, in agent order
+            out[i] = (False, e)
+
+    def close(self) -> None:
+        for _ in self._threads:
+            self._todo.put(None)
+        for worker in self._threads:
+            worker.join()
+        self._threads = []
 
 
 def run_inprocess(
@@ -54,7 +149,7 @@ def run_inprocess(
     from deploy.output.recorder import Recorder
 
     t0 = time.perf_counter()
-    _fit_threads()
+    threads = _fit_threads()
     team = build_team(sc)
     lock = make_lockstep(team)
     agents = {name: make_agent(team, name) for name in lock.names}
@@ -74,29 +169,38 @@ def run_inprocess(
     per_tick: list[float] = []
     plugins = [i for i, n in enumerate(lock.names) if is_plugin_agent(sc, n)]
     report = None
+    stepper = Stepper(agents, lock.names, threads)
     startup_s = time.perf_counter() - t0
     bar = tqdm(
         total=sc.ticks, desc=f"{sc.name} in-process", unit="tick", disable=not progress, leave=False
     )
     try:
         for _ in range(sc.ticks):
-            commands = {}
-            for name in lock.names:
-                obs = decode(encode(lock.observation(name)), Observation)
-                commands[name] = on_the_wire(
-                    agents[name].step(obs), Command, name, obs.tick, lock.move_limit(name)
+            shared: dict = {}  # the tick's envelopes, converted once (as the world does)
+            observations = [
+                decode(encode(lock.observation(name), shared), Observation) for name in lock.names
+            ]
+            del shared
+            commands = {
+                name: on_the_wire(output, Command, name, obs.tick, lock.move_limit(name))
+                for name, obs, output in zip(
+                    lock.names, observations, stepper.step(observations), strict=True
                 )
+            }
             report = lock.advance(commands)
             per_tick.append(report.avg_latency)
             if recorder is not None:
                 telemetry = [agents[n].telemetry() for n in lock.names]
                 for i in plugins:
-                    telemetry[i] = on_the_wire(telemetry[i], Telemetry, lock.names[i], obs.tick)
+                    telemetry[i] = on_the_wire(
+                        telemetry[i], Telemetry, lock.names[i], observations[i].tick
+                    )
                 recorder.log_tick(report, telemetry)
             bar.update(1)
             bar.set_postfix(latency=f"{report.avg_latency:.3f}", refresh=False)
     finally:
         bar.close()
+        stepper.close()
         if recorder is not None:
             recorder.close()
     summary = make_summary(

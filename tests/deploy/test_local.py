@@ -62,3 +62,84 @@ def test_inprocess_run_writes_summary_and_recording(tmp_path):
         "/metrics/belief_error",
     ):
         assert path in stats
+
+
+def _small_team(ticks: int = 21):
+    from deploy.scenario.team import build_team, make_agent, make_lockstep
+
+    sc = load_scenario("paper-ugv", [f"ticks={ticks}", "ugv.count=6"])
+    team = build_team(sc)
+    lock = make_lockstep(team)
+    return lock, {n: make_agent(team, n) for n in lock.names}
+
+
+def _commands_of_a_run(threads: int, ticks: int = 21) -> tuple[list[bytes], set[str]]:
+    """Every command of a run stepped by a Stepper, encoded, and the threads the planning steps
+    ran in."""
+    import threading
+
+    from comms.messages import encode
+    from deploy.runtime.local import Stepper
+
+    lock, agents = _small_team(ticks)
+    where: set[str] = set()
+    for agent in agents.values():
+        if hasattr(agent, "plans"):
+            step = agent.step
+
+            def traced(obs, step=step, agent=agent):
+                if agent.plans(obs.tick):
+                    where.add(threading.current_thread().name)
+                return step(obs)
+
+            agent.step = traced
+    stepper = Stepper(agents, lock.names, threads)
+    sent = []
+    try:
+        for _ in range(ticks):
+            outputs = stepper.step([lock.observation(n) for n in lock.names])
+            sent += [encode(c) for c in outputs]
+            lock.advance(dict(zip(lock.names, outputs, strict=True)))
+    finally:
+        stepper.close()
+    return sent, where
+
+
+@pytest.mark.timeout(300)
+def test_planning_rounds_stepped_in_threads_send_the_bits_of_one_thread():
+    alone, here = _commands_of_a_run(1)
+    threaded, away = _commands_of_a_run(2)
+    assert here == {"MainThread"}
+    # Every round was handed out: 6 plans, whole rounds of 2 (which thread took each is the
+    # scheduler's choice).
+    assert away and away <= {"vpm-step-0", "vpm-step-1"}
+    assert threaded == alone
+
+
+@pytest.mark.timeout(120)
+def test_a_step_that_raises_in_a_thread_is_raised_in_agent_order():
+    from deploy.runtime.local import Stepper
+
+    lock, agents = _small_team()
+    for name in ("ugv-1", "ugv-4"):
+
+        def broken(obs, name=name):
+            raise RuntimeError(f"{name} broke")
+
+        agents[name].step = broken
+    stepper = Stepper(agents, lock.names, 2)
+    try:
+        with pytest.raises(RuntimeError, match="ugv-1 broke"):
+            stepper.step([lock.observation(n) for n in lock.names])
+    finally:
+        stepper.close()
+
+
+def test_without_a_thread_safe_numba_layer_everything_steps_on_the_calling_thread(monkeypatch):
+    from deploy.runtime import local
+
+    monkeypatch.setattr(local, "_threadsafe_numba", lambda: False)
+    lock, agents = _small_team()
+    stepper = local.Stepper(agents, lock.names, 2)
+    assert stepper._threads == []
+    assert len(stepper.step([lock.observation(n) for n in lock.names])) == len(lock.names)
