@@ -354,6 +354,16 @@ def _run(args: argparse.Namespace) -> int:
         except AgentOutputError as e:
             print(f"vpm: error: {e}", file=sys.stderr)
             return 1
+        except (KeyboardInterrupt, SystemError) as e:
+            # A Ctrl-C inside a numba kernel comes out as a SystemError around it.
+            if not isinstance(e, KeyboardInterrupt) and not isinstance(
+                e.__context__, KeyboardInterrupt
+            ):
+                raise
+            rrd = out / "run.rrd"
+            kept = f"; {rrd} holds the ticks run so far" if rrd.exists() else ""
+            print(f"vpm: interrupted{kept}", file=sys.stderr)
+            return 130
     else:
         from deploy.runtime.distributed import default_endpoint
 

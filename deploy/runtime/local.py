@@ -13,6 +13,7 @@ and the tick. A distributed run checks a plug-in's output the same way, in the p
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -128,6 +129,11 @@ class Stepper:
             out[i] = (False, e)
 
     def close(self) -> None:
+        """Stop the threads once the steps they have started end (those not started are
+        dropped: after an interrupt, the run is over)."""
+        with contextlib.suppress(queue.Empty):
+            while True:
+                self._todo.get_nowait()
         for _ in self._threads:
             self._todo.put(None)
         for worker in self._threads:

@@ -136,3 +136,38 @@ def test_missing_experiment_module(monkeypatch, capsys):
     assert "not available" in capsys.readouterr().err
     assert main(["experiment", "nope"]) == 2
     assert "unknown experiment" in capsys.readouterr().err
+
+
+def _numba_interrupted() -> SystemError:
+    """What a Ctrl-C inside a numba kernel comes out as: a SystemError around the interrupt."""
+    try:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise SystemError("CPUDispatcher(...) returned a result with an exception set")  # noqa: B904
+    except SystemError as e:
+        return e
+
+
+@pytest.mark.parametrize("raised", [KeyboardInterrupt(), _numba_interrupted()], ids=repr)
+def test_an_interrupted_inprocess_run_says_so_and_exits_130(tmp_path, monkeypatch, capsys, raised):
+    def interrupted(sc, out, **kwargs):
+        (out / "run.rrd").parent.mkdir(parents=True, exist_ok=True)
+        (out / "run.rrd").write_bytes(b"")
+        raise raised
+
+    monkeypatch.setattr("deploy.runtime.local.run_inprocess", interrupted)
+    out = tmp_path / "ip"
+    assert main(["run", *QUICK, "--inprocess", "--out", str(out), "--no-progress"]) == 130
+    assert (
+        f"vpm: interrupted; {out / 'run.rrd'} holds the ticks run so far" in capsys.readouterr().err
+    )
+
+
+def test_a_system_error_not_from_an_interrupt_is_not_taken_for_one(tmp_path, monkeypatch):
+    def broken(sc, out, **kwargs):
+        raise SystemError("something else")
+
+    monkeypatch.setattr("deploy.runtime.local.run_inprocess", broken)
+    with pytest.raises(SystemError, match="something else"):
+        main(["run", *QUICK, "--inprocess", "--out", str(tmp_path), "--no-progress"])
