@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from comms.messages import Command, Observation, Telemetry
-from world.visibility import VisibilityTable
+
+if TYPE_CHECKING:  # (world.visibility imports numba, which a supervisor need not: agents/params.py)
+    from world.visibility import VisibilityTable
 
 
 class Agent(Protocol):

@@ -63,7 +63,7 @@ def _check_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from deploy.scenario.team import build_map, start_positions
+    from deploy.scenario.ground import build_map, start_positions
 
     sc = _load(args)
     occupancy = build_map(sc)

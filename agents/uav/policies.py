@@ -11,12 +11,12 @@ from typing import Protocol
 
 import numpy as np
 
+from agents.params import POLICIES
 from agents.uav.lpf import UAV_CELL_VALUE, heatmap_kernel, heatmap_shape
 from agents.uav.observation import UAVState, egocentric_observation
 from world.errors import ParamError
 from world.grid import EAST, NORTH, SOUTH, WEST
 
-POLICIES = ("random", "lawnmower", "greedy", "ppo")
 DEFAULT_CHECKPOINT = Path(__file__).parent / "policies" / "ppo_uav.pt"
 
 

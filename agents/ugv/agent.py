@@ -28,13 +28,13 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 
 from agents.base import ugv_index
+from agents.params import PlannerParams, UGVParams
 from agents.uav.lpf import motion_kernel
-from agents.ugv.planner import PlannerMap, PlannerParams, plan_round
+from agents.ugv.planner import PlannerMap, plan_round
 from comms.messages import (
     Beacon,
     Command,
@@ -44,26 +44,8 @@ from comms.messages import (
     Observation,
     Telemetry,
 )
-from world.errors import ParamError
 from world.grid import DELTAS, random_walk_moves
 from world.visibility import VisibilityTable
-
-PLANNERS = ("vpm", "vpm-t", "vpm-o")
-
-
-@dataclass(frozen=True)
-class UGVParams:
-    planner: str = "vpm"
-    particles: int = 10
-    speed: int = 1
-    gossip: bool = True  # beyond the paper: share plans and relayed positions (docs)
-    planner_params: PlannerParams = PlannerParams()
-
-    def __post_init__(self) -> None:
-        if self.planner not in PLANNERS:
-            raise ParamError(f"planner must be one of {PLANNERS}, got {self.planner!r}")
-        if self.speed != 1:
-            raise ParamError("the VPM planners move one cell a tick (ugv.speed = 1)")
 
 
 def ugv_params(sc_ugv, latency) -> UGVParams:

@@ -28,7 +28,6 @@ from numba import njit, prange
 from world.sight import Sight, step_direction
 from world.visibility import trailing_zeros
 
-MAX_TQ = 63
 # A tick of the horizon, or -1 (a rollout's "seen at" scratch): MAX_TQ fits a byte, and a byte a
 # cell is an eighth of the memory the rollout reads for each view it weighs.
 TICK = np.int8

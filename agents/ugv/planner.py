@@ -20,8 +20,8 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from agents.params import PlannerParams
 from agents.ugv.objective import (
-    MAX_TQ,
     TICK,
     Horizon,
     Sight,
@@ -40,31 +40,7 @@ from agents.ugv.rrt import (
     with_chain,
 )
 from agents.ugv.tree import tree_gains, tree_gains_in
-from world.errors import ParamError
 from world.visibility import VisibilityTable, disk_offsets
-
-
-@dataclass(frozen=True)
-class PlannerParams:
-    """Algorithm 1's parameters. These defaults are the scenario's too ([ugv] in
-    deploy/scenario/config.py takes them from here): one source."""
-
-    tp: int = 10
-    tq: int = 30
-    simulations: int = 10
-    rrt_nodes: int = 50
-    rrt_edge: float = 4.0
-    rate: float = 0.02
-    l_max: float = 1.0
-    # Beyond the paper: add a greedy rollout to every RRT's candidates (False: the paper's set).
-    rollout: bool = True
-    prune: bool = True  # skip simulated teammates too far to matter (see `reach_limits`)
-
-    def __post_init__(self) -> None:
-        if not 1 <= self.tp <= self.tq <= MAX_TQ:
-            raise ParamError(f"need 1 <= tp <= tq <= {MAX_TQ}, got tp={self.tp}, tq={self.tq}")
-        if self.simulations < 1 or self.rrt_nodes < 1 or not self.rrt_edge >= 1:
-            raise ParamError("simulations and rrt_nodes must be >= 1 and rrt_edge >= 1")
 
 
 class RRTMap(NamedTuple):

@@ -7,8 +7,6 @@ import numpy as np
 from comms.messages import Beacon, Command, Envelope, Observation, Telemetry
 from world.grid import STAY, apply_move, random_walk_moves
 
-BASELINES = ("random", "stay")  # the planner names of RandomWalkUGV and StayUGV
-
 
 class StayUGV:
     """Never moves; still beacons, so the radio has something to carry."""

@@ -18,7 +18,7 @@ from collections import defaultdict
 from collections.abc import Mapping
 from pathlib import Path
 
-from agents.ugv.agent import PLANNERS
+from agents.params import PLANNERS
 from comms.messages import RunSpec
 from deploy.experiments import executor
 from deploy.experiments.executor import (

@@ -13,7 +13,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
 from deploy.scenario.config import Scenario
-from deploy.scenario.team import build_map, start_positions
+from deploy.scenario.ground import build_map, start_positions
 from world.fov import fov_bounds
 from world.visibility import visible_mask
 

@@ -59,13 +59,13 @@ import numpy as np
 from numba.core.registry import CPUDispatcher as Dispatcher
 
 from comms.messages import BadMessage, Command, Observation, TickReport, decode, encode
+from deploy.runtime.child import CHECKPOINTS_DIR  # noqa: F401  (where callers find it too)
 from world.server import advance
 
 log = logging.getLogger(__name__)
 
 MAGIC = b"VPMCKPT2"
 HEADER = len(MAGIC) + 32  # the magic, then the body's SHA-256
-CHECKPOINTS_DIR = "checkpoints"
 BASE_MIN_BYTES = 1 << 16  # arrays this large are kept as a base file plus the items changed
 BASE_DIFF_MAX = 16  # a new base once more than 1/16 of an array's items differ from its base
 _BASE = "base"  # the first item of a based array's persistent id

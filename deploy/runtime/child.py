@@ -26,6 +26,7 @@ CONNECT_TIMEOUT_MS = 180_000  # children start with the world and keep trying to
 PROCESSES_FILE = "processes.json"  # written by the supervisor: who runs now
 READY_FILE = "world.ready"  # written by the world server once it listens
 STATS_FILE = "world.json"  # written by the world server at the end: its timings
+CHECKPOINTS_DIR = "checkpoints"  # each process's checkpoints (deploy/runtime/checkpoint.py)
 HEARTBEAT_ENV = "VPM_HEARTBEAT"  # the file a child touches to say it is alive
 PROFILE_ENV = "VPM_PROFILE"  # a folder: each child writes its cProfile stats there, NAME.prof
 HEARTBEAT_S = 0.5

@@ -22,7 +22,6 @@ from deploy.runtime.supervisor import RUN_FILE, Supervisor, SupervisorError, Sup
 from deploy.runtime.zygote import zygote_enabled
 from deploy.scenario.config import Scenario, ScenarioError, with_changes
 from deploy.scenario.plugins import is_plugin
-from deploy.scenario.team import build_team, make_agent
 from world.maps import MapError
 
 __all__ = ["SupervisorError", "default_endpoint", "resume_distributed", "run_distributed"]
@@ -48,9 +47,12 @@ def warm_kernels(sc: Scenario, progress: bool = True) -> float:
         if zygote_enabled():
             names = [ugv_name(0)] if sc.ugv.count and is_plugin(sc.ugv.planner) else []
             names += [UAV_NAME] if sc.uav.enabled and sc.uav.policy == "ppo" else []
-            team = build_team(sc) if names else None
-            for name in names:
-                make_agent(team, name)
+            if names:  # (imported only then: it imports numba, which the rest does not need)
+                from deploy.scenario.team import build_team, make_agent
+
+                team = build_team(sc)
+                for name in names:
+                    make_agent(team, name)
         else:
             if progress:
                 print(

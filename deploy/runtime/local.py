@@ -28,7 +28,6 @@ from comms.messages import Command, Observation, Telemetry, decode, encode
 from deploy.runtime.child import usable_cores
 from deploy.runtime.summary import make_summary, write_summary
 from deploy.scenario.config import Scenario
-from deploy.scenario.team import build_team, is_plugin_agent, make_agent, make_lockstep
 
 
 def run_id(sc: Scenario, mode: str) -> str:
@@ -151,8 +150,10 @@ def run_inprocess(
     """Run a scenario to the end in this process; write run.rrd and summary.json to `out_dir`
     (and stream the recording to the viewer at gRPC URL `live`, if given)."""
     # Imported here: a distributed run's supervisor imports this module but never records, and
-    # importing Rerun took 0.3-0.4 s of its start.
+    # importing Rerun took 0.3-0.4 s of its start; nor does it need numba, which the team's
+    # modules import (agents/params.py).
     from deploy.output.recorder import Recorder
+    from deploy.scenario.team import build_team, is_plugin_agent, make_agent, make_lockstep
 
     t0 = time.perf_counter()
     threads = _fit_threads()

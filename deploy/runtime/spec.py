@@ -18,7 +18,7 @@ import numpy as np
 
 from comms.messages import RunFile, RunSpec
 from deploy.scenario.config import Scenario, resolve_path, scenario_from_dict, scenario_to_dict
-from deploy.scenario.team import build_map
+from deploy.scenario.ground import build_map
 
 FILES_DIR = "files"  # under a host's run folder
 

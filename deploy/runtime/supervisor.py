@@ -38,8 +38,8 @@ from pathlib import Path
 from agents.process import AGENT_OUTPUT, WORLD_LOST
 from comms.secure import tls_endpoint
 from deploy.output.segments import SEGMENTS_DIR
-from deploy.runtime.checkpoint import CHECKPOINTS_DIR
 from deploy.runtime.child import (
+    CHECKPOINTS_DIR,
     HEARTBEAT_ENV,
     INCOMPLETE,
     PROCESSES_FILE,
@@ -55,7 +55,7 @@ from deploy.runtime.child import (
 from deploy.runtime.zygote import MODULES as ZYGOTE_MODULES
 from deploy.runtime.zygote import Zygote, ZygoteError, zygote_enabled
 from deploy.scenario.config import Scenario
-from deploy.scenario.team import build_map, start_positions
+from deploy.scenario.ground import build_map, start_positions
 
 AGENT_MODULE = "deploy.runtime.agent_main"
 ZYGOTE = "zygote"  # its name in processes.json and the summary

@@ -14,12 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agents.uav.policies import POLICIES
-from agents.ugv.agent import PLANNERS as VPM_PLANNERS
-from agents.ugv.agent import UGVParams
-from agents.ugv.objective import MAX_TQ
-from agents.ugv.planner import PlannerParams
-from agents.ugv.simple import BASELINES
+from agents.params import BASELINES, MAX_TQ, POLICIES, PlannerParams, UGVParams
+from agents.params import PLANNERS as VPM_PLANNERS
 from comms.messages import DEFAULT_MAX_BYTES
 from world.maps import MapError, is_ros_map, ros_resolution
 

@@ -171,3 +171,28 @@ def test_a_system_error_not_from_an_interrupt_is_not_taken_for_one(tmp_path, mon
     monkeypatch.setattr("deploy.runtime.local.run_inprocess", broken)
     with pytest.raises(SystemError, match="something else"):
         main(["run", *QUICK, "--inprocess", "--out", str(tmp_path), "--no-progress"])
+
+
+@pytest.mark.timeout(180)
+def test_a_distributed_run_s_own_process_imports_neither_numba_nor_rerun(tmp_path):
+    """The processes start as soon as the scenario is read: importing numba first took 0.2 s of
+    every distributed start (agents/params.py). The VPM planner's scenario is the one checked: its
+    parameters come from the planner's modules."""
+    out = tmp_path / "dist"
+    argv = ["run", "--ticks", "3", "--out", str(out), "--no-progress"]
+    code = (
+        "import sys\nfrom deploy.cli import main\n"
+        f"rc = main({argv!r})\n"
+        "print('result', rc, 'numba' in sys.modules, 'rerun' in sys.modules)\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=170,
+        env={**os.environ, "RERUN_ANALYTICS": "0"},
+        start_new_session=True,
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines()[-1] == "result 0 False False", done.stdout
+
