@@ -23,8 +23,9 @@ import sys
 import time
 from array import array
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm import tqdm
@@ -34,8 +35,6 @@ from comms.keys import COORDINATOR, WORLD, Keys
 from comms.messages import Ack, Telemetry, TickReport, decode, encode
 from comms.session import open_client
 from comms.transport import Presence, Receiver, Sender
-from deploy.output.net import merge
-from deploy.output.recorder import Recorder
 from deploy.output.segments import SEGMENTS_DIR, load_sealed, seal, segment_path
 from deploy.runtime.child import (
     CONNECT_TIMEOUT_MS,
@@ -52,7 +51,10 @@ from deploy.runtime.child import (
 )
 from deploy.runtime.summary import make_summary, write_summary
 from deploy.scenario.config import Scenario
-from deploy.scenario.team import build_map
+from deploy.scenario.ground import build_map
+
+if TYPE_CHECKING:
+    from deploy.output.recorder import Recorder
 
 RECORDER_NICENESS = 10
 # What the world and the agents send is taken out of Zenoh's queues at every look (at most
@@ -127,8 +129,17 @@ class Coordinator:
     crash, it goes on from its sealed segments."""
 
     def __init__(
-        self, sc: Scenario, session, keys: Keys, out_dir: Path, run_id: str, live: str | None = None
+        self,
+        sc: Scenario,
+        session,
+        keys: Keys,
+        out_dir: Path,
+        run_id: str,
+        live: str | None = None,
+        on_present: Callable[[], None] | None = None,
     ) -> None:
+        """`on_present` is called once the world can see the coordinator, before the recorder is
+        made."""
         occupancy = build_map(sc)  # the recorder needs the map only, not the visibility table
         self.sc = sc
         self.names = agent_names(sc)
@@ -158,8 +169,21 @@ class Coordinator:
         self._waiting_since: float | None = None
         self._rrd_flushed = time.monotonic()
         self._recorded = self.last  # the report of the last tick recorded
+        self._keys = keys
+        self._metrics = Inbox(session, keys.metrics, TickReport)
+        self._telemetry = Inbox(session, keys.all_telemetry, Telemetry)
+        self._ack = Sender(session, keys.ack, express=False)
+        self.presence = Presence(session, keys, COORDINATOR)
+        self._ack.send(Ack(self.logged))  # what the world and agents may forget already
+        if on_present is not None:
+            on_present()
+        # The recorder is made once the coordinator is present, so that the world, which starts
+        # when it is, does not wait for Rerun's import (0.35 s, the last thing between a
+        # paper-ugv run's processes and its tick 0); the reports meanwhile wait in the inbox.
         self.recorder: Recorder | None = None
         if self.logged < sc.ticks:
+            from deploy.output.recorder import Recorder
+
             self.recorder = Recorder.for_scenario(
                 segment_path(self.segments_dir, self._segment_first),
                 run_id,
@@ -169,12 +193,6 @@ class Coordinator:
                 live,
             )
             self.recorder.follow(self._recorded)
-        self._keys = keys
-        self._metrics = Inbox(session, keys.metrics, TickReport)
-        self._telemetry = Inbox(session, keys.all_telemetry, Telemetry)
-        self._ack = Sender(session, keys.ack, express=False)
-        self.presence = Presence(session, keys, COORDINATOR)
-        self._ack.send(Ack(self.logged))  # what the world and agents may forget already
 
     @property
     def rejected(self) -> int:
@@ -362,6 +380,8 @@ class Coordinator:
         """Merge the sealed segments into run.rrd, then remove them."""
         if not self.segments:
             return
+        from deploy.output.net import merge  # (Rerun: see __init__)
+
         merge(self.segments, self.out_dir / "run.rrd")
         shutil.rmtree(self.segments_dir)
         self.segments = []
@@ -414,14 +434,18 @@ def main(argv: list[str] | None = None) -> int:
     sc = read_scenario(args.scenario)
     secure = credentials(args, COORDINATOR)
     with open_client(args.endpoint, CONNECT_TIMEOUT_MS, secure) as session:
-        coord = Coordinator(sc, session, Keys(args.run), args.out, args.run, args.live)
-        log.info("up: recording to %s", args.out / "run.rrd")
-        # Recording is off the lockstep's critical path: let the world and the agents go first,
-        # and catch up (every report waits in the channel) whenever a core is free. Only from
-        # here: the world starts when the coordinator is up, and niced from the start it came up
-        # last, 0.25 s after the agents of a paper-ugv run, starved by the zygote's preparation.
-        # Every thread (Zenoh's and Rerun's are running by now).
-        lower_priority(RECORDER_NICENESS)
+
+        def present() -> None:
+            log.info("up: recording to %s", args.out / "run.rrd")
+            # Recording is off the lockstep's critical path: let the world and the agents go
+            # first, and catch up (every report waits in the channel) whenever a core is free.
+            # Only from here: the world starts when the coordinator is up, and niced from the
+            # start it came up last, 0.25 s after the agents of a paper-ugv run, starved by the
+            # zygote's preparation. Every thread (Zenoh's are running by now; Rerun's, started
+            # next, take this one's).
+            lower_priority(RECORDER_NICENESS)
+
+        coord = Coordinator(sc, session, Keys(args.run), args.out, args.run, args.live, present)
         bar = tqdm(
             total=sc.ticks,
             desc=f"{sc.name} distributed",

@@ -196,3 +196,14 @@ def test_a_distributed_run_s_own_process_imports_neither_numba_nor_rerun(tmp_pat
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines()[-1] == "result 0 False False", done.stdout
 
+
+def test_the_coordinator_s_module_imports_neither_numba_nor_rerun():
+    """It declares its presence, which the world's tick 0 waits for, before it makes its
+    recorder (Rerun) and before its first UAV heatmap (a numba kernel)."""
+    code = (
+        "import sys\nimport deploy.runtime.coordinator\n"
+        "print('numba' in sys.modules, 'rerun' in sys.modules)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["False", "False"]

@@ -187,7 +187,9 @@ def coordinator(monkeypatch, tmp_path):
     monkeypatch.setattr(coord_mod, "Inbox", _Inbox)
     monkeypatch.setattr(coord_mod, "Sender", _Sender)
     monkeypatch.setattr(coord_mod, "Presence", lambda *a, **k: None)
-    monkeypatch.setattr(coord_mod.Recorder, "for_scenario", lambda *a, **k: recorder)
+    from deploy.output.recorder import Recorder  # (the coordinator imports it once present)
+
+    monkeypatch.setattr(Recorder, "for_scenario", lambda *a, **k: recorder)
     sc = load_scenario("paper-ugv", ['ugv.planner="random"', "ticks=20"])
     coord = coord_mod.Coordinator(sc, None, Keys("t"), tmp_path, "t")
     return coord, recorder
