@@ -113,7 +113,11 @@ def make_config(
     conf.insert_json5("scouting/gossip/enabled", "false")
     if connect:  # keep trying, briskly, for a while: the router may be starting beside us
         conf.insert_json5("connect/timeout_ms", json.dumps(connect_timeout_ms))
-        retry = {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 2}
+        # A client tries every 50 ms at most: a run's processes start at once, and the world
+        # listens last (its zygote prepares first). Backing off to 250 ms, the coordinator, up
+        # first, connected up to 0.25 s after the world listened, and tick 0 waited for it. A
+        # refused connect on loopback costs a few microseconds.
+        retry = {"period_init_ms": 25, "period_max_ms": 50, "period_increase_factor": 2}
         conf.insert_json5("connect/retry", json.dumps(RETRY if mode == "router" else retry))
     if mode != "client":
         # How long open() waits for scouting to find other nodes (500 ms by default): with
