@@ -60,13 +60,15 @@ class Stepper:
     planning round run in `threads` threads at once, each with one numba thread: a round is
     numba kernels that release the GIL, each agent's state and random generator are its own, and
     the planner's scratch is per thread, so the commands are the same bits as one at a time
-    (tested). At 40 UGVs on two cores that took a round start from 0.71-0.93 to 0.67-0.86 s
-    (docs/distributed.md): one agent's serial parts run beside another's kernels instead of
-    leaving a core idle. The other steps (a few Python calls each: handed to a thread they
-    cost more than they take) and every other agent's (the UAV; a plug-in planner's, a user's
-    code, not known to be thread-safe) run on the calling thread, meanwhile. With one thread,
-    or numba's workqueue layer (which aborts when two threads launch kernels), everything steps
-    on the calling thread."""
+    (tested). At 40 UGVs on two cores that took a round start from 0.72-0.78 to 0.69-0.76 s,
+    alternated in one process (docs/distributed.md): one agent's serial parts run beside
+    another's kernels instead of leaving a core idle. Whole rounds of `threads` plans are
+    handed out; a remainder plans afterwards here, with all of numba's threads, so a team of
+    five is no slower. The other steps (a few Python calls each: handed to a thread they cost
+    more than they take) and every other agent's (the UAV; a plug-in planner's, a user's code,
+    not known to be thread-safe) run on the calling thread, meanwhile. With one thread, or
+    numba's workqueue layer (which aborts when two threads launch kernels), everything steps on
+    the calling thread."""
 
     def __init__(self, agents: dict[str, Agent], names: Sequence[str], threads: int) -> None:
         from agents.ugv.agent import VPMAgent
