@@ -59,7 +59,6 @@ import numpy as np
 from numba.core.registry import CPUDispatcher as Dispatcher
 
 from comms.messages import BadMessage, Command, Observation, TickReport, decode, encode
-from deploy.runtime.child import CHECKPOINTS_DIR  # noqa: F401  (where callers find it too)
 from world.server import advance
 
 log = logging.getLogger(__name__)

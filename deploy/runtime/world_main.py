@@ -14,13 +14,9 @@ from comms.secure import access_control
 from comms.session import open_router
 from comms.transport import SpecServer
 from deploy.runtime.certs import read_names
-from deploy.runtime.checkpoint import (
-    CHECKPOINTS_DIR,
-    ReportLog,
-    WorldStore,
-    world_references,
-)
+from deploy.runtime.checkpoint import ReportLog, WorldStore, world_references
 from deploy.runtime.child import (
+    CHECKPOINTS_DIR,
     READY_FILE,
     STATS_FILE,
     STOPPED,

@@ -20,7 +20,7 @@ from deploy.scenario.config import (
     ScenarioError,
     resolve_path,
 )
-from deploy.scenario.ground import build_map, map_is_metric, start_positions  # noqa: F401
+from deploy.scenario.ground import build_map, start_positions
 from deploy.scenario.plugins import is_plugin, load_factory, source_prefix
 from world.latency import LatencyParams
 from world.lockstep import Lockstep
