@@ -1,7 +1,11 @@
 """`vpm bench transport`: what distribution costs, as figures (never asserted).
 
+- the paper episode as a user runs it, `vpm run` against `vpm run --inprocess`, each a whole
+  process from its start to its exit (imports, start-up, ticks, recording, teardown), in pairs
+  that alternate which goes first (the machine drifts between runs): the target's own figure;
 - the wall time of one whole episode of the paper scenario, distributed vs in-process, both run here
-  and now (both record run.rrd); also the ratio over the ticks alone, start-up left out;
+  and now (both record run.rrd) from this process, whose imports and warm kernels the in-process
+  run does not pay for; also the ratio over the ticks alone, start-up left out;
 - the per-tick overhead of lockstep over Zenoh with 11 agent processes (10 UGVs that stay, and the
   UAV): the distributed run's median tick minus the in-process median tick of the same scenario,
   beside two bare locksteps measured in the same run: this project's transport and agent loop
@@ -22,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import json
+import shutil
 import statistics
 import subprocess
 import sys
@@ -41,8 +46,10 @@ from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import Scenario, load_scenario, with_changes
 from deploy.scenario.team import build_team, make_agent, make_lockstep
 
+WHOLE_PAIRS = 3  # alternated pairs of whole `vpm run` processes
 BARE_LOCKSTEP_MS = 1.0  # plain-Zenoh bare lockstep, first measured on the 2-core dev machine
 # The goals these figures are held to (docs/distributed.md, Costs); the start-up is paper-ugv's.
+# (the wall ratio's target is of whole processes: whole_process_ratios)
 TARGETS = {"wall_ratio": 1.3, "overhead_ms_11_processes": 2.0, "startup_s": 1.5}
 
 
@@ -68,6 +75,47 @@ def inprocess_tick_s(sc: Scenario) -> list[float]:
         lock.advance(commands)
         out.append(time.perf_counter() - t0)
     return out
+
+
+def whole_process_s(scenario: str, out: Path, inprocess: bool, ticks: int | None = None) -> dict:
+    """`vpm run SCENARIO` (or `--inprocess`) in a process of its own, timed from its start to its
+    exit: {"wall_s", "avg_latency"}. Raises RuntimeError, with the end of what it printed, if the
+    run fails."""
+    argv = [sys.executable, "-m", "deploy.cli", "run", scenario, "--no-progress", "--out", str(out)]
+    argv += ["--inprocess"] if inprocess else []
+    argv += ["--ticks", str(ticks)] if ticks is not None else []
+    t0 = time.perf_counter()
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=600)
+    wall = time.perf_counter() - t0
+    if done.returncode != 0:
+        said = (done.stdout + done.stderr).strip().splitlines()[-5:]
+        raise RuntimeError(f"{' '.join(argv[1:])} exited {done.returncode}: " + " / ".join(said))
+    summary = json.loads((out / "summary.json").read_text())
+    return {"wall_s": wall, "avg_latency": summary["avg_latency"]}
+
+
+def whole_process_pairs(scenario: str, tmp: Path, pairs: int, ticks: int | None = None) -> dict:
+    """`pairs` alternated pairs of whole-process runs (whole_process_s): each one's wall time,
+    the ratio distributed / in-process of each pair, and whether every run ended the same."""
+    walls: dict[str, list[float]] = {"distributed": [], "inprocess": []}
+    latencies = set()
+    for pair in range(pairs):
+        order = ("distributed", "inprocess") if pair % 2 == 0 else ("inprocess", "distributed")
+        for mode in order:
+            out = tmp / f"whole-{mode}-{pair}"
+            run = whole_process_s(scenario, out, mode == "inprocess", ticks)
+            walls[mode].append(round(run["wall_s"], 3))
+            latencies.add(run["avg_latency"])
+            shutil.rmtree(out, ignore_errors=True)
+    ratios = [
+        round(d / i, 3) for d, i in zip(walls["distributed"], walls["inprocess"], strict=True)
+    ]
+    return {
+        "whole_process_wall_s": walls,
+        "whole_process_ratios": ratios,
+        "whole_process_ratio_median": statistics.median(ratios),
+        "whole_process_same_latency": len(latencies) == 1,
+    }
 
 
 def _start_echoes(args: list[str], names: list[str], ticks: int) -> list[subprocess.Popen]:
@@ -275,14 +323,21 @@ def checkpoint_ms(sc: Scenario, ticks: int = 30, saves: int = 320) -> dict:
 
 
 def bench_transport(
-    scenario: str = "paper-ugv", overhead_ticks: int = 300, episode_ticks: int | None = None
+    scenario: str = "paper-ugv",
+    overhead_ticks: int = 300,
+    episode_ticks: int | None = None,
+    whole_pairs: int = WHOLE_PAIRS,
 ) -> dict:
-    """The figures as a dict (see the module's docstring); `episode_ticks` shortens the episode."""
+    """The figures as a dict (see the module's docstring); `episode_ticks` shortens the episode,
+    `whole_pairs` is how many alternated pairs of whole `vpm run` processes are timed."""
     sc = _planner_available(load_scenario(scenario))
     if episode_ticks is not None:
         sc = with_changes(sc, {"ticks": episode_ticks})
     with tempfile.TemporaryDirectory(prefix="vpm-bench-") as tmp:
         tmp = Path(tmp)
+        whole = (
+            whole_process_pairs(scenario, tmp, whole_pairs, episode_ticks) if whole_pairs else {}
+        )
         t0 = time.perf_counter()
         local = run_inprocess(sc, tmp / "inprocess", progress=False)
         local_wall = time.perf_counter() - t0
@@ -314,6 +369,7 @@ def bench_transport(
         + (f" + UAV ({sc.uav.policy})" if sc.uav.enabled else ""),
         "same_latency": dist["latency_per_tick"] == local["latency_per_tick"],
         "deadline_misses": dist["deadline_misses"],
+        **whole,
         "inprocess_wall_s": round(local_wall, 3),
         "distributed_wall_s": round(dist_wall, 3),
         "wall_ratio": round(dist_wall / local_wall, 3),

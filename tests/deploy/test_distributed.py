@@ -613,8 +613,14 @@ def test_a_host_s_long_error_is_cut_to_what_the_world_decodes():
 def test_bench_transport_smoke():
     from deploy.bench.transport import bench_transport
 
-    figures = bench_transport(overhead_ticks=20, episode_ticks=20)
+    figures = bench_transport(overhead_ticks=20, episode_ticks=20, whole_pairs=1)
     assert figures["same_latency"] is True
+    assert figures["whole_process_same_latency"] is True
+    walls = figures["whole_process_wall_s"]
+    assert len(walls["distributed"]) == len(walls["inprocess"]) == 1
+    assert figures["whole_process_ratios"] == [
+        round(walls["distributed"][0] / walls["inprocess"][0], 3)
+    ]
     for key in (
         "wall_ratio",
         "overhead_ms_11_processes",
@@ -626,6 +632,14 @@ def test_bench_transport_smoke():
     assert isinstance(figures["cpu_ms_per_tick_by_process"], dict)  # empty if too short to tell
     assert figures["cores"] >= 1
     json.dumps(figures)
+
+
+@pytest.mark.timeout(60)
+def test_bench_whole_process_run_that_fails_says_why(tmp_path):
+    from deploy.bench.transport import whole_process_s
+
+    with pytest.raises(RuntimeError, match="exited 2: .*no-such-scenario"):
+        whole_process_s("no-such-scenario", tmp_path / "run", inprocess=True)
 
 
 @pytest.mark.timeout(180)
