@@ -44,14 +44,19 @@ METRIC_LABELS = (  # (series, legend, colour): plots that share a view get disti
     ("planning/mean_ms", "planning time, mean over agents (ms)", (40, 90, 255)),
 )
 TRAIL_TICKS = 50  # the default of record.trail_ticks
-# What changes from tick to tick (every entity but the two images) is kept here and sent as
-# columns, one send_columns per entity, every BATCH ticks (and at every flush, rotate and close):
-# one rr.log per entity and tick was most of the recorder's cost (177 of them a tick at 40 UGVs,
-# each about 0.1-0.15 ms in Rerun's Python). With a live viewer the rows are also sent every
+# What changes from tick to tick is kept here and sent as columns, one send_columns per entity,
+# every BATCH ticks (and at every flush, rotate and close): one rr.log per entity and tick was most
+# of the recorder's cost (177 of them a tick at 40 UGVs, each about 0.1-0.15 ms in Rerun's
+# Python). So are the two images up to IMAGE_COLUMN_BYTES, their format logged once, static: an
+# rr.Image a tick cost about 0.3 ms each whatever its size, half the recorder's time at 50x50. A
+# larger image is logged as it comes (rr.Image): at 250x250 its bytes are the cost, and batching
+# them took more time, not less (docs/distributed.md, An eleventh pass). With a live viewer the rows are also sent every
 # LIVE_S seconds, so that its views are at most that far behind.
 BATCH = 64
 LIVE_S = 0.5
 BATCH_BYTES = 16 << 20  # and whenever the rows kept reach this much (a team with large beliefs)
+IMAGE_COLUMN_BYTES = 64 << 10  # (an RGB image of up to about 147x147)
+IMAGES = {"world/latency": (3, -1.0), "uav/heatmap": (4, -0.5)}  # entity: (channels, draw order)
 CLOSE_FLUSH_S = 10.0  # how long closing waits for the sinks to take what was logged
 
 
@@ -113,6 +118,10 @@ def _box_centres(rows: list[np.ndarray]):
 
 def _scalars(rows: list[float]):
     return rr.Scalars.columns(scalars=rows)
+
+
+def _image_buffers(rows: list[np.ndarray]):  # (the format is static: Recorder._log_static)
+    return rr.Image.columns(buffer=np.stack(rows).reshape(len(rows), -1))
 
 
 def belief_error(t: Telemetry, truth: np.ndarray) -> float:
@@ -248,6 +257,14 @@ class Recorder:
         else:  # a scalar
             self._kept_bytes += 8
 
+    def _image(self, entity: str, pixels: np.ndarray) -> None:
+        """What image `entity` shows at this tick: kept as a row, or logged at once if it is
+        larger than IMAGE_COLUMN_BYTES."""
+        if pixels.nbytes <= IMAGE_COLUMN_BYTES:
+            self._later(entity, _image_buffers, pixels)
+        else:
+            self.rec.log(entity, rr.Image(pixels, draw_order=IMAGES[entity][1]))
+
     def _send(self, entity: str) -> None:
         columns, ticks, rows = self._rows.get(entity, (None, [], []))
         if ticks:
@@ -317,6 +334,17 @@ class Recorder:
         colours and radii every tick cost most of the recorder's time)."""
         occ = np.where(self.occupancy, 255, 0).astype(np.uint8)
         self.rec.log("world/occupancy", rr.Image(occ, draw_order=-2.0), static=True)
+        rows, cols = self.occupancy.shape
+        for entity, (channels, order) in IMAGES.items():
+            if entity.startswith("uav") and UAV_NAME not in self.names:
+                continue
+            if rows * cols * channels <= IMAGE_COLUMN_BYTES:  # sent as columns: see _image
+                model = {3: "RGB", 4: "RGBA"}[channels]
+                shape = rr.components.ImageFormat(
+                    width=cols, height=rows, color_model=model, channel_datatype="U8"
+                )
+                image = rr.Image.from_fields(format=shape, draw_order=order)
+                self.rec.log(entity, image, static=True)
         for entity, archetype in self._styles():
             self.rec.log(entity, archetype, static=True)
 
@@ -324,10 +352,7 @@ class Recorder:
         rec = self.rec
         self._tick = report.tick
         rec.set_time("tick", sequence=report.tick)
-        rec.log(
-            "world/latency",
-            rr.Image(latency_image(report.latency_q, self.occupancy), draw_order=-1.0),
-        )
+        self._image("world/latency", latency_image(report.latency_q, self.occupancy))
         for i, pos in enumerate(report.ugv_positions):
             self._log_ugv(i, pos)
         if report.uav_position is not None:
@@ -436,7 +461,7 @@ class Recorder:
         particles in it), drawn over the map as translucent orange, brighter where hotter."""
         heat = heatmap_image(particles, weights, self.heatmap_cell, self.occupancy.shape)
         if self._changed("uav/heatmap", heat):
-            self.rec.log("uav/heatmap", rr.Image(heat, draw_order=-0.5))
+            self._image("uav/heatmap", heat)
 
     def close(self) -> None:
         self.flush()

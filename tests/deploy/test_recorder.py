@@ -101,7 +101,10 @@ def test_a_recording_holds_every_entity_once_a_tick(tmp_path):
                    if column in line)  # fmt: skip
 
     assert rows("/metrics/avg_latency", "Scalars") == 2
-    assert rows("/world/latency", "Image") == 2
+    assert rows("/world/latency", "Image:buffer") == 2  # its format once, static
+    for image in ("/world/latency", "/uav/heatmap"):
+        assert rows(image, "Image:draw_order") == 1  # with its format: static
+    assert rows("/uav/heatmap", "Image:buffer") == 1  # the UAV's particles stood still at tick 2
     assert rows("/ugv/0", "Points2D:positions") == 2 and rows("/ugv/1", "Points2D:positions") == 1
     assert rows("/ugv/0/plan", "LineStrips2D:strips") == 1
     assert rows("/uav/particles", "Points2D:positions") == 1
@@ -137,6 +140,40 @@ def test_rows_batched_as_columns_are_each_recorded_once(tmp_path, monkeypatch):
     assert latency == {tick: 0.25 * tick for tick in range(1, 8)}
 
 
+@pytest.mark.parametrize("columns", [True, False], ids=["small, as columns", "large, a tick"])
+def test_each_tick_s_latency_image_is_recorded_with_its_format(tmp_path, monkeypatch, columns):
+    """An image up to IMAGE_COLUMN_BYTES goes as columns with its format once, static; a larger
+    one as an rr.Image a tick. Either way each tick holds its own pixels."""
+    from rerun.chunk import RrdReader
+
+    import deploy.output.recorder as recorder
+
+    if not columns:
+        monkeypatch.setattr(recorder, "IMAGE_COLUMN_BYTES", 0)
+    occupancy = np.zeros((6, 6), bool)
+    occupancy[2, 2] = True
+    rec = Recorder(tmp_path / "i.rrd", "run-i", occupancy, ["ugv-0", "ugv-1"], 2.0, None)
+    reports = []
+    for tick in (1, 2, 3):
+        latency = np.full((6, 6), 40 * tick, np.uint8)
+        reports.append(dataclasses.replace(_report(tick, [[0, 0], [5, 5]]), latency_q=latency))
+        rec.log_tick(reports[-1])
+    rec.close()
+    pixels, formats = {}, []
+    for chunk in RrdReader(tmp_path / "i.rrd").stream().to_chunks():
+        if str(chunk.entity_path) != "/world/latency":
+            continue
+        batch = chunk.to_record_batch()
+        wanted = [n for n in batch.schema.names if n == "tick" or n.startswith("Image:")]
+        for row in batch.select(wanted).to_pylist():
+            if row.get("Image:buffer") is not None:
+                pixels[row["tick"]] = bytes(row["Image:buffer"][0])
+            if row.get("Image:format") is not None:
+                formats.append((chunk.is_static, row["Image:format"][0]["width"]))
+    assert pixels == {r.tick: latency_image(r.latency_q, occupancy).tobytes() for r in reports}
+    assert formats == ([(True, 6)] if columns else [(False, 6)] * 3)
+
+
 def test_rows_are_sent_early_once_they_reach_the_byte_cap(tmp_path, monkeypatch):
     import deploy.output.recorder as recorder
 
@@ -147,7 +184,6 @@ def test_rows_are_sent_early_once_they_reach_the_byte_cap(tmp_path, monkeypatch)
         monkeypatch.setattr(recorder, "BATCH_BYTES", cap)
         rec = Recorder(tmp_path / f"c{cap}.rrd", "run-c", occupancy, ["ugv-0", "ugv-1"], 2.0, None)
         rec.log_tick(_report(1, [[0, 0], [5, 5]]), tel)
-        rec.log_tick(_report(2, [[0, 1], [5, 5]]), [dataclasses.replace(tel[0], tick=1)])
         sent.append(rec._kept_bytes)
         rec.close()
     assert sent[0] > 1000 and sent[1] == 0  # kept under a large cap, sent under a small one
