@@ -47,11 +47,11 @@ TRAIL_TICKS = 50  # the default of record.trail_ticks
 # What changes from tick to tick is kept here and sent as columns, one send_columns per entity,
 # every BATCH ticks (and at every flush, rotate and close): one rr.log per entity and tick was most
 # of the recorder's cost (177 of them a tick at 40 UGVs, each about 0.1-0.15 ms in Rerun's
-# Python). So are the two images up to IMAGE_COLUMN_BYTES, their format logged once, static: an
-# rr.Image a tick cost about 0.3 ms each whatever its size, half the recorder's time at 50x50. A
-# larger image is logged as it comes (rr.Image): at 250x250 its bytes are the cost, and batching
-# them took more time, not less (docs/distributed.md, An eleventh pass). With a live viewer the rows are also sent every
-# LIVE_S seconds, so that its views are at most that far behind.
+# Python). With a live viewer the rows are also sent every LIVE_S seconds, so that its views are
+# at most that far behind. The two images go so too up to IMAGE_COLUMN_BYTES, their format
+# logged once, static: an rr.Image a tick cost about 0.3 ms each whatever its size, half the
+# recorder's time at 50x50. A larger one is logged as it comes: at 250x250 its bytes are the
+# cost, and batching them took more time, not less (docs/distributed.md, An eleventh pass).
 BATCH = 64
 LIVE_S = 0.5
 BATCH_BYTES = 16 << 20  # and whenever the rows kept reach this much (a team with large beliefs)
