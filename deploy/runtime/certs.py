@@ -15,16 +15,18 @@ import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
-
-from cryptography import x509
-from cryptography.exceptions import InvalidSignature
-from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+from typing import TYPE_CHECKING
 
 from comms.keys import COORDINATOR, WORLD
 from comms.secure import CA_FILE, NAMES_FILE, OBSERVER, Credentials
 
+if TYPE_CHECKING:
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+# cryptography is imported where a certificate is made or read: at module level it took 40 ms of
+# every `vpm run` (the CLI names CertError) and of the world server's start-up (it reads the
+# names file), secure or not.
 VALID_DAYS = 365
 
 
@@ -33,10 +35,15 @@ class CertError(ValueError):
 
 
 def _name(cn: str) -> x509.Name:
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
     return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
 
 
 def _write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
+    from cryptography.hazmat.primitives import serialization
+
     data = key.private_bytes(
         serialization.Encoding.PEM,
         serialization.PrivateFormat.PKCS8,
@@ -48,6 +55,8 @@ def _write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
 
 
 def _write_cert(path: Path, cert: x509.Certificate) -> None:
+    from cryptography.hazmat.primitives import serialization
+
     path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
 
 
@@ -63,6 +72,11 @@ def default_names(agents: Sequence[str], hosts: int) -> dict[str, list[str]]:
 def make_certs(directory: Path, names: dict[str, list[str]], days: int = VALID_DAYS) -> list[str]:
     """Write DIR/ca.pem (and ca.key), DIR/<name>.pem and DIR/<name>.key for every name, and
     DIR/names.json; returns the names. Raises CertError if DIR exists and is not empty."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
     directory = Path(directory)
     if directory.exists() and any(directory.iterdir()):
         raise CertError(f"{directory}: exists and is not empty; certificates are never overwritten")
@@ -128,6 +142,8 @@ def read_names(directory: Path) -> dict[str, list[str]]:
 
 
 def _load_cert(path: Path) -> x509.Certificate:
+    from cryptography import x509
+
     try:
         return x509.load_pem_x509_certificate(path.read_bytes())
     except FileNotFoundError:
@@ -140,6 +156,11 @@ def check_credentials(creds: Credentials) -> None:
     """Raise CertError unless the CA, the process's certificate and its key are usable together:
     present, readable, in date, the key matching the certificate, the CA having signed it, and the
     common name being the process's name."""
+    from cryptography.exceptions import InvalidSignature
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
     ca = _load_cert(creds.ca)
     cert = _load_cert(creds.certificate)
     now = dt.datetime.now(dt.UTC)

@@ -176,14 +176,15 @@ def test_a_system_error_not_from_an_interrupt_is_not_taken_for_one(tmp_path, mon
 @pytest.mark.timeout(180)
 def test_a_distributed_run_s_own_process_imports_neither_numba_nor_rerun(tmp_path):
     """The processes start as soon as the scenario is read: importing numba first took 0.2 s of
-    every distributed start (agents/params.py). The VPM planner's scenario is the one checked: its
-    parameters come from the planner's modules."""
+    every distributed start (agents/params.py), cryptography 40 ms of every one without --secure.
+    The VPM planner's scenario is the one checked: its parameters come from the planner's
+    modules."""
     out = tmp_path / "dist"
     argv = ["run", "--ticks", "3", "--out", str(out), "--no-progress"]
     code = (
         "import sys\nfrom deploy.cli import main\n"
         f"rc = main({argv!r})\n"
-        "print('result', rc, 'numba' in sys.modules, 'rerun' in sys.modules)\n"
+        "print('result', rc, *(m in sys.modules for m in ('numba', 'rerun', 'cryptography')))\n"
     )
     done = subprocess.run(
         [sys.executable, "-c", code],
@@ -194,7 +195,16 @@ def test_a_distributed_run_s_own_process_imports_neither_numba_nor_rerun(tmp_pat
         start_new_session=True,
     )
     assert done.returncode == 0, done.stderr
-    assert done.stdout.splitlines()[-1] == "result 0 False False", done.stdout
+    assert done.stdout.splitlines()[-1] == "result 0 False False False", done.stdout
+
+
+def test_the_world_server_imports_cryptography_only_for_a_secure_run():
+    """Its module reads the run's names file (deploy.runtime.certs.read_names), which needs no
+    cryptography: importing it took 40 ms of every world's start-up, on the way to tick 0."""
+    code = "import sys\nimport deploy.runtime.world_main\nprint('cryptography' in sys.modules)\n"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["False"]
 
 
 def test_the_coordinator_s_module_imports_neither_numba_nor_rerun():
