@@ -176,15 +176,18 @@ def lower_priority(by: int) -> None:
                     os.setpriority(os.PRIO_PROCESS, int(tid), target)
 
 
-def start_child(name: str) -> None:
-    """Log to stderr, turn SIGTERM into a clean exit, exit if the supervisor dies, and beat the
-    heart the supervisor watches (a file touched every HEARTBEAT_S; a stopped or hung process
-    stops touching it)."""
-    logging.basicConfig(
-        level=logging.INFO,
-        stream=sys.stderr,
-        format=f"%(asctime)s {name} %(levelname)s %(message)s",
-    )
+def start_child(name: str, log: Path | None = None) -> None:
+    """Log to stderr (or to the file `log`, with warnings and errors on stderr as well), turn
+    SIGTERM into a clean exit, exit if the supervisor dies, and beat the heart the supervisor
+    watches (a file touched every HEARTBEAT_S; a stopped or hung process stops touching it)."""
+    form = logging.Formatter(f"%(asctime)s {name} %(levelname)s %(message)s")
+    handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
+    if log is not None:
+        handlers[0].setLevel(logging.WARNING)
+        handlers.append(logging.FileHandler(log))
+    for handler in handlers:
+        handler.setFormatter(form)
+    logging.basicConfig(level=logging.INFO, handlers=handlers)
     signal.signal(signal.SIGTERM, _terminate)
     # Zenoh's callbacks need the GIL: a busy main thread should hand it over quickly.
     sys.setswitchinterval(SWITCH_INTERVAL_S)

@@ -428,8 +428,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--t0", type=float, default=None, help="time.time() the run started")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--live", metavar="URL", help="also stream to the viewer at this gRPC URL")
+    parser.add_argument(
+        "--log", type=Path, help="log to this file (warnings also to stderr, which shows progress)"
+    )
     args = parser.parse_args(argv)
-    start_child("coordinator")
+    start_child("coordinator", args.log)
     t0 = args.t0 or time.time()
     sc = read_scenario(args.scenario)
     secure = credentials(args, COORDINATOR)

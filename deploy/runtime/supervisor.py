@@ -379,8 +379,11 @@ class Supervisor(ProcessGroup):
             coord_args.append("--no-progress")
         if p.live:
             coord_args += ["--live", p.live]
-        # With a progress bar the coordinator writes to this terminal; else to its log.
+        # With a progress bar the coordinator's bar is on this terminal, with its warnings; what
+        # it logs goes to its log either way.
         coord_log = None if p.progress else self.logs / "coordinator.log"
+        if p.progress:
+            coord_args += ["--log", str(self.logs / "coordinator.log")]
         self.children["coordinator"] = Child(
             "coordinator", ["deploy.runtime.coordinator", *common, *coord_args], coord_log
         )

@@ -49,6 +49,26 @@ def test_run_distributed_as_a_process(tmp_path):
     assert summary["listen"].startswith("tcp/127.0.0.1:")
 
 
+@pytest.mark.timeout(180)
+def test_a_run_with_progress_shows_the_bar_not_the_coordinator_s_log(tmp_path):
+    """With a progress bar the coordinator writes to the terminal; its "up" line used to come
+    with it, in the middle of the main job's output. What it logs goes to its log file, and
+    only its warnings and errors to the terminal."""
+    out = tmp_path / "dist"
+    done = subprocess.run(
+        [*vpm_command(), "run", *QUICK, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=150,
+        env={**os.environ, "RERUN_ANALYTICS": "0"},
+        start_new_session=True,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "tick/s" in done.stderr  # the bar
+    assert " coordinator INFO " not in done.stdout + done.stderr
+    assert "coordinator INFO up: recording to" in (out / "logs" / "coordinator.log").read_text()
+
+
 def test_run_default_out_dir(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main(["run", *QUICK, "--ticks", "3", "--inprocess", "--no-progress"]) == 0
