@@ -53,7 +53,7 @@ from deploy.runtime.child import (
     write_scenario,
 )
 from deploy.runtime.zygote import MODULES as ZYGOTE_MODULES
-from deploy.runtime.zygote import Zygote, ZygoteError, zygote_enabled
+from deploy.runtime.zygote import Forked, Zygote, ZygoteError, zygote_enabled
 from deploy.scenario.config import Scenario
 from deploy.scenario.ground import build_map, start_positions
 
@@ -449,7 +449,7 @@ class Supervisor(ProcessGroup):
             tend_coordinator()
             for name in self.local_agents:
                 self._tend(self.children[name])
-            time.sleep(0.05)
+            _pause(world.proc, 0.05)
         deadline = time.monotonic() + COORDINATOR_FINISH_S
         while not done(coord):
             if time.monotonic() > deadline:
@@ -457,7 +457,7 @@ class Supervisor(ProcessGroup):
                     f"the coordinator did not finish within {COORDINATOR_FINISH_S:g} s of the world"
                 )
             tend_coordinator()
-            time.sleep(0.05)
+            _pause(coord.proc, 0.05)
         deadline = time.monotonic() + STOP_GRACE_S
         for child in self.children.values():
             if child.proc.poll() is None:
@@ -538,6 +538,17 @@ class HostSupervisor(ProcessGroup):
             if all(c.proc.poll() == 0 and c.restart_at is None for c in self.children.values()):
                 return
             time.sleep(0.05)
+
+
+def _pause(proc: subprocess.Popen | Forked, seconds: float) -> None:
+    """Sleep `seconds`, or less if `proc` ends meanwhile: the end of a run is noticed when it
+    comes, not up to a poll later (twice, the world's end and then the coordinator's: about 0.05
+    s of every run)."""
+    if proc.poll() is not None:  # ended already (a crash the supervisor has yet to restart)
+        time.sleep(seconds)
+        return
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(seconds)
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
