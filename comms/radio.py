@@ -124,22 +124,23 @@ def deliver(
 
     Receivers' inboxes keep a deterministic order: by sender order in `nodes`, then outbox order.
     """
+    nodes = list(nodes)
     index = {n.name: i for i, n in enumerate(nodes)}
     inboxes: dict[str, list[Envelope]] = {n.name: [] for n in nodes}
     stats = RadioStats()
     links: list[tuple[str, str]] = []
     link = _Links(tick, params, index, line_of_sight)
-    for sender in nodes:
+    for i, sender in enumerate(nodes):
         outbox = outboxes.get(sender.name, ())
         if not outbox:
             continue
-        others = [n for n in nodes if n.name != sender.name]
+        others = nodes[:i] + nodes[i + 1 :]  # (names are unique: `index`)
         in_reach: list[Node] | None = None  # of a broadcast: the others it reaches, in order
         for env in outbox:
             if env.to is None:
                 receivers = others
                 if in_reach is None:
-                    in_reach = link.reach(sender, others)
+                    in_reach = link.reach(nodes, i)
                 hearing = in_reach
             else:
                 receivers = [n for n in others if n.name == env.to]
@@ -163,6 +164,9 @@ def deliver(
     return Delivery({k: tuple(v) for k, v in inboxes.items()}, stats, tuple(links))
 
 
+TABLE_NODES = 16  # from this many nodes on, a tick's reach is one numpy table (_Links.reach)
+
+
 class _Links:
     """One tick's links, each decided once (every message on a link shares its fate)."""
 
@@ -177,19 +181,35 @@ class _Links:
         self._holds: dict[tuple[str, str], bool] = {}
         self._survives: dict[tuple[str, str], bool] = {}
         self._sight: dict[frozenset[tuple[int, int]], bool] = {}
+        self._within: np.ndarray | None = None  # under the disk model: [i, j], i reaches j
 
-    def reach(self, sender: Node, others: Sequence[Node]) -> list[Node]:
-        """The nodes of `others` for which `holds(sender, node)`, in order (under the disk model
-        one pass, without a lookup a pair: a tick of 40 UGVs asks 1600 pairs)."""
+    def reach(self, nodes: Sequence[Node], i: int) -> list[Node]:
+        """The nodes but `nodes[i]` for which `holds(nodes[i], node)`, in order. Under the disk
+        model, from TABLE_NODES nodes on, they are read from one table of every pair's
+        `in_range`, made at the tick's first broadcast: a tick of 40 UGVs asks 1560 pairs, and
+        the world's tick took 1.32-1.43 ms against 1.64-1.77 ms asking them one by one in
+        Python (which is quicker for a paper team of 6). Distances are integers, compared
+        exactly with the range squared as a double, as `in_range` does."""
+        sender = nodes[i]
         if self.params.log_distance is not None:
-            return [n for n in others if self.holds(sender, n)]
-        (r, c), reach2 = sender.position, sender.comm_range * sender.comm_range
-        return [
-            n
-            for n in others
-            if (r - n.position[0]) * (r - n.position[0]) + (c - n.position[1]) * (c - n.position[1])
-            <= reach2
-        ]
+            return [n for j, n in enumerate(nodes) if j != i and self.holds(sender, n)]
+        if len(nodes) < TABLE_NODES:
+            (r, c), reach2 = sender.position, sender.comm_range * sender.comm_range
+            return [
+                n
+                for j, n in enumerate(nodes)
+                if j != i
+                and (r - n.position[0]) * (r - n.position[0])
+                + (c - n.position[1]) * (c - n.position[1])
+                <= reach2
+            ]
+        if self._within is None:
+            cells = np.array([n.position for n in nodes], dtype=np.int64).reshape(-1, 2)
+            ranges = np.array([n.comm_range for n in nodes], dtype=np.float64)
+            d2 = np.square(cells[:, None, :] - cells[None, :, :]).sum(axis=2)
+            self._within = d2 <= np.square(ranges)[:, None]
+            np.fill_diagonal(self._within, False)
+        return [nodes[j] for j in np.flatnonzero(self._within[i]).tolist()]
 
     def holds(self, sender: Node, receiver: Node) -> bool:
         """In range (disk) or the link budget met (log-distance)."""

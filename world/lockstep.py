@@ -72,7 +72,14 @@ class Lockstep:
     def position(self, name: str) -> tuple[int, int]:
         if name == self.uav_name:
             return self.world.uav_position
-        i = self.names.index(name)
+        # Each member's index, made at the first look (not in __init__: a lockstep pickled
+        # before it had one); `names.index` rebuilt the list at every call, 1600 a tick at 40.
+        index = self.__dict__.get("_index")
+        if index is None:
+            index = self._index = {m.name: i for i, m in enumerate(self.members)}
+        i = index.get(name)
+        if i is None:
+            raise ValueError(f"{name!r} is not a member of this run")
         return int(self.world.ugv_positions[i, 0]), int(self.world.ugv_positions[i, 1])
 
     def observation(self, name: str) -> Observation:

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+from unittest import mock
 
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from comms import radio
 from comms.messages import Beacon, Envelope, encode
 from comms.radio import LogDistance, Node, RadioParams, _Links, deliver, shadowing_db
 
@@ -170,8 +172,11 @@ def _deliver_by_definition(nodes, outboxes, tick, params, line_of_sight=None):
     ),
     loss=st.sampled_from([0.0, 0.3]),
     model=st.sampled_from([None, "log_distance"]),
+    table=st.booleans(),
 )
-def test_deliver_keeps_the_per_message_definition(positions, ranges, sends, loss, model):
+def test_deliver_keeps_the_per_message_definition(positions, ranges, sends, loss, model, table):
+    """`table`: the disk model's reach from its numpy table of all pairs, as from TABLE_NODES
+    nodes on, or pair by pair in Python, as below it."""
     nodes = [Node(f"n{i}", p, ranges[i]) for i, p in enumerate(positions)]
     outboxes: dict[str, list[Envelope]] = {}
     for who, to, big in sends:
@@ -182,7 +187,8 @@ def test_deliver_keeps_the_per_message_definition(positions, ranges, sends, loss
         )
     ld = LogDistance(sigma_db=4.0, sensitivity_dbm=-45.0) if model else None  # bites at ~6 cells
     params = RadioParams(loss=loss, seed=5, max_message_bytes=300, log_distance=ld)
-    got = deliver(nodes, outboxes, 3, params)
+    with mock.patch.object(radio, "TABLE_NODES", 1 if table else 1000):
+        got = deliver(nodes, outboxes, 3, params)
     inboxes, counts, pairs = _deliver_by_definition(nodes, outboxes, 3, params)
     assert got.inboxes == inboxes and got.links == pairs
     assert dataclasses.asdict(got.stats) == counts
