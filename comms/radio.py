@@ -187,7 +187,7 @@ class _Links:
         """The nodes but `nodes[i]` for which `holds(nodes[i], node)`, in order. Under the disk
         model, from TABLE_NODES nodes on, they are read from one table of every pair's
         `in_range`, made at the tick's first broadcast: a tick of 40 UGVs asks 1560 pairs, and
-        the world's tick took 1.32-1.43 ms against 1.64-1.77 ms asking them one by one in
+        the world's tick took 1.32-1.52 ms against 1.64-1.81 ms asking them one by one in
         Python (which is quicker for a paper team of 6). Distances are integers, compared
         exactly with the range squared as a double, as `in_range` does."""
         sender = nodes[i]
