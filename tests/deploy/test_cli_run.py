@@ -31,17 +31,22 @@ def test_run_inprocess(tmp_path, capsys):
     assert str(out / "summary.json") in capsys.readouterr().out
 
 
-@pytest.mark.timeout(180)
-def test_run_distributed_as_a_process(tmp_path):
-    out = tmp_path / "dist"
-    done = subprocess.run(
-        [*vpm_command(), "run", *QUICK, "--out", str(out), "--no-progress"],
+def _vpm_run(*args: str) -> subprocess.CompletedProcess:
+    """`vpm run QUICK ARGS` in a process of its own, its output captured."""
+    return subprocess.run(
+        [*vpm_command(), "run", *QUICK, *args],
         capture_output=True,
         text=True,
         timeout=150,
         env={**os.environ, "RERUN_ANALYTICS": "0"},
         start_new_session=True,
     )
+
+
+@pytest.mark.timeout(180)
+def test_run_distributed_as_a_process(tmp_path):
+    out = tmp_path / "dist"
+    done = _vpm_run("--out", str(out), "--no-progress")
     assert done.returncode == 0, done.stderr
     assert "listening on tcp/127.0.0.1:" in done.stdout and str(out / "run.rrd") in done.stdout
     summary = json.loads((out / "summary.json").read_text())
@@ -55,14 +60,7 @@ def test_a_run_with_progress_shows_the_bar_not_the_coordinator_s_log(tmp_path):
     with it, in the middle of the main job's output. What it logs goes to its log file, and
     only its warnings and errors to the terminal."""
     out = tmp_path / "dist"
-    done = subprocess.run(
-        [*vpm_command(), "run", *QUICK, "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=150,
-        env={**os.environ, "RERUN_ANALYTICS": "0"},
-        start_new_session=True,
-    )
+    done = _vpm_run("--out", str(out))
     assert done.returncode == 0, done.stderr
     assert "tick/s" in done.stderr  # the bar
     assert " coordinator INFO " not in done.stdout + done.stderr
