@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import queue
+import signal
 import threading
 import time
 from collections.abc import Sequence
@@ -55,6 +56,43 @@ def _threadsafe_numba() -> bool:
     return numba.threading_layer() != "workqueue"
 
 
+class Interrupts:
+    """Ctrl-C taken as a flag while an in-process run works, and raised as KeyboardInterrupt
+    only where `check` is called, between numba kernels: a KeyboardInterrupt raised while a
+    kernel runs on the main thread comes out of it as a SystemError, and sometimes as a
+    segmentation fault once the kernel boxes its results (seen 3 times in 10 at 40 UGVs while
+    the team's sight lists were built). A second Ctrl-C interrupts at once, as Python would (for a
+    plug-in's step that never returns). Only Python's own handler is replaced, and only on the
+    main thread: an ignored SIGINT (a background job's) or a handler of the caller's stays."""
+
+    def __init__(self) -> None:
+        self.pending = False
+        self._installed = False
+
+    def __enter__(self) -> Interrupts:
+        if (
+            threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        ):
+            signal.signal(signal.SIGINT, self._take)
+            self._installed = True
+        return self
+
+    def _take(self, signum: int, frame: object) -> None:
+        self.pending = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # the next one at once
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt if a Ctrl-C came since the run began."""
+        if self.pending:
+            raise KeyboardInterrupt
+
+    def __exit__(self, *exc: object) -> None:
+        if self._installed:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            self._installed = False
+
+
 class Stepper:
     """Every agent's step of a tick, in the order of `names`. The steps that start a VPM agent's
     planning round run in `threads` threads at once, each with one numba thread: a round is
@@ -70,10 +108,19 @@ class Stepper:
     numba's workqueue layer (which aborts when two threads launch kernels), everything steps on
     the calling thread."""
 
-    def __init__(self, agents: dict[str, Agent], names: Sequence[str], threads: int) -> None:
+    def __init__(
+        self,
+        agents: dict[str, Agent],
+        names: Sequence[str],
+        threads: int,
+        interrupts: Interrupts | None = None,
+    ) -> None:
+        """`interrupts`: checked between the steps taken here and while the threads' are
+        waited for (a Ctrl-C then drops the plans not yet started)."""
         from agents.ugv.agent import VPMAgent
 
         self.agents = agents
+        self._check = interrupts.check if interrupts is not None else lambda: None
         self.names = list(names)
         self._planners = [
             (i, agents[n]) for i, n in enumerate(self.names) if isinstance(agents[n], VPMAgent)
@@ -103,7 +150,11 @@ class Stepper:
         """Each agent's output for its observation (`observations` in the order of `names`);
         what a step raised is raised here, the first agent's in that order."""
         if not self._threads:
-            return [self.agents[n].step(o) for n, o in zip(self.names, observations, strict=True)]
+            out = []
+            for name, obs in zip(self.names, observations, strict=True):
+                self._check()
+                out.append(self.agents[name].step(obs))
+            return out
         planning = [i for i, agent in self._planners if agent.plans(observations[i].tick)]
         # Whole rounds of `threads` plans go to the threads; what is left over would leave
         # threads idle, so it plans afterwards here, with all of numba's threads.
@@ -114,8 +165,12 @@ class Stepper:
             self._todo.put((i, observations[i], out))
         for i in sorted(set(range(len(self.names))) - set(planning)):
             self._step_here(i, observations[i], out)
-        for _ in away:
-            self._done.get()
+        waiting = len(away)
+        while waiting:
+            self._check()
+            with contextlib.suppress(queue.Empty):
+                self._done.get(timeout=0.05)
+                waiting -= 1
         for i in after:
             self._step_here(i, observations[i], out)
         for ok, value in out:
@@ -124,6 +179,7 @@ class Stepper:
         return [value for _, value in out]
 
     def _step_here(self, i: int, obs: Observation, out: list) -> None:
+        self._check()
         try:
             out[i] = (True, self.agents[self.names[i]].step(obs))
         except Exception as e:  # raised by `step`, in agent order
@@ -150,7 +206,20 @@ def run_inprocess(
     live: str | None = None,
 ) -> dict:
     """Run a scenario to the end in this process; write run.rrd and summary.json to `out_dir`
-    (and stream the recording to the viewer at gRPC URL `live`, if given)."""
+    (and stream the recording to the viewer at gRPC URL `live`, if given). A Ctrl-C stops it
+    with KeyboardInterrupt between kernels (`Interrupts`)."""
+    with Interrupts() as interrupts:
+        return _run_inprocess(sc, out_dir, progress, record, live, interrupts)
+
+
+def _run_inprocess(
+    sc: Scenario,
+    out_dir: str | Path | None,
+    progress: bool,
+    record: bool,
+    live: str | None,
+    interrupts: Interrupts,
+) -> dict:
     # Imported here: a distributed run's supervisor imports this module but never records, and
     # importing Rerun took 0.3-0.4 s of its start; nor does it need numba, which the team's
     # modules import (agents/params.py).
@@ -160,8 +229,13 @@ def run_inprocess(
     t0 = time.perf_counter()
     threads = _fit_threads()
     team = build_team(sc)
+    interrupts.check()
     lock = make_lockstep(team)
-    agents = {name: make_agent(team, name) for name in lock.names}
+    agents = {}
+    for name in lock.names:
+        interrupts.check()
+        agents[name] = make_agent(team, name)
+    interrupts.check()
     out = Path(out_dir) if out_dir is not None else None
     recorder = None
     if out is not None:
@@ -178,13 +252,14 @@ def run_inprocess(
     per_tick: list[float] = []
     plugins = [i for i, n in enumerate(lock.names) if is_plugin_agent(sc, n)]
     report = None
-    stepper = Stepper(agents, lock.names, threads)
+    stepper = Stepper(agents, lock.names, threads, interrupts)
     startup_s = time.perf_counter() - t0
     bar = tqdm(
         total=sc.ticks, desc=f"{sc.name} in-process", unit="tick", disable=not progress, leave=False
     )
     try:
         for _ in range(sc.ticks):
+            interrupts.check()
             shared: dict = {}  # the tick's envelopes, converted once (as the world does)
             observations = [
                 decode(encode(lock.observation(name), shared), Observation) for name in lock.names
@@ -196,9 +271,11 @@ def run_inprocess(
                     lock.names, observations, stepper.step(observations), strict=True
                 )
             }
+            interrupts.check()
             report = lock.advance(commands)
             per_tick.append(report.avg_latency)
             if recorder is not None:
+                interrupts.check()
                 telemetry = [agents[n].telemetry() for n in lock.names]
                 for i in plugins:
                     telemetry[i] = on_the_wire(

@@ -143,3 +143,117 @@ def test_without_a_thread_safe_numba_layer_everything_steps_on_the_calling_threa
     stepper = local.Stepper(agents, lock.names, 2)
     assert stepper._threads == []
     assert len(stepper.step([lock.observation(n) for n in lock.names])) == len(lock.names)
+
+
+@pytest.fixture
+def python_sigint():
+    """SIGINT as Python has it at a terminal (a suite run as a background job inherits it
+    ignored), restored after the test."""
+    import signal
+
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
+def _ctrl_c_in(seconds: float):
+    import signal
+    import threading
+
+    timer = threading.Timer(seconds, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    return timer
+
+
+@pytest.mark.timeout(120)
+def test_a_ctrl_c_during_a_kernel_waits_for_it_to_return(python_sigint):
+    """Without Interrupts the kernel's call raises a SystemError (numba returns its result with
+    the KeyboardInterrupt set), or crashes the interpreter."""
+    import numpy as np
+    from numba import njit
+
+    from deploy.runtime.local import Interrupts
+
+    @njit(nogil=True)
+    def busy(n):
+        x = np.uint64(88172645463325252)
+        for _ in range(n):
+            x ^= x << np.uint64(13)
+            x ^= x >> np.uint64(7)
+            x ^= x << np.uint64(17)
+        out = np.full(3, x)
+        return out, out.copy()
+
+    small, _ = busy(10)
+    with Interrupts() as interrupts:
+        timer = _ctrl_c_in(0.05)
+        a, b = busy(600_000_000)  # about a second on this machine, past the signal
+        timer.join()
+        assert interrupts.pending and (a == b).all()
+        with pytest.raises(KeyboardInterrupt):
+            interrupts.check()
+
+
+@pytest.mark.timeout(60)
+def test_a_second_ctrl_c_interrupts_at_once_and_the_handler_is_put_back(python_sigint):
+    import signal
+    import time
+
+    from deploy.runtime.local import Interrupts
+
+    with Interrupts() as interrupts, pytest.raises(KeyboardInterrupt):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.01)  # (Python runs the handler between bytecodes)
+        assert interrupts.pending
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(5)  # what a plug-in's step that never returns would do
+        pytest.fail("the second Ctrl-C did not interrupt")
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_an_ignored_sigint_is_left_ignored():
+    import signal
+
+    from deploy.runtime.local import Interrupts
+
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with Interrupts() as interrupts:
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            interrupts.check()
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_ctrl_c_stops_an_inprocess_run_after_the_step_it_came_in(
+    tmp_path, monkeypatch, python_sigint, threads
+):
+    """Sent from inside a planning step (a stepping thread's, with two): that step ends, the
+    run stops before the next tick, and the recording is closed."""
+    import signal
+
+    from agents.ugv.agent import VPMAgent
+    from deploy.runtime import local
+
+    monkeypatch.setattr(local, "_fit_threads", lambda: threads)
+    ticks: list[int] = []
+    step = VPMAgent.step
+
+    def step_once_interrupted(self, obs):
+        if obs.tick == 10 and self.name == "ugv-0":
+            os.kill(os.getpid(), signal.SIGINT)
+        ticks.append(obs.tick)
+        return step(self, obs)
+
+    monkeypatch.setattr(VPMAgent, "step", step_once_interrupted)
+    sc = load_scenario("paper-ugv", ["ticks=40", "ugv.count=4"])
+    with pytest.raises(KeyboardInterrupt):
+        run_inprocess(sc, tmp_path, progress=False)
+    assert max(ticks) == 10
+    rrd = tmp_path / "run.rrd"
+    rerun = str(Path(sys.executable).with_name("rerun"))
+    verify = subprocess.run([rerun, "rrd", "verify", str(rrd)], capture_output=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
