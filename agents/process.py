@@ -29,6 +29,7 @@ import time
 from typing import Protocol
 
 from agents.base import UAV_NAME, Agent
+from comms import trace
 from comms.messages import BadMessage, Command, Observation, Telemetry, decode, encode
 
 log = logging.getLogger(__name__)
@@ -166,12 +167,18 @@ def run_agent(
             obs = good.pop()  # behind after a slow step: act on the newest
             for stale in good:
                 link.ignore(f"superseded observation for tick {stale.tick}")
+            if trace.ON:
+                trace.mark("obs", obs.tick)
             answered = agent.step(obs)
+            if trace.ON:
+                trace.mark("stepped", obs.tick)
             if check and _refused(answered, Command, agent.name, obs.tick, max_moves):
                 return AGENT_OUTPUT
             last = obs.tick
             if store is not None:
                 store.save(agent, obs, answered)  # before it is sent: exactly once
+                if trace.ON:
+                    trace.mark("saved", obs.tick)
             again = True
         if again:
             telemetry = agent.telemetry()
@@ -179,7 +186,11 @@ def run_agent(
                 return AGENT_OUTPUT
             telemetry = dataclasses.replace(telemetry, rejected_bad=link.rejected)
             link.send_command(answered)
+            if trace.ON:
+                trace.mark("sent", last)
             link.send_telemetry(telemetry)
+            if trace.ON:
+                trace.mark("telemetry", last)
             continue
         now = time.monotonic()
         if link.world_gone():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import inspect
+import json
 import os
 import subprocess
 import sys
@@ -247,6 +248,16 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
         "same as if it had never stopped",
     )
     add_secure_arguments(parser)
+    add_trace_argument(parser)
+
+
+def add_trace_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--trace",
+        action="store_true",
+        help="time every process's tick loop: writes DIR/trace/ and DIR/trace.json (for "
+        "https://ui.perfetto.dev) and prints where the ticks went (see vpm trace)",
+    )
 
 
 def _overrides(args: argparse.Namespace) -> list[str]:
@@ -277,7 +288,7 @@ def _resume(args: argparse.Namespace) -> int:
         ("SCENARIO", args.scenario != DEFAULT_SCENARIO), ("--set", args.set), ("--ticks", args.ticks),
         ("--seed", args.seed), ("--inprocess", args.inprocess), ("--listen", args.listen),
         ("--rate", args.rate), ("--secure", args.secure), ("--out", args.out),
-        ("--view", args.view), ("--connect", args.connect),
+        ("--view", args.view), ("--connect", args.connect), ("--trace", args.trace),
     ) if on]  # fmt: skip
     if given:
         print(f"vpm: error: --resume goes on with the run's own settings; drop {', '.join(given)}",
@@ -344,6 +355,10 @@ def _run(args: argparse.Namespace) -> int:
     live = _live_url(args)
     if live:
         print(f"vpm: streaming the recording to {live}", flush=True)
+    if args.inprocess and args.trace:
+        print("vpm: error: --trace times the processes of a distributed run; drop --inprocess",
+              file=sys.stderr)  # fmt: skip
+        return 2
     if args.inprocess:
         from agents.process import AgentOutputError
         from deploy.runtime.local import run_inprocess
@@ -405,6 +420,7 @@ def _distributed(sc, out, endpoint, args, progress, local_agents, start_timeout_
             secure=args.secure,
             on_fault=args.on_fault,
             live=live,
+            trace=args.trace,
         )
     except (ScenarioError, MapError):
         raise  # one line and exit code 2, from main()
@@ -426,6 +442,29 @@ def _distributed(sc, out, endpoint, args, progress, local_agents, start_timeout_
     return summary, 0
 
 
+def _report_trace(out: Path) -> None:
+    """A traced run's breakdown and its trace.json (nothing for a run without a trace)."""
+    from comms.trace import TRACE_DIR
+
+    if not (out / TRACE_DIR).is_dir():
+        return
+    from deploy.output.trace import (
+        CHROME_FILE,
+        TraceError,
+        breakdown,
+        format_breakdown,
+        load,
+        write_chrome,
+    )
+
+    try:
+        traces = load([out])
+        print(format_breakdown(breakdown(traces)))
+        print(f"vpm: wrote {write_chrome(traces, out / CHROME_FILE)} (open it in Perfetto)")
+    except TraceError as e:  # a world on another host, say: `vpm trace` with every folder
+        print(f"vpm: the trace in {out / TRACE_DIR} is partial: {e}", file=sys.stderr)
+
+
 def _report(summary: dict, out: Path) -> None:
     for gone in summary.get("hosts_gave_up", []):  # under --on-fault skip: the run went on
         print(
@@ -436,6 +475,7 @@ def _report(summary: dict, out: Path) -> None:
         f"vpm: average latency {summary['avg_latency']:.4f} over {summary['ticks']} ticks "
         f"in {summary['wall_s']:.1f} s; wrote {out / 'run.rrd'} and {out / 'summary.json'}"
     )
+    _report_trace(out)
 
 
 def add_fault_argument(parser: argparse.ArgumentParser) -> None:
@@ -509,6 +549,7 @@ def _world_arguments(parser: argparse.ArgumentParser) -> None:
     )
     add_live_arguments(parser, "--viewer")
     add_secure_arguments(parser)
+    add_trace_argument(parser)
 
 
 def _world(args: argparse.Namespace) -> int:
@@ -572,6 +613,12 @@ def _host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--name", metavar="NAME", help="this host router's certificate name (with --secure)"
     )
+    parser.add_argument(
+        "--trace",
+        action="store_true",
+        help="time this host's agents' tick loops into DIR/trace/ (merge with the world's: vpm "
+        "trace WORLD_DIR DIR ...)",
+    )
 
 
 def _host(args: argparse.Namespace) -> int:
@@ -589,6 +636,7 @@ def _host(args: argparse.Namespace) -> int:
                 progress=not args.no_progress,
                 secure=args.secure,
                 name=args.name,
+                trace=args.trace,
             ),
         )
     except CertError as e:
@@ -610,6 +658,49 @@ def _host(args: argparse.Namespace) -> int:
         print("vpm: interrupted; every process of this host was stopped", file=sys.stderr)
         return 130
     print(f"vpm: host done: {', '.join(record['agents'])} ran to the end of run {record['run']}")
+    if args.trace:
+        print(f"vpm: this host's trace is in {record['out']}/trace: merge it with the world's, "
+              f"vpm trace WORLD_DIR {record['out']}")  # fmt: skip
+    return 0
+
+
+# --- trace: where a traced run's ticks went -------------------------------------------------------
+
+
+def _trace_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "folders",
+        nargs="+",
+        type=Path,
+        metavar="DIR",
+        help="the run's folder (vpm run/world --trace) and, for a run across machines, each "
+        "host's (vpm host --trace), copied here",
+    )
+    parser.add_argument("--json", action="store_true", help="print the breakdown as JSON")
+    parser.add_argument(
+        "--out", type=Path, metavar="FILE", help="the Perfetto trace (default DIR/trace.json)"
+    )
+
+
+def _trace(args: argparse.Namespace) -> int:
+    from deploy.output.trace import (
+        CHROME_FILE,
+        TraceError,
+        breakdown,
+        format_breakdown,
+        load,
+        write_chrome,
+    )
+
+    try:
+        traces = load(args.folders)
+        figures = breakdown(traces)
+    except TraceError as e:
+        print(f"vpm: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(figures, indent=1) if args.json else format_breakdown(figures))
+    path = write_chrome(traces, args.out or args.folders[0] / CHROME_FILE)
+    print(f"vpm: wrote {path} (open it in Perfetto)", file=sys.stderr if args.json else sys.stdout)
     return 0
 
 
@@ -881,6 +972,7 @@ COMMANDS: tuple[Command, ...] = (
     Command("host", "run some of a run's agents on this machine", _host_arguments, _host),
     Command("emulate", "run across emulated hosts, with faults", _emulate_arguments, _emulate),
     Command("certs", "make a secure run's CA and certificates", _certs_arguments, _certs),
+    Command("trace", "say where a traced run's ticks went", _trace_arguments, _trace),
     Command(
         "check", "validate a scenario, build its map and describe it", _check_arguments, _check
     ),

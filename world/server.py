@@ -29,6 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from comms import trace
 from comms.keys import COORDINATOR, WORLD, Keys
 from comms.messages import Ack, Command, GaveUp, TickReport
 from comms.transport import Presence, Receiver, Sender
@@ -183,7 +184,12 @@ class WorldServer:
             started = time.perf_counter()
             if not self.stats.first_tick_at:
                 self.stats.first_tick_at = time.time()
+            tick = self.lock.tick
+            if trace.ON:
+                trace.mark("tick", tick)
             commands, payloads = self._collect()
+            if trace.ON:
+                trace.mark("collected", tick)
             self.stats.rejected = (
                 self._rejected_before
                 + self._commands_in.rejected
@@ -191,11 +197,17 @@ class WorldServer:
                 + self._gave_up_in.rejected
             )
             report = advance(self.lock, commands, self.stats.rejected)
+            if trace.ON:
+                trace.mark("advanced", tick)
             if self._checkpoint is not None:
                 state = (self.lock, self.stats.for_checkpoint(), report)
                 self._checkpoint(self.lock.tick, state, payloads)
+            if trace.ON:
+                trace.mark("saved", tick)
             self.journal.append(report)
             self._metrics_out.send(report)
+            if trace.ON:
+                trace.mark("reported", tick)
             self.stats.add_tick(time.perf_counter() - started)
             if period:
                 time.sleep(max(0.0, started + period - time.perf_counter()))
@@ -308,6 +320,8 @@ class WorldServer:
         if self._shared_tick != self.lock.tick:
             self._shared_tick, self._shared = self.lock.tick, {}
         self._obs_out[name].send(self.lock.observation(name), self._shared)
+        if trace.ON:
+            trace.mark("obs", self.lock.tick, name)
 
     def _changes(self, tick: int) -> list[tuple[str, bool]]:
         """Liveliness changes since the last look; an agent coming up has rejoined."""
@@ -339,6 +353,8 @@ class WorldServer:
                 due[name] = now + patience
             elif wait:
                 due[name] = now + self.params.fault_timeout_s
+        if trace.ON:
+            trace.mark("published", tick)
         commands: dict[str, Command] = {}
         payloads: list[tuple[str, bytes]] = []
         while due:
@@ -377,6 +393,8 @@ class WorldServer:
             else:
                 commands[name] = cmd
                 payloads.append((name, payload))
+                if trace.ON:
+                    trace.mark("cmd", tick, name)
                 due.pop(name, None)
         return commands, payloads
 

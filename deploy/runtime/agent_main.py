@@ -10,6 +10,7 @@ from pathlib import Path
 
 from agents.base import UAV_NAME
 from agents.process import run_agent
+from comms import trace
 from comms.keys import Keys
 from comms.session import open_client
 from comms.transport import AgentLink
@@ -39,6 +40,7 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
     parser.add_argument("--checkpoints", type=Path, help="save and resume the agent's state here")
     args = parser.parse_args(argv)
     start_child(args.name)
+    trace.start(args.name)
     sc = read_scenario(args.scenario)
     if team is None or team.scenario != sc:
         team = build_team(sc)

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from agents.base import UAV_NAME, ugv_name
+from comms import trace
 from comms.secure import Credentials
 from deploy.scenario.config import Scenario, scenario_from_dict, scenario_to_dict
 
@@ -211,18 +212,25 @@ def start_child(name: str, log: Path | None = None) -> None:
 
 def run_main(main: Callable[..., int], name: str, *args: Any, **kwargs: Any) -> int:
     """`main(*args, **kwargs)`, under cProfile when VPM_PROFILE names a folder: the stats go to
-    FOLDER/`name`-PID.prof (read them with `python -m pstats`), also when main raises."""
-    folder = os.environ.get(PROFILE_ENV)
-    if not folder:
-        return main(*args, **kwargs)
-    import cProfile
-
-    profile = cProfile.Profile()
+    FOLDER/`name`-PID.prof (read them with `python -m pstats`), also when main raises. The
+    marks of a traced process (comms.trace, started by `main`) are written at its end too."""
     try:
-        return profile.runcall(main, *args, **kwargs)
+        folder = os.environ.get(PROFILE_ENV)
+        if not folder:
+            return main(*args, **kwargs)
+        import cProfile
+
+        profile = cProfile.Profile()
+        try:
+            return profile.runcall(main, *args, **kwargs)
+        finally:
+            Path(folder).mkdir(parents=True, exist_ok=True)
+            profile.dump_stats(str(Path(folder) / f"{name}-{os.getpid()}.prof"))
     finally:
-        Path(folder).mkdir(parents=True, exist_ok=True)
-        profile.dump_stats(str(Path(folder) / f"{name}-{os.getpid()}.prof"))
+        try:
+            trace.write()
+        except OSError as e:  # a full disk: the run's own result stands
+            logging.getLogger(__name__).warning("could not write the trace: %s", e)
 
 
 def exit_now(rc: int) -> None:

@@ -31,6 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from agents.base import ugv_index
+from comms import trace
 from comms.keys import COORDINATOR, WORLD, Keys
 from comms.messages import Ack, Telemetry, TickReport, decode, encode
 from comms.session import open_client
@@ -325,7 +326,11 @@ class Coordinator:
                     break
             step = self.telemetry.pop(tick - 1, {})
             report = self.pending.pop(tick)
+            if trace.ON:
+                trace.mark("record", report.tick)
             self.recorder.log_tick(report, [step[n] for n in self.names if n in step])
+            if trace.ON:
+                trace.mark("recorded", report.tick)
             self.per_tick.append(report.avg_latency)
             self.logged = tick
             self._recorded = report
@@ -433,6 +438,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     start_child("coordinator", args.log)
+    trace.start(COORDINATOR)
     t0 = args.t0 or time.time()
     sc = read_scenario(args.scenario)
     secure = credentials(args, COORDINATOR)

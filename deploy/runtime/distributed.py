@@ -15,6 +15,7 @@ from pathlib import Path
 from agents.base import UAV_NAME, ugv_name
 from comms.keys import COORDINATOR, WORLD
 from comms.session import endpoint_address, free_port, loopback_endpoint
+from comms.trace import TRACE_DIR
 from deploy.runtime.certs import check_team
 from deploy.runtime.child import SCENARIO_FILE, agent_names, read_scenario
 from deploy.runtime.local import run_id, run_inprocess
@@ -79,6 +80,7 @@ def run_distributed(
     secure: Path | None = None,
     on_fault: str = "wait",
     live: str | None = None,
+    trace: bool = False,
 ) -> dict:
     """Run `sc` as one process per agent plus world server and coordinator; returns the summary.
 
@@ -86,7 +88,8 @@ def run_distributed(
     second; `local_agents` are the agents to run here (default all; the others must join from
     hosts within `start_timeout_s`); `secure` is the run's certificates folder (mutual TLS and
     access control on every link); `on_fault` is the world's fault policy; `live` is
-    a viewer's gRPC URL the recording is streamed to as well. Writes DIR/run.rrd,
+    a viewer's gRPC URL the recording is streamed to as well; `trace`: every process writes the
+    timeline of its tick loop to DIR/trace/ (comms.trace, read by deploy.output.trace). Writes DIR/run.rrd,
     DIR/summary.json, DIR/processes.json and DIR/logs/. Raises SupervisorError when the run cannot
     be carried out; before anything starts, EndpointError for a `listen` that is no endpoint and
     CertError for credentials that cannot work.
@@ -105,6 +108,7 @@ def run_distributed(
         secure=secure,
         on_fault=on_fault,
         live=live,
+        trace=Path(out_dir) / TRACE_DIR if trace else None,
     )
     supervisor = Supervisor(
         sc, Path(out_dir), endpoint, run_id(sc, "distributed"), params, local_agents
@@ -140,8 +144,9 @@ def resume_distributed(out_dir: str | Path, progress: bool = True) -> dict:
     if summary is not None and summary.get("complete"):
         raise AlreadyFinished(summary)
     params = dict(record["params"], progress=progress)
-    if params.get("secure") is not None:
-        params["secure"] = Path(params["secure"])
+    for path in ("secure", "trace"):
+        if params.get(path) is not None:
+            params[path] = Path(params[path])
     supervisor = Supervisor(
         sc, out, record["endpoint"], record["run"], SupervisorParams(**params),
         record["local_agents"],

@@ -30,6 +30,7 @@ from comms.session import (
     open_client,
     open_host_router,
 )
+from comms.trace import TRACE_DIR
 from comms.transport import Sender, SpecError, fetch_spec
 from deploy.runtime.certs import check_credentials, check_team
 from deploy.runtime.child import agent_names
@@ -49,6 +50,7 @@ class HostParams:
     progress: bool = True
     secure: Path | None = None  # the run's certificates (vpm certs)
     name: str | None = None  # this host router's certificate name, under --secure
+    trace: bool = False  # each agent writes its tick loop's timeline to DIR/trace/
 
 
 def parse_agents(text: str) -> list[str] | None:
@@ -79,7 +81,8 @@ def run_host(
     params: HostParams = HostParams(),
     listen: str | None = None,
 ) -> dict:
-    """Join the run behind `connect` with `agents` (None: all); returns what host.json records.
+    """Join the run behind `connect` with `agents` (None: all); returns what host.json records,
+    and the host's folder as "out".
 
     Raises HostError or SupervisorError (the message says why), EndpointError for a bad endpoint."""
     endpoint_address(connect)
@@ -114,7 +117,10 @@ def run_host(
             spec.run,
             names,
             SupervisorParams(
-                max_restarts=params.max_restarts, progress=params.progress, secure=params.secure
+                max_restarts=params.max_restarts,
+                progress=params.progress,
+                secure=params.secure,
+                trace=out / TRACE_DIR if params.trace else None,
             ),
             spec.instance,
         )
@@ -137,7 +143,7 @@ def run_host(
                     sender.close()
             raise
     say(f"host: the run is over ({record['restarts']} restarts)")
-    return record
+    return {**record, "out": str(out)}
 
 
 def gave_up(name: str | None, agents: Sequence[str], error: Exception) -> GaveUp:

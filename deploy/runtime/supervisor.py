@@ -37,6 +37,7 @@ from pathlib import Path
 
 from agents.process import AGENT_OUTPUT, WORLD_LOST
 from comms.secure import tls_endpoint
+from comms.trace import TRACE_ENV
 from deploy.output.segments import SEGMENTS_DIR
 from deploy.runtime.child import (
     CHECKPOINTS_DIR,
@@ -88,6 +89,7 @@ class SupervisorParams:
     secure: Path | None = None  # the run's certificates: every session uses mutual TLS
     on_fault: str = "wait"  # the world's fault policy: "wait" (pause the clock) or "skip"
     live: str | None = None  # a viewer's gRPC URL the coordinator streams the recording to
+    trace: Path | None = None  # each child writes its tick loop's timeline here (comms.trace)
 
 
 @dataclass
@@ -160,6 +162,8 @@ class ProcessGroup:
         # Eight processes import the same modules: let the first compile them for the others.
         env.pop("PYTHONDONTWRITEBYTECODE", None)
         env.setdefault("NUMBA_NUM_THREADS", str(self.numba_threads()))
+        if self.params.trace is not None:
+            env[TRACE_ENV] = str(self.params.trace)
         return env
 
     def _zygote_for(self, child: Child) -> Zygote | None:
@@ -394,7 +398,9 @@ class Supervisor(ProcessGroup):
 
     def _write_run_file(self) -> None:
         params = dataclasses.asdict(self.params)
-        params["secure"] = None if self.params.secure is None else str(self.params.secure)
+        for path in ("secure", "trace"):
+            value = getattr(self.params, path)
+            params[path] = None if value is None else str(value)
         record = {
             "run": self.run_id,
             "instance": self.instance,

@@ -9,6 +9,7 @@ import logging
 import sys
 from pathlib import Path
 
+from comms import trace
 from comms.keys import WORLD, Keys
 from comms.secure import access_control
 from comms.session import open_router
@@ -44,6 +45,7 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
     parser.add_argument("--on-fault", choices=("wait", "skip"), default="wait")
     args = parser.parse_args(argv)
     start_child("world")
+    trace.start(WORLD)
     sc = read_scenario(args.scenario)
     if team is None or team.scenario != sc:
         team = build_team(sc)
