@@ -442,8 +442,10 @@ def _distributed(sc, out, endpoint, args, progress, local_agents, start_timeout_
     return summary, 0
 
 
-def _report_trace(out: Path) -> None:
-    """A traced run's breakdown and its trace.json (nothing for a run without a trace)."""
+def _report_trace(out: Path, hosts: Sequence[Path] = ()) -> None:
+    """A traced run's breakdown and its trace.json, from the run's folder and its `hosts`'
+    (nothing for a run without a trace). A world whose agents' timelines are elsewhere says how
+    to read them together."""
     from comms.trace import TRACE_DIR
 
     if not (out / TRACE_DIR).is_dir():
@@ -458,14 +460,20 @@ def _report_trace(out: Path) -> None:
     )
 
     try:
-        traces = load([out])
-        print(format_breakdown(breakdown(traces)))
-        print(f"vpm: wrote {write_chrome(traces, out / CHROME_FILE)} (open it in Perfetto)")
-    except TraceError as e:  # a world on another host, say: `vpm trace` with every folder
-        print(f"vpm: the trace in {out / TRACE_DIR} is partial: {e}", file=sys.stderr)
+        traces = load([out, *(h for h in hosts if (h / TRACE_DIR).is_dir())])
+        figures = breakdown(traces)
+    except TraceError as e:
+        print(f"vpm: the trace in {out / TRACE_DIR} cannot be read: {e}", file=sys.stderr)
+        return
+    if any(a["own_work"] is None for a in figures["agents"].values()):
+        print(f"vpm: the world's trace is in {out / TRACE_DIR}; read it with the agent hosts' "
+              f"folders: vpm trace {out} HOST_DIR ...")  # fmt: skip
+        return
+    print(format_breakdown(figures))
+    print(f"vpm: wrote {write_chrome(traces, out / CHROME_FILE)} (open it in Perfetto)")
 
 
-def _report(summary: dict, out: Path) -> None:
+def _report(summary: dict, out: Path, hosts: Sequence[Path] = ()) -> None:
     for gone in summary.get("hosts_gave_up", []):  # under --on-fault skip: the run went on
         print(
             f"vpm: host {gone['host']} gave up on {', '.join(gone['agents'])} at tick "
@@ -475,7 +483,7 @@ def _report(summary: dict, out: Path) -> None:
         f"vpm: average latency {summary['avg_latency']:.4f} over {summary['ticks']} ticks "
         f"in {summary['wall_s']:.1f} s; wrote {out / 'run.rrd'} and {out / 'summary.json'}"
     )
-    _report_trace(out)
+    _report_trace(out, hosts)
 
 
 def add_fault_argument(parser: argparse.ArgumentParser) -> None:
@@ -778,6 +786,7 @@ def _emulate_arguments(parser: argparse.ArgumentParser) -> None:
     )
     add_live_arguments(parser)
     add_secure_arguments(parser, listens=False)
+    add_trace_argument(parser)
 
 
 def _emulate(args: argparse.Namespace) -> int:
@@ -827,6 +836,7 @@ def _emulate(args: argparse.Namespace) -> int:
             args.secure,
             args.on_fault,
             _live_url(args),
+            args.trace,
         )
         out = _out_dir(args, sc)
         print(
@@ -841,7 +851,7 @@ def _emulate(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("vpm: interrupted; every namespace, link and process was removed", file=sys.stderr)
         return 130
-    _report(summary, out)
+    _report(summary, out, [out / "hosts" / host["name"] for host in summary["hosts"]])
     for host in summary["hosts"]:
         print(
             f"vpm:   {host['name']} {host['address']:<12} sent {host['bytes_sent']:>10} B  "

@@ -67,6 +67,7 @@ class EmulateParams:
     secure: Path | None = None  # certificates; made for this run's names if DIR does not exist
     on_fault: str = "wait"  # the world's policy; under "wait" a fault's end comes on a stall
     live: str | None = None  # a Rerun viewer's gRPC URL on this machine's loopback
+    trace: bool = False  # the world and every host trace their processes (vpm ... --trace)
 
 
 def host_names(n: int) -> list[str]:
@@ -153,6 +154,8 @@ class Emulation:
         world += ["--secure", str(params.secure)] if params.secure else ["--insecure"]
         if not params.progress:
             world.append("--no-progress")
+        if params.trace:
+            world.append("--trace")
         self.world_argv = world
         self.hosts: dict[str, _Host] = {}
         for name in self.names[1:]:
@@ -162,6 +165,8 @@ class Emulation:
                 argv += ["--out", str(self.out / "hosts" / name), "--no-progress"]
                 if params.secure:
                     argv += ["--secure", str(params.secure), "--name", name]
+                if params.trace:
+                    argv.append("--trace")
                 self.hosts[name] = _Host(
                     name, self.placement[name], argv, self.out / "hosts" / f"{name}.log"
                 )

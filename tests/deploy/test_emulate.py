@@ -75,8 +75,16 @@ def _agents_of(summary: dict, host: str) -> list[str]:
 
 @pytest.mark.timeout(300)
 def test_emulated_hosts_equal_inprocess(tmp_path):
-    summary = _emulate(tmp_path, "--hosts", "4", "--ticks", "150")
+    """Traced, too (--trace): the hosts' timelines read with the world's, the result unchanged."""
+    summary = _emulate(tmp_path, "--hosts", "4", "--ticks", "150", "--trace")
     assert summary["latency_per_tick"] == _inprocess(150)
+    from deploy.output.trace import breakdown, load
+
+    hosts_dir = tmp_path / "emu" / "hosts"
+    traced = breakdown(load([tmp_path / "emu", *(hosts_dir / h for h in ("h1", "h2", "h3"))]))
+    assert traced["ticks"] == 150 and len(traced["agents"]) == 6
+    assert all(a["own_work"] is not None for a in traced["agents"].values())
+    assert (tmp_path / "emu" / "trace.json").is_file()
     assert summary["mode"] == "emulated" and summary["faults"] == []
     hosts = {h["name"]: h for h in summary["hosts"]}
     assert list(hosts) == ["h0", "h1", "h2", "h3"]

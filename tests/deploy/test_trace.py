@@ -201,8 +201,8 @@ def test_a_world_and_a_host_traced_apart_are_read_together(tmp_path):
         kill_run(world, world_dir)
     assert host.returncode == 0, said_host
     assert world.returncode == 0, said
-    # The world's folder holds no agent's timeline: its breakdown says so and what to do.
-    assert "wire+wake-ups" in said and "vpm trace" in said
+    # The world's folder holds no agent's timeline: it says how to read it with the host's.
+    assert "wire+wake-ups" not in said and f"vpm trace {world_dir} HOST_DIR" in said
     assert f"vpm trace WORLD_DIR {host_dir}" in said_host
     assert {t.name for t in load([world_dir])} == {"world", "coordinator"}
     b = breakdown(load([world_dir, host_dir]))
