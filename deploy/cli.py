@@ -450,27 +450,20 @@ def _report_trace(out: Path, hosts: Sequence[Path] = ()) -> None:
 
     if not (out / TRACE_DIR).is_dir():
         return
-    from deploy.output.trace import (
-        CHROME_FILE,
-        TraceError,
-        breakdown,
-        format_breakdown,
-        load,
-        write_chrome,
-    )
+    from deploy.output import trace as tr
 
     try:
-        traces = load([out, *(h for h in hosts if (h / TRACE_DIR).is_dir())])
-        figures = breakdown(traces)
-    except TraceError as e:
+        traces = tr.load([out, *(h for h in hosts if (h / TRACE_DIR).is_dir())])
+        figures = tr.breakdown(traces)
+    except tr.TraceError as e:
         print(f"vpm: the trace in {out / TRACE_DIR} cannot be read: {e}", file=sys.stderr)
         return
     if any(a["own_work"] is None for a in figures["agents"].values()):
         print(f"vpm: the world's trace is in {out / TRACE_DIR}; read it with the agent hosts' "
               f"folders: vpm trace {out} HOST_DIR ...")  # fmt: skip
         return
-    print(format_breakdown(figures))
-    print(f"vpm: wrote {write_chrome(traces, out / CHROME_FILE)} (open it in Perfetto)")
+    print(tr.format_breakdown(figures))
+    print(f"vpm: wrote {tr.write_chrome(traces, out / tr.CHROME_FILE)} (open it in Perfetto)")
 
 
 def _report(summary: dict, out: Path, hosts: Sequence[Path] = ()) -> None:
@@ -691,23 +684,16 @@ def _trace_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _trace(args: argparse.Namespace) -> int:
-    from deploy.output.trace import (
-        CHROME_FILE,
-        TraceError,
-        breakdown,
-        format_breakdown,
-        load,
-        write_chrome,
-    )
+    from deploy.output import trace as tr
 
     try:
-        traces = load(args.folders)
-        figures = breakdown(traces)
-    except TraceError as e:
+        traces = tr.load(args.folders)
+        figures = tr.breakdown(traces)
+    except tr.TraceError as e:
         print(f"vpm: error: {e}", file=sys.stderr)
         return 2
-    print(json.dumps(figures, indent=1) if args.json else format_breakdown(figures))
-    path = write_chrome(traces, args.out or args.folders[0] / CHROME_FILE)
+    print(json.dumps(figures, indent=1) if args.json else tr.format_breakdown(figures))
+    path = tr.write_chrome(traces, args.out or args.folders[0] / tr.CHROME_FILE)
     print(f"vpm: wrote {path} (open it in Perfetto)", file=sys.stderr if args.json else sys.stdout)
     return 0
 
