@@ -23,6 +23,7 @@ from pathlib import Path
 
 TRACE_ENV = "VPM_TRACE"  # a folder: each traced process writes NAME-PID.json there
 TRACE_DIR = "trace"  # that folder, in a run folder
+HOST_ENV = "VPM_TRACE_HOST"  # the host's name in a trace (default: the machine's hostname)
 MAX_MARKS = 1_000_000  # per process (about 60 MB as Python tuples); later marks are dropped
 FORMAT = 1
 
@@ -68,7 +69,7 @@ def write() -> Path | None:
         "format": FORMAT,
         "name": _name,
         "pid": os.getpid(),
-        "host": socket.gethostname(),
+        "host": os.environ.get(HOST_ENV) or socket.gethostname(),
         # One moment on both clocks: where the monotonic clock's zero lies in wall-clock time.
         "wall_ns": time.time_ns(),
         "monotonic_ns": time.monotonic_ns(),

@@ -15,6 +15,7 @@ object removes every namespace, link and process it made.
 from __future__ import annotations
 
 import json
+import os
 import queue
 import signal
 import subprocess
@@ -27,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import urlsplit, urlunsplit
 
+from comms.trace import HOST_ENV
 from deploy.output.net import NetRecording, merge_into
 from deploy.runtime.certs import default_names, make_certs
 from deploy.runtime.child import agent_names, log_tail
@@ -68,6 +70,12 @@ class EmulateParams:
     on_fault: str = "wait"  # the world's policy; under "wait" a fault's end comes on a stall
     live: str | None = None  # a Rerun viewer's gRPC URL on this machine's loopback
     trace: bool = False  # the world and every host trace their processes (vpm ... --trace)
+
+
+def _host_env(name: str) -> dict[str, str]:
+    """An emulated host's processes' environment: named as the host in a trace (they share this
+    machine's hostname)."""
+    return {**os.environ, HOST_ENV: name}
 
 
 def host_names(n: int) -> list[str]:
@@ -192,7 +200,12 @@ class Emulation:
         host.killed = False
         with open(host.log, "ab") as log:
             host.proc = self.net.popen(
-                name, host.argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT
+                name,
+                host.argv,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=_host_env(name),
             )
 
     def _kill(self, name: str) -> int:
@@ -215,7 +228,9 @@ class Emulation:
         argv = [*_vpm(), "run", "--resume", str(self.out)]
         if not self.params.progress:
             argv.append("--no-progress")
-        self.world = self.net.popen(WORLD_HOST, argv, stdin=subprocess.DEVNULL)
+        self.world = self.net.popen(
+            WORLD_HOST, argv, stdin=subprocess.DEVNULL, env=_host_env(WORLD_HOST)
+        )
         self.world_restarts += 1
         self._start_watcher()
         self.world_down = False
@@ -276,7 +291,9 @@ class Emulation:
                         "--viewer",
                         _relayed(self.params.live, relay.start()),
                     ]
-                self.world = self.net.popen(WORLD_HOST, world_argv, stdin=subprocess.DEVNULL)
+                self.world = self.net.popen(
+                    WORLD_HOST, world_argv, stdin=subprocess.DEVNULL, env=_host_env(WORLD_HOST)
+                )
                 self._start_watcher()
                 for name in self.hosts:
                     self._start_host(name)

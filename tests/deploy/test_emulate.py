@@ -83,6 +83,8 @@ def test_emulated_hosts_equal_inprocess(tmp_path):
     hosts_dir = tmp_path / "emu" / "hosts"
     traced = breakdown(load([tmp_path / "emu", *(hosts_dir / h for h in ("h1", "h2", "h3"))]))
     assert traced["ticks"] == 150 and len(traced["agents"]) == 6
+    assert {"world", "coordinator"} <= set(traced["hosts"]["h0"])  # each host by its own name
+    assert {a["host"] for a in traced["agents"].values()} <= {"h0", "h1", "h2", "h3"}
     assert all(a["own_work"] is not None for a in traced["agents"].values())
     assert (tmp_path / "emu" / "trace.json").is_file()
     assert summary["mode"] == "emulated" and summary["faults"] == []
