@@ -12,6 +12,7 @@ import signal
 import sys
 import threading
 import time
+import types
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -157,7 +158,20 @@ def cpu_state(pid: int) -> tuple[str | None, int | None]:
         return None, None
 
 
-def _terminate(signum: int, frame: object) -> None:
+TERMINATE_AGAIN_S = 0.05  # a SIGTERM that came inside a numba call is taken this much later
+_NUMBA_PATH = f"{os.sep}numba{os.sep}"
+
+
+def _terminate(signum: int, frame: types.FrameType | None) -> None:
+    """SIGTERM as a clean exit (SystemExit), but not inside a numba call. Python runs a
+    handler between bytecodes, and numba's dispatcher runs some Python of its own as a kernel
+    returns (unpickling what it boxes): an exception raised there comes out of the kernel as a
+    SystemError with a traceback in the log, and can crash the interpreter. Stopping a 40-UGV
+    run during a round start left such a traceback in every planning agent's log. Then the
+    signal is sent again a moment later, when the kernel has returned."""
+    if frame is not None and _NUMBA_PATH in frame.f_code.co_filename:
+        threading.Timer(TERMINATE_AGAIN_S, os.kill, (os.getpid(), signum)).start()
+        return
     raise SystemExit(128 + signum)
 
 
