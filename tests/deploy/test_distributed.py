@@ -293,12 +293,17 @@ def _pids(out: Path) -> dict[str, int]:
 
 
 def _kill_during_run(
-    launch, ticks: int, rate: str, kills: list[tuple[int, tuple[str, ...]]], extra: tuple = ()
+    launch,
+    ticks: int,
+    rate: str,
+    kills: list[tuple[int, tuple[str, ...]]],
+    extra: tuple = (),
+    flags: tuple = (),
 ):
-    """A QUICK run of `ticks` at `rate` (and the `extra` sets) in which, at each (tick, names)
-    of `kills`, those processes are killed with SIGKILL (one killed before, once its restart is
-    up); returns the run's folder, its summary and the supervisor's stderr."""
-    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}", *extra), "--rate", rate)
+    """A QUICK run of `ticks` at `rate` (and the `extra` sets, and `vpm run`'s `flags`) in which,
+    at each (tick, names) of `kills`, those processes are killed with SIGKILL (one killed before,
+    once its restart is up); returns the run's folder, its summary and the supervisor's stderr."""
+    proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}", *extra), "--rate", rate, *flags)
     killed: dict[str, int] = {}
     with _connect(endpoint, out) as session:
         tap = Tap(session, "vpm/*/metrics")
@@ -319,18 +324,25 @@ def _kill_during_run(
 @pytest.mark.timeout(300)
 def test_kill_9_of_agents_leaves_the_result_bit_identical(launch):
     """kill -9 of a UGV and the UAV in the same tick, then of the UGV again: each resumes from
-    its checkpoint, the clock waits for it, and the run equals the clean in-process run."""
+    its checkpoint, the clock waits for it, and the run equals the clean in-process run. Traced
+    (--trace): a killed process leaves no timeline, and its restart's is read in its place."""
     rng = np.random.default_rng()
     ticks = 150
     first = int(rng.integers(0.2 * ticks, 0.5 * ticks))
     second = int(rng.integers(0.6 * ticks, 0.8 * ticks))
     kills = [(first, ("ugv-1", "uav")), (second, ("ugv-1",))]
-    out, summary, _ = _kill_during_run(launch, ticks, "25", kills)
+    out, summary, _ = _kill_during_run(launch, ticks, "25", kills, flags=("--trace",))
     assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
     assert summary["restarts_by_agent"] == {"ugv-1": 2, "uav": 1}
     assert summary["deadline_misses"] == 0 and summary["complete"]
     assert "resumed ugv-1 from its checkpoint" in (out / "logs" / "ugv-1.log").read_text()
     _recorded_whole(out, ticks)
+    from deploy.output.trace import breakdown, load
+
+    traces = load([out])
+    assert sum(t.name == "ugv-1" for t in traces) == 1  # the two killed wrote none
+    traced = breakdown(traces)
+    assert traced["ticks"] == ticks and traced["agents"]["ugv-1"]["own_work"] is not None
 
 
 @pytest.mark.timeout(300)
