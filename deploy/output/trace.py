@@ -192,11 +192,15 @@ def format_breakdown(b: dict) -> str:
         f"host{'s' if hosts != 1 else ''}; ms, median / 90th percentile"
     ]
     lines.append("world: " + ", ".join(f"{part} {_cell(b['world'][part])}" for part in b["world"]))
-    rows = [("agent", "round trip", "own work", "step", "save", "send", "wire+wake-ups", "last")]
+    # Across hosts, which host each agent ran on: the wire is theirs.
+    host = (lambda a: (a["host"] or "-",)) if hosts > 1 else (lambda a: ())
+    rows = [("agent", *(("host",) if hosts > 1 else ()), "round trip", "own work", "step", "save",
+             "send", "wire+wake-ups", "last")]  # fmt: skip
     for name, a in b["agents"].items():
         rows.append(
             (
                 name,
+                *host(a),
                 _cell(a["round_trip"]),
                 _cell(a["own_work"]),
                 _cell(a["step"]),

@@ -89,7 +89,12 @@ def test_the_breakdown_splits_each_round_trip_on_each_process_s_own_clock():
     assert ugv0["wire_and_wakeups"]["median"] == 2.5 and ugv1["wire_and_wakeups"]["median"] == 1.5
     assert (ugv0["last_to_answer"], ugv1["last_to_answer"]) == (1, 1)
     text = format_breakdown(b)
-    assert "2 ticks, 3 processes on 2 hosts" in text and "ugv-1" in text
+    assert "2 ticks, 3 processes on 2 hosts" in text
+    header, *rows = text.splitlines()[2:]
+    assert header.split()[:2] == ["agent", "host"]  # across hosts, each agent's host
+    assert [row.split()[:2] for row in rows] == [["ugv-0", "b"], ["ugv-1", "b"]]
+    one_host = format_breakdown(breakdown([_world(), _agent("ugv-0", 0, host="a")]))
+    assert one_host.splitlines()[2].split()[:2] == ["agent", "round"]
 
 
 def test_an_agent_without_checkpoints_sends_from_its_step():
