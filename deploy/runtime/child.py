@@ -158,21 +158,28 @@ def cpu_state(pid: int) -> tuple[str | None, int | None]:
         return None, None
 
 
-TERMINATE_AGAIN_S = 0.05  # a SIGTERM that came inside a numba call is taken this much later
+SIGNAL_AGAIN_S = 0.05  # a signal that came inside a numba call is taken this much later
 _NUMBA_PATH = f"{os.sep}numba{os.sep}"
 
 
-def _terminate(signum: int, frame: types.FrameType | None) -> None:
-    """SIGTERM as a clean exit (SystemExit), but not inside a numba call. Python runs a
+def outside_numba(signum: int, frame: types.FrameType | None) -> bool:
+    """Whether the handler of `signum`, running in `frame`, may raise now. Python runs a
     handler between bytecodes, and numba's dispatcher runs some Python of its own as a kernel
     returns (unpickling what it boxes): an exception raised there comes out of the kernel as a
-    SystemError with a traceback in the log, and can crash the interpreter. Stopping a 40-UGV
-    run during a round start left such a traceback in every planning agent's log. Then the
-    signal is sent again a moment later, when the kernel has returned."""
+    SystemError, and sometimes crashes the interpreter (a Ctrl-C of `vpm run --inprocess` at 40
+    UGVs, while the sight lists were built, 3 times in 10; a stop of a 40-UGV distributed run
+    during a round start left a traceback in every planning agent's log). There, the signal is
+    sent again SIGNAL_AGAIN_S later, when the kernel has returned, and this returns False."""
     if frame is not None and _NUMBA_PATH in frame.f_code.co_filename:
-        threading.Timer(TERMINATE_AGAIN_S, os.kill, (os.getpid(), signum)).start()
-        return
-    raise SystemExit(128 + signum)
+        threading.Timer(SIGNAL_AGAIN_S, os.kill, (os.getpid(), signum)).start()
+        return False
+    return True
+
+
+def _terminate(signum: int, frame: types.FrameType | None) -> None:
+    """SIGTERM as a clean exit (SystemExit), but not inside a numba call (`outside_numba`)."""
+    if outside_numba(signum, frame):
+        raise SystemExit(128 + signum)
 
 
 def lower_priority(by: int) -> None:

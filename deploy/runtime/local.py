@@ -18,7 +18,8 @@ import queue
 import signal
 import threading
 import time
-from collections.abc import Sequence
+import types
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from tqdm import tqdm
@@ -26,7 +27,7 @@ from tqdm import tqdm
 from agents.base import Agent
 from agents.process import on_the_wire
 from comms.messages import Command, Observation, Telemetry, decode, encode
-from deploy.runtime.child import usable_cores
+from deploy.runtime.child import outside_numba, usable_cores
 from deploy.runtime.summary import make_summary, write_summary
 from deploy.scenario.config import Scenario
 
@@ -56,41 +57,28 @@ def _threadsafe_numba() -> bool:
     return numba.threading_layer() != "workqueue"
 
 
-class Interrupts:
-    """Ctrl-C taken as a flag while an in-process run works, and raised as KeyboardInterrupt
-    only where `check` is called, between numba kernels: a KeyboardInterrupt raised while a
-    kernel runs on the main thread comes out of it as a SystemError, and sometimes as a
-    segmentation fault once the kernel boxes its results (seen 3 times in 10 at 40 UGVs while
-    the team's sight lists were built). A second Ctrl-C interrupts at once, as Python would (for a
-    plug-in's step that never returns). Only Python's own handler is replaced, and only on the
+def _interrupt(signum: int, frame: types.FrameType | None) -> None:
+    """Ctrl-C as KeyboardInterrupt, but not inside a numba call (`outside_numba`)."""
+    if outside_numba(signum, frame):
+        raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _interrupts_outside_numba() -> Iterator[None]:
+    """Ctrl-C interrupts the run at once, but a kernel running on the main thread first returns
+    (deploy.runtime.child.outside_numba). Only Python's own handler is replaced, and only on the
     main thread: an ignored SIGINT (a background job's) or a handler of the caller's stays."""
-
-    def __init__(self) -> None:
-        self.pending = False
-        self._installed = False
-
-    def __enter__(self) -> Interrupts:
-        if (
-            threading.current_thread() is threading.main_thread()
-            and signal.getsignal(signal.SIGINT) is signal.default_int_handler
-        ):
-            signal.signal(signal.SIGINT, self._take)
-            self._installed = True
-        return self
-
-    def _take(self, signum: int, frame: object) -> None:
-        self.pending = True
-        signal.signal(signal.SIGINT, signal.default_int_handler)  # the next one at once
-
-    def check(self) -> None:
-        """Raise KeyboardInterrupt if a Ctrl-C came since the run began."""
-        if self.pending:
-            raise KeyboardInterrupt
-
-    def __exit__(self, *exc: object) -> None:
-        if self._installed:
-            signal.signal(signal.SIGINT, signal.default_int_handler)
-            self._installed = False
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+    ):
+        yield
+        return
+    signal.signal(signal.SIGINT, _interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 class Stepper:
@@ -108,19 +96,10 @@ class Stepper:
     numba's workqueue layer (which aborts when two threads launch kernels), everything steps on
     the calling thread."""
 
-    def __init__(
-        self,
-        agents: dict[str, Agent],
-        names: Sequence[str],
-        threads: int,
-        interrupts: Interrupts | None = None,
-    ) -> None:
-        """`interrupts`: checked between the steps taken here and while the threads' are
-        waited for (a Ctrl-C then drops the plans not yet started)."""
+    def __init__(self, agents: dict[str, Agent], names: Sequence[str], threads: int) -> None:
         from agents.ugv.agent import VPMAgent
 
         self.agents = agents
-        self._check = interrupts.check if interrupts is not None else lambda: None
         self.names = list(names)
         self._planners = [
             (i, agents[n]) for i, n in enumerate(self.names) if isinstance(agents[n], VPMAgent)
@@ -150,11 +129,7 @@ class Stepper:
         """Each agent's output for its observation (`observations` in the order of `names`);
         what a step raised is raised here, the first agent's in that order."""
         if not self._threads:
-            out = []
-            for name, obs in zip(self.names, observations, strict=True):
-                self._check()
-                out.append(self.agents[name].step(obs))
-            return out
+            return [self.agents[n].step(o) for n, o in zip(self.names, observations, strict=True)]
         planning = [i for i, agent in self._planners if agent.plans(observations[i].tick)]
         # Whole rounds of `threads` plans go to the threads; what is left over would leave
         # threads idle, so it plans afterwards here, with all of numba's threads.
@@ -165,12 +140,8 @@ class Stepper:
             self._todo.put((i, observations[i], out))
         for i in sorted(set(range(len(self.names))) - set(planning)):
             self._step_here(i, observations[i], out)
-        waiting = len(away)
-        while waiting:
-            self._check()
-            with contextlib.suppress(queue.Empty):
-                self._done.get(timeout=0.05)
-                waiting -= 1
+        for _ in away:
+            self._done.get()
         for i in after:
             self._step_here(i, observations[i], out)
         for ok, value in out:
@@ -179,7 +150,6 @@ class Stepper:
         return [value for _, value in out]
 
     def _step_here(self, i: int, obs: Observation, out: list) -> None:
-        self._check()
         try:
             out[i] = (True, self.agents[self.names[i]].step(obs))
         except Exception as e:  # raised by `step`, in agent order
@@ -198,6 +168,7 @@ class Stepper:
         self._threads = []
 
 
+@_interrupts_outside_numba()
 def run_inprocess(
     sc: Scenario,
     out_dir: str | Path | None = None,
@@ -207,19 +178,7 @@ def run_inprocess(
 ) -> dict:
     """Run a scenario to the end in this process; write run.rrd and summary.json to `out_dir`
     (and stream the recording to the viewer at gRPC URL `live`, if given). A Ctrl-C stops it
-    with KeyboardInterrupt between kernels (`Interrupts`)."""
-    with Interrupts() as interrupts:
-        return _run_inprocess(sc, out_dir, progress, record, live, interrupts)
-
-
-def _run_inprocess(
-    sc: Scenario,
-    out_dir: str | Path | None,
-    progress: bool,
-    record: bool,
-    live: str | None,
-    interrupts: Interrupts,
-) -> dict:
+    with KeyboardInterrupt, once a kernel running on the main thread has returned."""
     # Imported here: a distributed run's supervisor imports this module but never records, and
     # importing Rerun took 0.3-0.4 s of its start; nor does it need numba, which the team's
     # modules import (agents/params.py).
@@ -229,13 +188,8 @@ def _run_inprocess(
     t0 = time.perf_counter()
     threads = _fit_threads()
     team = build_team(sc)
-    interrupts.check()
     lock = make_lockstep(team)
-    agents = {}
-    for name in lock.names:
-        interrupts.check()
-        agents[name] = make_agent(team, name)
-    interrupts.check()
+    agents = {name: make_agent(team, name) for name in lock.names}
     out = Path(out_dir) if out_dir is not None else None
     recorder = None
     if out is not None:
@@ -252,14 +206,13 @@ def _run_inprocess(
     per_tick: list[float] = []
     plugins = [i for i, n in enumerate(lock.names) if is_plugin_agent(sc, n)]
     report = None
-    stepper = Stepper(agents, lock.names, threads, interrupts)
+    stepper = Stepper(agents, lock.names, threads)
     startup_s = time.perf_counter() - t0
     bar = tqdm(
         total=sc.ticks, desc=f"{sc.name} in-process", unit="tick", disable=not progress, leave=False
     )
     try:
         for _ in range(sc.ticks):
-            interrupts.check()
             shared: dict = {}  # the tick's envelopes, converted once (as the world does)
             observations = [
                 decode(encode(lock.observation(name), shared), Observation) for name in lock.names
@@ -271,11 +224,9 @@ def _run_inprocess(
                     lock.names, observations, stepper.step(observations), strict=True
                 )
             }
-            interrupts.check()
             report = lock.advance(commands)
             per_tick.append(report.avg_latency)
             if recorder is not None:
-                interrupts.check()
                 telemetry = [agents[n].telemetry() for n in lock.names]
                 for i in plugins:
                     telemetry[i] = on_the_wire(

@@ -125,26 +125,15 @@ def test_usable_cores_takes_the_quota_rounded_up(monkeypatch):
 
 
 _SIGTERM_IN_A_KERNEL = """
-import os, signal, sys, threading, time
-import numpy as np
-from numba import njit
+import os, signal, threading, time
+from busy_kernel import LONG, busy
 from deploy.runtime import child
-
-@njit(nogil=True)
-def busy(n):
-    x = np.uint64(88172645463325252)
-    for _ in range(n):
-        x ^= x << np.uint64(13)
-        x ^= x >> np.uint64(7)
-        x ^= x << np.uint64(17)
-    out = np.full(3, x)
-    return out, out.copy()
 
 busy(10)
 signal.signal(signal.SIGTERM, child._terminate)
 threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGTERM)).start()
 try:
-    a, b = busy(600_000_000)  # about a second, past the signal
+    result = busy(LONG)
     print("returned", flush=True)
     time.sleep(10)
 finally:
@@ -156,8 +145,13 @@ finally:
 def test_a_sigterm_during_a_kernel_stops_the_child_once_the_kernel_returns():
     """Raised inside the kernel's call (numba runs Python of its own as it returns), the
     SystemExit came out as a SystemError and a traceback in the child's log."""
+    path = os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])
     done = subprocess.run(
-        [sys.executable, "-c", _SIGTERM_IN_A_KERNEL], capture_output=True, text=True, timeout=100
+        [sys.executable, "-c", _SIGTERM_IN_A_KERNEL],
+        capture_output=True,
+        text=True,
+        timeout=100,
+        env={**os.environ, "PYTHONPATH": path},
     )
     assert done.stdout.split() == ["returned", "stopped"], done.stderr
     assert done.returncode == 128 + 15 and "Error" not in done.stderr

@@ -167,60 +167,48 @@ def _ctrl_c_in(seconds: float):
 
 @pytest.mark.timeout(120)
 def test_a_ctrl_c_during_a_kernel_waits_for_it_to_return(python_sigint):
-    """Without Interrupts the kernel's call raises a SystemError (numba returns its result with
-    the KeyboardInterrupt set), or crashes the interpreter."""
-    import numpy as np
-    from numba import njit
+    """Raised inside the kernel's call (numba runs Python of its own as it returns), the
+    KeyboardInterrupt came out as a SystemError, or crashed the interpreter."""
+    import time
 
-    from deploy.runtime.local import Interrupts
+    from busy_kernel import LONG, busy
 
-    @njit(nogil=True)
-    def busy(n):
-        x = np.uint64(88172645463325252)
-        for _ in range(n):
-            x ^= x << np.uint64(13)
-            x ^= x >> np.uint64(7)
-            x ^= x << np.uint64(17)
-        out = np.full(3, x)
-        return out, out.copy()
+    from deploy.runtime import local
 
-    small, _ = busy(10)
-    with Interrupts() as interrupts:
+    busy(10)
+    result = None
+    with local._interrupts_outside_numba(), pytest.raises(KeyboardInterrupt):
         timer = _ctrl_c_in(0.05)
-        a, b = busy(600_000_000)  # about a second on this machine, past the signal
-        timer.join()
-        assert interrupts.pending and (a == b).all()
-        with pytest.raises(KeyboardInterrupt):
-            interrupts.check()
+        result = busy(LONG)
+        time.sleep(5)
+        pytest.fail("the Ctrl-C was never raised")
+    timer.join()
+    assert result is not None and (result[0] == result[1]).all()
 
 
 @pytest.mark.timeout(60)
-def test_a_second_ctrl_c_interrupts_at_once_and_the_handler_is_put_back(python_sigint):
+def test_a_ctrl_c_outside_a_kernel_interrupts_at_once_and_the_handler_is_put_back(python_sigint):
     import signal
     import time
 
-    from deploy.runtime.local import Interrupts
+    from deploy.runtime import local
 
-    with Interrupts() as interrupts, pytest.raises(KeyboardInterrupt):
-        os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.01)  # (Python runs the handler between bytecodes)
-        assert interrupts.pending
+    with local._interrupts_outside_numba(), pytest.raises(KeyboardInterrupt):
         os.kill(os.getpid(), signal.SIGINT)
         time.sleep(5)  # what a plug-in's step that never returns would do
-        pytest.fail("the second Ctrl-C did not interrupt")
+        pytest.fail("the Ctrl-C did not interrupt")
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 def test_an_ignored_sigint_is_left_ignored():
     import signal
 
-    from deploy.runtime.local import Interrupts
+    from deploy.runtime import local
 
     before = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        with Interrupts() as interrupts:
+        with local._interrupts_outside_numba():
             assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
-            interrupts.check()
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, before)
@@ -228,11 +216,11 @@ def test_an_ignored_sigint_is_left_ignored():
 
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("threads", [1, 2])
-def test_a_ctrl_c_stops_an_inprocess_run_after_the_step_it_came_in(
+def test_a_ctrl_c_stops_an_inprocess_run_at_the_step_it_came_in(
     tmp_path, monkeypatch, python_sigint, threads
 ):
-    """Sent from inside a planning step (a stepping thread's, with two): that step ends, the
-    run stops before the next tick, and the recording is closed."""
+    """Sent from inside a planning step (on the main thread, or a stepping thread's with two):
+    the run stops there, before the next tick, and the recording is closed."""
     import signal
 
     from agents.ugv.agent import VPMAgent
@@ -243,9 +231,9 @@ def test_a_ctrl_c_stops_an_inprocess_run_after_the_step_it_came_in(
     step = VPMAgent.step
 
     def step_once_interrupted(self, obs):
+        ticks.append(obs.tick)
         if obs.tick == 10 and self.name == "ugv-0":
             os.kill(os.getpid(), signal.SIGINT)
-        ticks.append(obs.tick)
         return step(self, obs)
 
     monkeypatch.setattr(VPMAgent, "step", step_once_interrupted)
