@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import statistics
 from collections import Counter, defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,7 +36,31 @@ WORLD_PARTS = (
     ("checkpoint", "advanced", "saved"),
     ("report", "saved", "reported"),
 )
-AGENT_PARTS = (("step", "obs", "stepped"), ("save", "stepped", "saved"), ("send", None, "sent"))
+AGENT_PARTS = (
+    ("step", "obs", "stepped"),
+    ("save", "stepped", "saved"),
+    ("send", "saved", "sent"),
+    ("send", "stepped", "sent"),  # (without a checkpoint)
+)
+AGENT_SPANS = (*AGENT_PARTS, ("telemetry", "sent", "telemetry"))  # what Perfetto shows
+COORDINATOR_PARTS = (("record", "record", "recorded"),)
+
+
+def _parts(
+    marks: Mapping[str, Mapping[int, int]], tick: int, spans: Sequence[tuple[str, str, str]]
+):
+    """(part, start ns, end ns) of `tick`, from one process's `marks` (what -> tick -> ns): each
+    part once, from the first of its (start, end) pairs whose two marks were made, in order."""
+    done = set()
+    for part, a, b in spans:
+        start, end = marks.get(a, {}).get(tick), marks.get(b, {}).get(tick)
+        if part not in done and start is not None and end is not None and end >= start:
+            done.add(part)
+            yield part, start, end
+
+
+def _names(spans: Sequence[tuple[str, str, str]]) -> list[str]:
+    return list(dict.fromkeys(part for part, _, _ in spans))
 
 
 class TraceError(ValueError):
@@ -121,8 +145,11 @@ def breakdown(traces: Sequence[ProcessTrace]) -> dict:
     ticks = sorted(world["tick"])
     starts = world["tick"]
     parts = {"tick": _stats([starts[t + 1] - starts[t] for t in ticks if t + 1 in starts])}
-    for part, a, b in WORLD_PARTS:
-        parts[part] = _stats([world[b][t] - world[a][t] for t in ticks if t in world[b]])
+    taken: dict[str, list[int]] = defaultdict(list)
+    for tick in ticks:
+        for part, start, end in _parts(world, tick, WORLD_PARTS):
+            taken[part].append(end - start)
+    parts.update({part: _stats(taken[part]) for part in _names(WORLD_PARTS)})
     # The world's view of each agent: its observation's last send before its command came.
     sent: dict[str, dict[int, int]] = defaultdict(dict)
     came: dict[str, dict[int, int]] = defaultdict(dict)
@@ -154,16 +181,13 @@ def breakdown(traces: Sequence[ProcessTrace]) -> dict:
                 spent = own["sent"][tick] - own["obs"][tick]
                 work.append(spent)
                 rest.append(back - out - spent)
-                for part, a, b in AGENT_PARTS:
-                    if a is None:  # from the save, or from the step without a checkpoint
-                        a = "saved" if tick in own["saved"] else "stepped"
-                    if tick in own[a] and tick in own[b]:
-                        split[part].append(own[b][tick] - own[a][tick])
+                for part, start, end in _parts(own, tick, AGENT_PARTS):
+                    split[part].append(end - start)
         agents[name] = {
             "host": hosts.get(name),
             "round_trip": _stats(trips),
             "own_work": _stats(work),
-            **{part: _stats(split[part]) for part, _, _ in AGENT_PARTS},
+            **{part: _stats(split[part]) for part in _names(AGENT_PARTS)},
             "wire_and_wakeups": _stats(rest),
             "last_to_answer": last.get(name, 0),
         }
@@ -230,14 +254,6 @@ _FLOWS = {
     ("agent", "obs"): ("obs", "f"),
     ("agent", "sent"): ("cmd", "s"),
 }
-COORDINATOR_PARTS = (("record", "record", "recorded"),)
-AGENT_SPANS = (
-    ("step", "obs", "stepped"),
-    ("save", "stepped", "saved"),
-    ("send", "saved", "sent"),
-    ("send", "stepped", "sent"),  # (without a checkpoint)
-    ("telemetry", "sent", "telemetry"),
-)
 
 
 def _spans(t: ProcessTrace) -> tuple[tuple[str, str, str], ...]:
@@ -260,9 +276,9 @@ def chrome(traces: Sequence[ProcessTrace]) -> dict:
         label = f"{t.name} ({t.host}, pid {t.pid})"
         events.append({"ph": "M", "name": "process_name", "pid": pid, "args": {"name": label}})
         kind = "world" if t.name == WORLD else "agent"
-        at: dict[tuple[str, int], int] = {}
+        own: dict[str, dict[int, int]] = defaultdict(dict)
         for ns, what, tick, agent in sorted(t.marks):
-            at[(what, tick)] = ns
+            own[what][tick] = ns
             flow = _FLOWS.get((kind, what)) if t.name != COORDINATOR else None
             if flow is not None:
                 message, phase = flow
@@ -279,21 +295,16 @@ def chrome(traces: Sequence[ProcessTrace]) -> dict:
                         "bp": "e",
                     }
                 )
-        done: set[tuple[str, int]] = set()
-        for part, a, b in _spans(t):
-            for (what, tick), ns in at.items():
-                end = at.get((b, tick))
-                if what != a or end is None or end < ns or (part, tick) in done:
-                    continue
-                done.add((part, tick))
+        for tick in sorted({tick for ticks in own.values() for tick in ticks}):
+            for part, start, end in _parts(own, tick, _spans(t)):
                 events.append(
                     {
                         "ph": "X",
                         "name": part,
                         "pid": pid,
                         "tid": 0,
-                        "ts": (ns + shift) / 1e3,
-                        "dur": (end - ns) / 1e3,
+                        "ts": (start + shift) / 1e3,
+                        "dur": (end - start) / 1e3,
                         "args": {"tick": tick},
                     }
                 )
