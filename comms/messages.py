@@ -142,6 +142,19 @@ class Telemetry:
     rejected_bad: int = 0  # payloads this agent's process dropped as bad, since it started
 
 
+TELEMETRY_BATCH_MAX = 64  # Telemetry items a TelemetryBatch may carry
+
+
+@dataclass(frozen=True, eq=False)
+class TelemetryBatch:
+    """An agent's Telemetry of consecutive steps, oldest first, in one message: a message a step
+    cost a tick about a fifth of its time with 11 agent processes on two cores, in the wake-ups
+    of the agent's, the router's and the coordinator's threads (docs/distributed.md)."""
+
+    agent: str
+    items: tuple[Telemetry, ...]
+
+
 @dataclass(frozen=True)
 class Ack:
     """Coordinator -> world and agents: every tick up to `tick` is recorded for good (in a closed
@@ -206,6 +219,7 @@ _KINDS: dict[str, type] = {
         Command,
         TickReport,
         Telemetry,
+        TelemetryBatch,
         Ack,
         GaveUp,
         RunFile,
@@ -286,6 +300,29 @@ def encode(message: Any, shared: dict[int, Any] | None = None) -> bytes:
     (it is keyed by object id)."""
     default = _alone if shared is None else (lambda obj: _plain(obj, shared))
     return msgpack.packb({"v": SCHEMA_VERSION, "m": message}, use_bin_type=True, default=default)
+
+
+# What encode puts before the message itself: {"v": SCHEMA_VERSION, "m": ...}, "m" last.
+_ENVELOPE = msgpack.packb({"v": SCHEMA_VERSION, "m": None}, use_bin_type=True)[:-1]
+
+
+def encode_batch(agent: str, payloads: list[bytes]) -> bytes:
+    """encode(TelemetryBatch(agent, items)), from the items' own `encode` payloads, which are
+    spliced in rather than encoded again (an agent keeps its telemetry encoded until it is
+    recorded)."""
+    if not 0 < len(payloads) <= TELEMETRY_BATCH_MAX:
+        raise ValueError(f"a TelemetryBatch carries 1 to {TELEMETRY_BATCH_MAX} items")
+    packer = msgpack.Packer(use_bin_type=True)
+    head = [_ENVELOPE, packer.pack_map_header(3)]
+    for part in ("__kind__", "TelemetryBatch", "agent", agent, "items"):
+        head.append(packer.pack(part))
+    head.append(packer.pack_array_header(len(payloads)))
+    cut = len(_ENVELOPE)
+    for payload in payloads:
+        if not payload.startswith(_ENVELOPE):
+            raise ValueError("not a payload of encode")
+        head.append(payload[cut:] if isinstance(payload, bytes) else bytes(payload)[cut:])
+    return b"".join(head)
 
 
 def decode(payload: bytes, expect: type | None = None, max_bytes: int = DEFAULT_MAX_BYTES) -> Any:
@@ -585,6 +622,17 @@ def _telemetry(r: dict) -> Telemetry:
     )
 
 
+def _telemetry_batch(r: dict) -> TelemetryBatch:
+    agent = _str(r.get("agent"), "TelemetryBatch.agent")
+    raw = _list(r.get("items"), "TelemetryBatch.items", TELEMETRY_BATCH_MAX)
+    if not raw:
+        raise BadMessage("TelemetryBatch: no items")
+    items = tuple(_build(item, (Telemetry,), "TelemetryBatch.items") for item in raw)
+    if any(t.agent != agent for t in items):
+        raise BadMessage(f"TelemetryBatch: an item is not {_shown(agent)}'s")
+    return TelemetryBatch(agent, items)
+
+
 _MAX_TEXT = 1 << 20  # a scenario as JSON is a few KB
 _MAX_FILE = 1 << 26  # a map or a policy checkpoint
 
@@ -651,6 +699,7 @@ _VALIDATORS = {
     Ack: _ack,
     GaveUp: _gave_up,
     Telemetry: _telemetry,
+    TelemetryBatch: _telemetry_batch,
     RunFile: _run_file,
     RunSpec: _run_spec,
 }

@@ -37,6 +37,7 @@ from comms.messages import (
     RunFile,
     RunSpec,
     Telemetry,
+    TelemetryBatch,
     TickReport,
     decode,
     encode,
@@ -70,6 +71,7 @@ def _examples() -> list:
             telemetry, particles=np.zeros((2, 40, 2), np.int32), weights=np.full(40, 0.025)
         ),
         Telemetry("uav", 0),
+        TelemetryBatch("ugv-0", (telemetry, dataclasses.replace(telemetry, tick=6))),
         *observation.inbox,
         *(envelope.body for envelope in observation.inbox),
         Beacon((3, 4), ((0, 3, 4, 7), (1, 9, 9, 6))),

@@ -20,9 +20,11 @@ from comms.messages import (
     LatencyShare,
     Observation,
     Telemetry,
+    TelemetryBatch,
     TickReport,
     decode,
     encode,
+    encode_batch,
     message_size,
 )
 
@@ -53,6 +55,45 @@ def test_messages_with_arrays_compare_by_identity(message):
     # eq=False: == never compares arrays (which raises); equal contents are checked field by field.
     again = decode(encode(message), type(message))
     assert message == message and message != again and _equal(message, again)
+
+
+def _telemetry(agent: str, tick: int) -> Telemetry:
+    return Telemetry(
+        agent, tick, 0.5, np.ones((tick, 2), np.int32), np.zeros((2, 300, 2), np.int32)
+    )
+
+
+def test_a_batch_spliced_from_payloads_is_the_batch_encoded():
+    """An agent keeps its telemetry encoded and sends it in batches made of those bytes."""
+    items = [_telemetry("ugv-3", t) for t in (4, 5, 6)]  # the particles are compressed
+    payload = encode_batch("ugv-3", [encode(t) for t in items])
+    assert payload == encode(TelemetryBatch("ugv-3", tuple(items)))
+    back = decode(payload, TelemetryBatch)
+    assert back.agent == "ugv-3" and all(map(_equal, back.items, items))
+    with pytest.raises(ValueError):
+        encode_batch("ugv-3", [])
+    with pytest.raises(ValueError):
+        encode_batch("ugv-3", [msgpack.packb({"m": 1, "v": 1})])  # not encode's
+
+
+def _raw(agent: str) -> dict:
+    return msgpack.unpackb(encode(_telemetry(agent, 1)))["m"]
+
+
+@pytest.mark.parametrize(
+    "batch, why",
+    [
+        ({"agent": "ugv-0", "items": []}, "no items"),
+        ({"agent": "ugv-0", "items": [{"__kind__": "Ack", "tick": 1}]}, "expected Telemetry"),
+        ({"agent": "ugv-0"}, "expected a list"),
+        ({"agent": "ugv-0", "items": [_raw("ugv-0"), _raw("ugv-1")]}, "not 'ugv-0'"),
+        ({"agent": "ugv-0", "items": [_raw("ugv-0")] * 65}, "at most 64"),
+    ],
+)
+def test_a_bad_batch_is_refused(batch, why):
+    payload = msgpack.packb({"v": 1, "m": {"__kind__": "TelemetryBatch", **batch}})
+    with pytest.raises(BadMessage, match=why):
+        decode(payload, TelemetryBatch)
 
 
 def test_expected_kind_is_enforced():
