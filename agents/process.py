@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Sequence
 from typing import Protocol
 
 from agents.base import UAV_NAME, Agent
@@ -91,6 +92,10 @@ class Store(Protocol):
 
     def save(self, agent: Agent, obs: Observation, command: Command) -> None: ...
 
+    def full_due(self) -> bool:
+        """Whether the next save is of the whole state (a restart resumes from it)."""
+        ...
+
 
 class Link(Protocol):
     """What the loop needs from the transport (comms.transport.AgentLink)."""
@@ -105,6 +110,8 @@ class Link(Protocol):
     def send_command(self, cmd: Command) -> None: ...
 
     def send_telemetry(self, telemetry: Telemetry) -> None: ...
+
+    def flush_telemetry(self) -> None: ...
 
     def world_seen(self) -> bool: ...
 
@@ -137,6 +144,7 @@ def run_agent(
     resume: tuple[int, Command] | None = None,
     check: bool = False,
     max_moves: int | None = None,
+    replayed: Sequence[Telemetry] = (),
 ) -> int:
     """Step `agent` on every observation until the run is over, then return 0.
 
@@ -145,8 +153,19 @@ def run_agent(
     robot's moves a tick. Returns 1 if the world never showed up within `world_timeout_s`,
     WORLD_LOST if it went away before the run's last tick and stayed away for
     `rejoin_timeout_s`, and AGENT_OUTPUT (after logging why) if a check failed.
+
+    Telemetry goes out in batches (comms.transport.AgentLink), sent early where waiting could
+    lose it or hold up the recording: before a whole save (a restart resumes from it and can make
+    again only the telemetry of the steps after it: `replayed`, sent first), before a step that
+    plans, and after the run's last step.
     """
     last, answered = resume if resume is not None else (-1, None)
+    for telemetry in replayed:
+        if check and _refused(telemetry, Telemetry, agent.name, telemetry.tick):
+            return AGENT_OUTPUT
+        link.send_telemetry(dataclasses.replace(telemetry, rejected_bad=link.rejected))
+    link.flush_telemetry()
+    plans = getattr(agent, "plans", None)
     started = time.monotonic()
     gone_since: float | None = None
     while True:
@@ -169,6 +188,8 @@ def run_agent(
                 link.ignore(f"superseded observation for tick {stale.tick}")
             if trace.ON:
                 trace.mark("obs", obs.tick)
+            if plans is not None and plans(obs.tick):
+                link.flush_telemetry()  # the recording need not wait for a planning step
             answered = agent.step(obs)
             if trace.ON:
                 trace.mark("stepped", obs.tick)
@@ -176,6 +197,8 @@ def run_agent(
                 return AGENT_OUTPUT
             last = obs.tick
             if store is not None:
+                if store.full_due():
+                    link.flush_telemetry()  # a restart cannot make what came before again
                 store.save(agent, obs, answered)  # before it is sent: exactly once
                 if trace.ON:
                     trace.mark("saved", obs.tick)
@@ -189,6 +212,8 @@ def run_agent(
             if trace.ON:
                 trace.mark("sent", last)
             link.send_telemetry(telemetry)
+            if last >= ticks - 1:
+                link.flush_telemetry()
             if trace.ON:
                 trace.mark("telemetry", last)
             continue

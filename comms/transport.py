@@ -22,18 +22,28 @@ import zenoh
 from comms.keys import ANY_RUN_SPEC, COORDINATOR, WORLD, Keys
 from comms.messages import (
     DEFAULT_MAX_BYTES,
+    TELEMETRY_BATCH_MAX,
     Ack,
     BadMessage,
     Observation,
     RunSpec,
     decode,
     encode,
+    encode_batch,
 )
 
 log = logging.getLogger(__name__)
 
 CHANNEL_SIZE = 1 << 14
 POLL_S = 0.002  # how often a polled receiver looks
+# An agent's telemetry goes out in a TelemetryBatch of up to this many steps, or sooner once its
+# oldest waited TELEMETRY_FLUSH_S, or reached TELEMETRY_BATCH_BYTES: one message a step cost a
+# tick about a fifth of its time with 11 agent processes on two cores (docs/distributed.md).
+TELEMETRY_BATCH = 8
+TELEMETRY_FLUSH_S = 0.25
+TELEMETRY_BATCH_BYTES = DEFAULT_MAX_BYTES // 2
+# A batch of one may be a full-size Telemetry and its batch's own few bytes.
+TELEMETRY_MAX_BYTES = DEFAULT_MAX_BYTES + 1024
 
 
 class Channel:
@@ -253,8 +263,10 @@ class Presence:
 class AgentLink:
     """An agent process's side of the lockstep: its observations in, its command and telemetry out.
 
-    Telemetry is kept (encoded) until the coordinator acks its tick, and sent again whenever a
-    coordinator comes up: a restarted coordinator records what its predecessor lost."""
+    Telemetry goes out in batches (TELEMETRY_BATCH steps, or TELEMETRY_FLUSH_S, whichever comes
+    first; `flush_telemetry` sends what waits now). It is kept (encoded) until the coordinator
+    acks its tick, and sent again whenever a coordinator comes up: a restarted coordinator
+    records what its predecessor lost."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, name: str) -> None:
         self.name = name
@@ -264,6 +276,8 @@ class AgentLink:
         self._cmd_out = Sender(session, keys.cmd(name))
         self._telemetry_out = Sender(session, keys.telemetry(name), express=False)
         self._kept: deque[tuple[int, bytes]] = deque()  # (tick, payload) not yet acked
+        self._unsent = 0  # the newest of those, not sent yet
+        self._unsent_since = 0.0  # when the oldest of them was kept
         self.acked = -1  # the coordinator's last ack (a tick of the world's reports)
         self._latest = -1  # the tick of the latest telemetry sent
         self.presence = Presence(session, keys, name)  # after the subscriber: then we are reachable
@@ -286,15 +300,43 @@ class AgentLink:
         self._cmd_out.send(cmd)
 
     def send_telemetry(self, telemetry: Any) -> None:
-        payload = encode(telemetry)
-        self._kept.append((telemetry.tick, payload))
+        """Keep `telemetry` to send with the next batch, and send the batch if it is due."""
+        self._kept.append((telemetry.tick, encode(telemetry)))
         self._latest = max(self._latest, telemetry.tick)
-        self._telemetry_out.put(payload)
+        if not self._unsent:
+            self._unsent_since = time.monotonic()
+        self._unsent += 1
+        if self._unsent >= TELEMETRY_BATCH:
+            self.flush_telemetry()
         self._tend()
 
+    def flush_telemetry(self) -> None:
+        """Send the telemetry kept and not sent yet, now."""
+        if self._unsent:
+            kept = len(self._kept)
+            self._put_batches([self._kept[i][1] for i in range(kept - self._unsent, kept)])
+            self._unsent = 0
+
+    def _put_batches(self, payloads: list[bytes]) -> None:
+        """`payloads` in order, as few TelemetryBatch messages as their sizes allow."""
+        batch: list[bytes] = []
+        size = 0
+        for payload in payloads:
+            full = len(batch) >= TELEMETRY_BATCH_MAX
+            if batch and (full or size + len(payload) > TELEMETRY_BATCH_BYTES):
+                self._telemetry_out.put(encode_batch(self.name, batch))
+                batch, size = [], 0
+            batch.append(payload)
+            size += len(payload)
+        if batch:
+            self._telemetry_out.put(encode_batch(self.name, batch))
+
     def _tend(self) -> None:
-        """Forget acked telemetry (that of step t goes with the report of tick t + 1); send what
-        is kept again when a coordinator comes up."""
+        """Forget acked telemetry (that of step t goes with the report of tick t + 1); send a
+        batch that waited TELEMETRY_FLUSH_S; send all that is kept again when a coordinator
+        comes up."""
+        if self._unsent and time.monotonic() - self._unsent_since >= TELEMETRY_FLUSH_S:
+            self.flush_telemetry()
         while (got := self._acks_in.recv(0)) is not None:
             # Past the next report there is nothing to ack yet (the world counts forged ones).
             if got[1].tick <= self._latest + 1:
@@ -302,8 +344,8 @@ class AgentLink:
         while self._kept and self._kept[0][0] < self.acked:
             self._kept.popleft()
         if (COORDINATOR, True) in self.presence.poll():
-            for _, payload in self._kept:
-                self._telemetry_out.put(payload)
+            self._put_batches([payload for _, payload in self._kept])
+            self._unsent = 0
 
     def world_seen(self) -> bool:
         self._tend()

@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
     if team is None or team.scenario != sc:
         team = build_team(sc)
     agent = make_agent(team, args.name)
-    store, resume = None, None
+    store, resume, replayed = None, None, []
     if args.checkpoints is not None:
         # A plug-in whose step is not a function of its state and observation (see README, Your
         # own planner) asks to be saved whole every step, since its log could not be replayed.
@@ -54,6 +54,7 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
         restored = store.load(agent)
         if restored is not None:
             agent, resume = restored.agent, (restored.tick, restored.command)
+            replayed = store.replayed
             log.info("resumed %s from its checkpoint of tick %d", args.name, restored.tick)
     secure = credentials(args, args.name)
     with open_client(args.endpoint, CONNECT_TIMEOUT_MS, secure) as session:
@@ -63,7 +64,14 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
             check = is_plugin_agent(sc, args.name)  # the built-in agents' output is known to pass
             moves = moves_a_tick(args.name == UAV_NAME, sc.ugv.speed)
             rc = run_agent(
-                agent, link, sc.ticks, store=store, resume=resume, check=check, max_moves=moves
+                agent,
+                link,
+                sc.ticks,
+                store=store,
+                resume=resume,
+                check=check,
+                max_moves=moves,
+                replayed=replayed,
             )
             if rc == 0 and not link.settle(sc.ticks, SETTLE_S):
                 log.warning("the coordinator did not record the run's end within %g s", SETTLE_S)

@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 from numba.core.registry import CPUDispatcher as Dispatcher
 
-from comms.messages import BadMessage, Command, Observation, TickReport, decode, encode
+from comms.messages import BadMessage, Command, Observation, Telemetry, TickReport, decode, encode
 from world.server import advance
 
 log = logging.getLogger(__name__)
@@ -501,11 +501,15 @@ class LoggedStore:
     ) -> None:
         """Save the step of `tick` that left `state` (and answered `command`): its `record`
         appended to the log, or, when one is due, the whole state."""
-        if self._since + 1 >= self.every or time.process_time() - self._full_at >= self.every_s:
+        if self.full_due():
             self._save_full(state, tick, command)
             return
         self._write(_STEP.pack(tick) + record)
         self._since += 1
+
+    def full_due(self) -> bool:
+        """Whether the next `save_step` saves the whole state."""
+        return self._since + 1 >= self.every or time.process_time() - self._full_at >= self.every_s
 
     def _write(self, body: bytes) -> None:
         self._log.write(_framed(body))
@@ -563,7 +567,11 @@ class StepStore(LoggedStore):
     every FULL_EVERY steps (or FULL_S of CPU). A restart steps the restored agent again through
     the logged observations; an agent's step is a function of its state and observation, so it
     arrives at exactly the state and command it had, and a command that comes out otherwise
-    raises."""
+    raises. `replayed` is then the telemetry of the whole save restored and of each step stepped
+    again after it: what the agent may not have sent before it stopped (its telemetry goes out in
+    batches, and a batch waiting goes out before every whole save)."""
+
+    replayed: list[Telemetry]
 
     def save(self, agent: Any, obs: Observation, command: Command) -> None:
         body = encode(obs)
@@ -571,9 +579,14 @@ class StepStore(LoggedStore):
         self.save_step(agent, obs.tick, record, command)
 
     def load(self, fresh: Any) -> Restored | None:
-        return self.load_replaying(fresh, self._replay)
+        self.replayed = []
+        restored = self.load_replaying(fresh, self._replay)
+        if restored is not None:
+            self.replayed.append(restored.agent.telemetry())
+        return restored
 
     def _replay(self, agent: Any, tick: int, record: bytes) -> tuple[Any, Command]:
+        self.replayed.append(agent.telemetry())
         (size,) = _OBS_SIZE.unpack_from(record)
         at = _OBS_SIZE.size
         obs, answer = record[at : at + size], record[at + size :]

@@ -33,9 +33,23 @@ from tqdm import tqdm
 from agents.base import ugv_index
 from comms import trace
 from comms.keys import COORDINATOR, WORLD, Keys
-from comms.messages import Ack, Telemetry, TickReport, decode, encode
+from comms.messages import (
+    DEFAULT_MAX_BYTES,
+    Ack,
+    Telemetry,
+    TelemetryBatch,
+    TickReport,
+    decode,
+    encode,
+)
 from comms.session import open_client
-from comms.transport import Presence, Receiver, Sender
+from comms.transport import (
+    TELEMETRY_BATCH,
+    TELEMETRY_MAX_BYTES,
+    Presence,
+    Receiver,
+    Sender,
+)
 from deploy.output.segments import SEGMENTS_DIR, load_sealed, seal, segment_path
 from deploy.runtime.child import (
     CONNECT_TIMEOUT_MS,
@@ -79,7 +93,14 @@ RRD_FLUSH_S = 1.0
 SEGMENT_TICKS = 600
 SEGMENT_S = 10.0
 WORLD_GONE_S = 300.0  # how long a world gone mid-run is waited for (a restart, a partition)
-TELEMETRY_WAIT_S = 0.2  # how long a report waits for the telemetry of its step
+# A report waits for the telemetry of its step (each agent sends its telemetry in batches:
+# comms.transport) until it is in, or is not coming: the agent sent telemetry of a later step
+# already (it sends in order), or the report TELEMETRY_BATCH + 1 ticks on came TELEMETRY_GRACE_S
+# ago (an agent gone, the world going on without it). A restarted coordinator gets the reports
+# the world kept all at once, and each agent's kept telemetry a little later: the grace covers
+# that. TELEMETRY_WAIT_S bounds the wait on a world that stopped.
+TELEMETRY_GRACE_S = 1.0
+TELEMETRY_WAIT_S = 10.0
 log = logging.getLogger(__name__)
 
 
@@ -87,8 +108,15 @@ class Inbox(Receiver):
     """A polled Receiver whose messages are taken out of Zenoh's queue as bytes as soon as they
     are there (freeing its receive buffer) and decoded one by one, in order, when needed."""
 
-    def __init__(self, session, key_expr: str, kind: type, limit: int = BACKLOG) -> None:
-        super().__init__(session, key_expr, kind, maxsize=limit, polled=True)
+    def __init__(
+        self,
+        session,
+        key_expr: str,
+        kind: type,
+        limit: int = BACKLOG,
+        max_bytes: int = DEFAULT_MAX_BYTES,
+    ) -> None:
+        super().__init__(session, key_expr, kind, max_bytes, maxsize=limit, polled=True)
         self.limit = limit
         self.raw: deque[tuple[str, bytes | None]] = deque()  # None: an oversized payload
 
@@ -172,7 +200,14 @@ class Coordinator:
         self._recorded = self.last  # the report of the last tick recorded
         self._keys = keys
         self._metrics = Inbox(session, keys.metrics, TickReport)
-        self._telemetry = Inbox(session, keys.all_telemetry, Telemetry)
+        self._telemetry = Inbox(
+            session, keys.all_telemetry, TelemetryBatch, max_bytes=TELEMETRY_MAX_BYTES
+        )
+        self._items: deque[Telemetry] = deque()  # a batch's telemetry not decoded into place yet
+        self._newest: dict[str, int] = {}  # each agent's newest step whose telemetry came
+        self._decoded_at: dict[int, float] = {}  # when each pending report was decoded
+        # Agent steps recorded without their telemetry (it came too late, or never).
+        self.telemetry_missing = counters.get("telemetry_missing", 0)
         self._ack = Sender(session, keys.ack, express=False)
         self.presence = Presence(session, keys, COORDINATOR)
         self._ack.send(Ack(self.logged))  # what the world and agents may forget already
@@ -209,6 +244,7 @@ class Coordinator:
             "resent": self.resent,
             "agent_rejected": self.agent_rejected,
             "rejected": self.rejected,
+            "telemetry_missing": self.telemetry_missing,
         }
 
     def _seal(self, final: bool = False) -> None:
@@ -272,20 +308,31 @@ class Coordinator:
                     self._metrics.reject(key, f"a second, different report for tick {report.tick}")
                 continue
             self.pending[report.tick] = report
+            self._decoded_at[report.tick] = time.monotonic()
             self.received += 1
             if self.last is None or report.tick > self.last.tick:
                 self.last = report
         # Telemetry comes about in tick order: decode it up to the pending reports' steps.
         horizon = self.logged + PENDING
-        while (got := self._telemetry.next()) is not None:
-            key, tel = got
-            name = self._keys.last_chunk(key)
-            if tel.agent != name or name not in self.names or not 0 <= tel.tick < self.sc.ticks:
-                self._telemetry.reject(key, f"telemetry of {tel.agent} at tick {tel.tick}")
-                continue
-            self.agent_rejected[name] = max(self.agent_rejected.get(name, 0), tel.rejected_bad)
+        while self._items or (got := self._telemetry.next()) is not None:
+            if not self._items:
+                key, batch = got
+                name = self._keys.last_chunk(key)
+                if batch.agent != name or name not in self.names:
+                    self._telemetry.reject(key, f"telemetry of {batch.agent}")
+                    continue
+                bad = [t.tick for t in batch.items if not 0 <= t.tick < self.sc.ticks]
+                if bad:
+                    self._telemetry.reject(key, f"telemetry of {name} at tick {bad[0]}")
+                    continue
+                self._items.extend(batch.items)
+            tel = self._items.popleft()
+            self.agent_rejected[tel.agent] = max(
+                self.agent_rejected.get(tel.agent, 0), tel.rejected_bad
+            )
+            self._newest[tel.agent] = max(self._newest.get(tel.agent, -1), tel.tick)
             if tel.tick >= self.logged:  # else it came after its tick was recorded
-                self.telemetry.setdefault(tel.tick, {})[name] = tel
+                self.telemetry.setdefault(tel.tick, {})[tel.agent] = tel
             if tel.tick > horizon:
                 break
 
@@ -306,7 +353,12 @@ class Coordinator:
         if tick not in self.pending:
             return len(self.pending) >= PENDING  # a gap that will not fill (see _skip_gap)
         step = self.telemetry.get(tick - 1, {})
-        return len(step) == len(self.names) or tick + 1 in self.pending
+        if len(step) == len(self.names):
+            return True
+        later = self._decoded_at.get(tick + TELEMETRY_BATCH + 1)
+        if later is not None and time.monotonic() - later >= TELEMETRY_GRACE_S:
+            return True
+        return all(n in step or self._newest.get(n, -1) >= tick for n in self.names)
 
     def _flush(self, final: bool = False) -> int:
         """Record reports whose telemetry is in (or waited long enough), at most FLUSH_BATCH of
@@ -325,7 +377,9 @@ class Coordinator:
                 if now - self._waiting_since < TELEMETRY_WAIT_S:
                     break
             step = self.telemetry.pop(tick - 1, {})
+            self.telemetry_missing += len(self.names) - len(step)
             report = self.pending.pop(tick)
+            self._decoded_at.pop(tick, None)
             if trace.ON:
                 trace.mark("record", report.tick)
             self.recorder.log_tick(report, [step[n] for n in self.names if n in step])
@@ -411,6 +465,7 @@ class Coordinator:
             # Each tick of 1..T is taken at most once, so T of them are every one of them.
             complete=self.received == self.sc.ticks,
             reports_resent=self.resent,
+            telemetry_missing=self.telemetry_missing,
             rejected_bad_by={
                 "world": world_bad,
                 "coordinator": self.rejected,

@@ -13,9 +13,18 @@ import pytest
 
 from agents.process import run_agent, usable
 from comms.keys import COORDINATOR, WORLD, Keys
-from comms.messages import Beacon, Command, Envelope, Observation, Telemetry, encode
+from comms.messages import (
+    Ack,
+    Beacon,
+    Command,
+    Envelope,
+    Observation,
+    Telemetry,
+    TelemetryBatch,
+    encode,
+)
 from comms.session import free_port, loopback_endpoint, open_client, open_router
-from comms.transport import AgentLink, Presence, Receiver, Sender
+from comms.transport import TELEMETRY_MAX_BYTES, AgentLink, Presence, Receiver, Sender
 
 KEYS = Keys("test-run")
 
@@ -102,6 +111,42 @@ def test_presence_sees_up_and_down(pair):
     world.close()
 
 
+@pytest.mark.timeout(60)
+def test_telemetry_goes_in_batches_and_is_sent_again_for_a_new_coordinator(pair, monkeypatch):
+    import comms.transport as transport
+
+    monkeypatch.setattr(transport, "TELEMETRY_FLUSH_S", 0.3)
+    router, client = pair
+    tel_in = Receiver(router, KEYS.all_telemetry, TelemetryBatch, TELEMETRY_MAX_BYTES)
+    acks = Sender(router, KEYS.ack)
+    link = AgentLink(client, KEYS, "ugv-0")
+    _settle()
+
+    def batches(timeout: float = 5.0) -> list[list[int]]:
+        out = []
+        while (got := tel_in.recv(timeout if not out else 0.5)) is not None:
+            out.append([t.tick for t in got[1].items])
+        return out
+
+    for t in range(20):
+        link.send_telemetry(Telemetry("ugv-0", t))
+    assert batches() == [list(range(8)), list(range(8, 16))]  # 16..19 wait for more
+    time.sleep(0.35)
+    link.world_seen()  # (the loop's idle look): what waited TELEMETRY_FLUSH_S goes
+    assert batches() == [list(range(16, 20))]
+    acks.send(Ack(10))  # the coordinator recorded the reports up to 10: telemetry of 0..9
+    link.send_telemetry(Telemetry("ugv-0", 20))
+    link.flush_telemetry()
+    assert batches() == [[20]]
+    coordinator = Presence(router, KEYS, COORDINATOR)  # a coordinator (re)starts: all kept again
+    deadline = time.monotonic() + 5
+    while not (again := batches(0.2)) and time.monotonic() < deadline:
+        link.world_seen()
+    assert again == [list(range(10, 21))]
+    coordinator.close()
+    link.close()
+
+
 def test_usable_observations():
     obs = Observation("ugv-0", 5, (0, 0))
     assert usable(obs, "ugv-0", -1, 10) and usable(obs, "ugv-0", 4, 10)
@@ -135,14 +180,14 @@ def test_agent_loop_over_a_real_link(pair):
     world = Presence(router, KEYS, WORLD)
     obs_out = Sender(router, KEYS.obs("ugv-0"))
     cmd_in = Receiver(router, KEYS.all_cmd, Command)
-    tel_in = Receiver(router, KEYS.all_telemetry, Telemetry)
+    tel_in = Receiver(router, KEYS.all_telemetry, TelemetryBatch, TELEMETRY_MAX_BYTES)
     agent, result = Echo(), {}
     link = AgentLink(client, KEYS, "ugv-0")
 
     def loop() -> None:
         result["rc"] = run_agent(agent, link, ticks, poll_s=0.05)
 
-    thread = threading.Thread(target=loop)
+    thread = threading.Thread(target=loop, daemon=True)  # (a failure here leaves it running)
     thread.start()
     assert world.wait_for(["ugv-0"], 5) == set()
     obs_out.send(Observation("ugv-0", 10**6, (0, 0)))  # far future: ignored, counted
@@ -154,7 +199,10 @@ def test_agent_loop_over_a_real_link(pair):
             obs_out.send(Observation("ugv-0", t, (0, t)))
         key, cmd = cmd_in.recv(5)
         assert key == KEYS.cmd("ugv-0") and cmd.tick == t and cmd.moves == (3,)
-        assert tel_in.recv(5)[1].tick == t
+    # Fewer steps than a batch: their telemetry comes in one, after the run's last step.
+    key, batch = tel_in.recv(5)
+    assert key == KEYS.telemetry("ugv-0") and [t.tick for t in batch.items] == list(range(ticks))
+    assert tel_in.recv(0) is None
     world.close()  # the world going away after the last tick ends the loop
     thread.join(10)
     assert result == {"rc": 0} and agent.ticks == list(range(ticks))

@@ -139,6 +139,9 @@ class Link:
     def send_telemetry(self, telemetry) -> None:
         pass
 
+    def flush_telemetry(self) -> None:
+        pass
+
     def world_seen(self) -> bool:
         return True
 
@@ -179,6 +182,9 @@ def test_a_checked_agent_whose_command_the_wire_refuses_saves_and_sends_nothing(
             def save(self, agent, obs, command):
                 saved.append(obs.tick)
 
+            def full_due(self) -> bool:
+                return False
+
         link = Link([[Observation("a", t, (0, 0))] for t in range(3)])
         rc = run_agent(Leaper(), link, 10, store=Store(), check=check)
         return rc, saved, [c.tick for c in link.sent]
@@ -193,6 +199,9 @@ def test_asked_again_it_answers_the_same_and_never_steps_twice():
     class Store:
         def save(self, agent, obs, command):
             saved.append((obs.tick, command))
+
+        def full_due(self) -> bool:
+            return False
 
     obs = [Observation("a", t, (0, 0)) for t in range(10)]
     agent = Counting()
@@ -355,10 +364,17 @@ class Tally:
 
     def __init__(self) -> None:
         self.total = 0
+        self.tick = -1
 
     def step(self, obs: Observation) -> Command:
         self.total = (self.total * 31 + obs.position[0] + 7 * obs.tick) % 1_000_003
+        self.tick = obs.tick
         return Command("a", obs.tick, (self.total % 5,))
+
+    def telemetry(self):
+        from comms.messages import Telemetry
+
+        return Telemetry("a", self.tick, plan_s=float(self.total))
 
 
 def _tally_run(store: StepStore, ticks: range, agent: Tally | None = None) -> Tally:
@@ -372,13 +388,21 @@ def _tally_run(store: StepStore, ticks: range, agent: Tally | None = None) -> Ta
 
 def test_every_kill_point_restores_the_state_of_the_last_step(tmp_path):
     """Whole saves at ticks 0, 5, 10, ...: a process killed after any step comes back with
-    exactly the state and the command of that step."""
+    exactly the state and the command of that step, and the telemetry of every step since the
+    whole save it resumed from (what a batch not sent yet may have held)."""
     for last in range(23):
         folder = tmp_path / str(last)
+        twin = Tally()
+        totals = [twin.step(Observation("a", t, (t % 4, 0))) and twin.total for t in range(23)]
         agent = _tally_run(StepStore(folder, "a", "r", every=5, every_s=1e9), range(last + 1))
-        restored = StepStore(folder, "a", "r", every=5).load(Tally())
+        store = StepStore(folder, "a", "r", every=5)
+        restored = store.load(Tally())
         assert (restored.tick, restored.agent.total) == (last, agent.total)
         assert restored.command == Command("a", last, (agent.total % 5,))
+        whole = last - last % 5
+        assert [(t.tick, t.plan_s) for t in store.replayed] == [
+            (t, totals[t]) for t in range(whole, last + 1)
+        ]
 
 
 def test_a_torn_log_record_is_a_step_whose_command_was_never_sent(tmp_path):

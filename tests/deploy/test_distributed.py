@@ -191,6 +191,7 @@ def test_distributed_equals_inprocess_and_records(launch, tmp_path):
     assert dist["messages"] == local["messages"]
     assert dist["messages"]["dropped_range"] > 0 and dist["messages"]["delivered"] > 0
     assert dist["deadline_misses"] == 0 and dist["restarts"] == 0
+    assert dist["telemetry_missing"] == 0  # every step's telemetry recorded, though batched
     assert dist["listen"] == endpoint
     names = {p["name"] for p in dist["processes"]}
     assert {"world", "coordinator", "uav", *(f"ugv-{i}" for i in range(5))} <= names
@@ -335,6 +336,8 @@ def test_kill_9_of_agents_leaves_the_result_bit_identical(launch):
     assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
     assert summary["restarts_by_agent"] == {"ugv-1": 2, "uav": 1}
     assert summary["deadline_misses"] == 0 and summary["complete"]
+    # Telemetry not sent yet when a process died is made again by its restart.
+    assert summary["telemetry_missing"] == 0
     assert "resumed ugv-1 from its checkpoint" in (out / "logs" / "ugv-1.log").read_text()
     _recorded_whole(out, ticks)
     from deploy.output.trace import breakdown, load
@@ -362,7 +365,7 @@ def test_kill_9_of_the_world_or_the_coordinator_loses_nothing(launch, name, tick
     assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
     assert summary["restarts_by_agent"] == {name: 1}, err
     assert summary["complete"] and summary["deadline_misses"] == 0
-    assert summary["messages"]["rejected_bad"] == 0
+    assert summary["messages"]["rejected_bad"] == 0 and summary["telemetry_missing"] == 0
     if name == "world":
         assert "resumed the world from its checkpoint" in (out / "logs" / "world.log").read_text()
     _recorded_whole(out, ticks)
