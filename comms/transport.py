@@ -342,7 +342,8 @@ class AgentLink:
             if got[1].tick <= self._latest + 1:
                 self.acked = max(self.acked, got[1].tick)
         while self._kept and self._kept[0][0] < self.acked:
-            self._kept.popleft()
+            self._kept.popleft()  # (a tick recorded without it, unsent ones too: not needed)
+        self._unsent = min(self._unsent, len(self._kept))
         if (COORDINATOR, True) in self.presence.poll():
             self._put_batches([payload for _, payload in self._kept])
             self._unsent = 0

@@ -143,6 +143,15 @@ def test_telemetry_goes_in_batches_and_is_sent_again_for_a_new_coordinator(pair,
     while not (again := batches(0.2)) and time.monotonic() < deadline:
         link.world_seen()
     assert again == [list(range(10, 21))]
+    # Recorded without them (the coordinator gave up on this agent): unsent ones go too.
+    for t in range(21, 24):
+        link.send_telemetry(Telemetry("ugv-0", t))
+    acks.send(Ack(24))  # (at most one past the newest: the next report)
+    deadline = time.monotonic() + 5
+    while link.acked < 24 and time.monotonic() < deadline:
+        link.world_seen()
+    link.flush_telemetry()
+    assert batches(0.3) == []
     coordinator.close()
     link.close()
 
