@@ -148,8 +148,8 @@ TELEMETRY_BATCH_MAX = 64  # Telemetry items a TelemetryBatch may carry
 @dataclass(frozen=True, eq=False)
 class TelemetryBatch:
     """An agent's Telemetry of consecutive steps, oldest first, in one message: a message a step
-    cost a tick about a fifth of its time with 11 agent processes on two cores, in the wake-ups
-    of the agent's, the router's and the coordinator's threads (docs/distributed.md)."""
+    cost a tick 12-15% of its time with 11 agent processes on two cores, in the wake-ups of the
+    agent's, the router's and the coordinator's threads (docs/distributed.md)."""
 
     agent: str
     items: tuple[Telemetry, ...]

@@ -37,8 +37,8 @@ log = logging.getLogger(__name__)
 CHANNEL_SIZE = 1 << 14
 POLL_S = 0.002  # how often a polled receiver looks
 # An agent's telemetry goes out in a TelemetryBatch of up to this many steps, or sooner once its
-# oldest waited TELEMETRY_FLUSH_S, or reached TELEMETRY_BATCH_BYTES: one message a step cost a
-# tick about a fifth of its time with 11 agent processes on two cores (docs/distributed.md).
+# oldest waited TELEMETRY_FLUSH_S, or reached TELEMETRY_BATCH_BYTES: a message a step cost a
+# tick 12-15% of its time with 11 agent processes on two cores (docs/distributed.md).
 TELEMETRY_BATCH = 8
 TELEMETRY_FLUSH_S = 0.25
 TELEMETRY_BATCH_BYTES = DEFAULT_MAX_BYTES // 2
