@@ -24,10 +24,11 @@ def session_temp(tmp_path_factory):
 
 
 def _held_in_shm() -> set[str]:
-    """Paths under /dev/shm that a live process maps or holds open."""
+    """Paths under /dev/shm that another live process maps or holds open (this one's are the
+    session's own: its Zenoh sessions keep their segments mapped until the process exits)."""
     held = set()
     for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
+        if not proc.name.isdigit() or int(proc.name) == os.getpid():
             continue
         try:
             for line in (proc / "maps").read_text().splitlines():
