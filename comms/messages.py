@@ -321,7 +321,7 @@ def encode_batch(agent: str, payloads: list[bytes]) -> bytes:
     for payload in payloads:
         if not payload.startswith(_ENVELOPE):
             raise ValueError("not a payload of encode")
-        head.append(payload[cut:] if isinstance(payload, bytes) else bytes(payload)[cut:])
+        head.append(payload[cut:])
     return b"".join(head)
 
 
