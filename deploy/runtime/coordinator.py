@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import heapq
 import json
 import logging
 import shutil
@@ -95,10 +96,10 @@ SEGMENT_S = 10.0
 WORLD_GONE_S = 300.0  # how long a world gone mid-run is waited for (a restart, a partition)
 # A report waits for the telemetry of its step (each agent sends its telemetry in batches:
 # comms.transport) until it is in, or is not coming: the agent sent telemetry of a later step
-# already (it sends in order), or the report TELEMETRY_BATCH + 1 ticks on came TELEMETRY_GRACE_S
-# ago (an agent gone, the world going on without it). A restarted coordinator gets the reports
-# the world kept all at once, and each agent's kept telemetry a little later: the grace covers
-# that. TELEMETRY_WAIT_S bounds the wait on a world that stopped.
+# already (TelemetryIntake says when that tells), or the report TELEMETRY_BATCH + 1 ticks on came
+# TELEMETRY_GRACE_S ago (an agent gone, the world going on without it). A restarted coordinator
+# gets the reports the world kept all at once, and each agent's kept telemetry a little later:
+# the grace covers that. TELEMETRY_WAIT_S bounds the wait on a world that stopped.
 TELEMETRY_GRACE_S = 1.0
 TELEMETRY_WAIT_S = 10.0
 log = logging.getLogger(__name__)
@@ -133,12 +134,80 @@ class Inbox(Receiver):
 
     def next(self) -> tuple[str, Any] | None:
         """The oldest valid (key, message) taken, or None when none is left."""
+        got = self.next_payload()
+        return None if got is None else (got[0], got[1])
+
+    def next_payload(self) -> tuple[str, Any, bytes] | None:
+        """The oldest valid (key, message, payload) taken, or None when none is left."""
         while self.raw:
             key, payload = self.raw.popleft()
             message = self.decode(key, payload)
             if message is not None:
-                return key, message
+                return key, message, payload
         return None
+
+
+class TelemetryIntake:
+    """The agents' telemetry on its way to the recorder, by step: decoded into place up to a
+    horizon (decoded, a step's telemetry takes about three times its bytes), set aside as bytes
+    past it, and what each agent's stream tells of the steps still missing.
+
+    An agent sends its telemetry in step order; it sends again what it kept, from the oldest not
+    acked on, whenever a coordinator comes up, and a restarted agent sends again from its
+    checkpoint on. So once an agent's stream has reached back to the first step needed, the
+    latest step it sent tells that every step before it has come or was never taken (the world
+    went on without the agent). Before that it tells nothing: a restarted coordinator may get an
+    agent's newest batches before the kept ones sent again, far behind them."""
+
+    def __init__(self, names: list[str], first_step: int) -> None:
+        """`first_step`: the first step whose telemetry is needed (the one behind the first tick
+        not recorded)."""
+        self.names = names
+        self.steps: dict[int, dict[str, Telemetry]] = {}  # decoded, not recorded yet
+        self._later: list[tuple[int, int, bytes]] = []  # a heap of (first step, order, payload)
+        self._arrived = 0
+        self._first_step = first_step
+        self._latest: dict[str, int] = {}  # only for agents whose stream is in order since then
+
+    def take(self, batch: TelemetryBatch, payload: bytes, logged: int, horizon: int) -> None:
+        """A valid batch that came (its bytes `payload`): placed, or set aside when it begins
+        past step `horizon`. Steps before `logged` were recorded already."""
+        name = batch.agent
+        for tel in batch.items:
+            if name in self._latest or tel.tick <= self._first_step:
+                self._latest[name] = tel.tick  # lower again where the stream goes back
+        first = batch.items[0].tick
+        if first > horizon:
+            self._arrived += 1
+            heapq.heappush(self._later, (first, self._arrived, payload))
+        else:
+            self._place(batch, logged)
+
+    def release(self, logged: int, horizon: int) -> None:
+        """Decode into place the batches set aside that now begin within `horizon`."""
+        while self._later and self._later[0][0] <= horizon:
+            payload = heapq.heappop(self._later)[2]
+            self._place(decode(payload, TelemetryBatch, TELEMETRY_MAX_BYTES), logged)
+
+    def _place(self, batch: TelemetryBatch, logged: int) -> None:
+        for tel in batch.items:
+            if tel.tick >= logged:
+                self.steps.setdefault(tel.tick, {})[tel.agent] = tel
+
+    def complete(self, step: int) -> bool:
+        return len(self.steps.get(step, ())) == len(self.names)
+
+    def not_coming(self, step: int) -> bool:
+        """Whether every agent whose telemetry of `step` is not in has sent a later step's."""
+        got = self.steps.get(step, {})
+        return all(n in got or self._latest.get(n, -1) > step for n in self.names)
+
+    def pop(self, step: int) -> dict[str, Telemetry]:
+        return self.steps.pop(step, {})
+
+    def drop_before(self, step: int) -> None:
+        for s in [s for s in self.steps if s < step]:
+            del self.steps[s]
 
 
 def read_processes(out_dir: Path) -> tuple[list[dict], int]:
@@ -188,7 +257,6 @@ class Coordinator:
         self.last: TickReport | None = None if last is None else decode(last, TickReport)
         self.lost = counters.get("lost", 0)  # ticks given up on (never came while later ones did)
         self.resent = counters.get("resent", 0)  # reports for a tick had already (sent again)
-        self.telemetry: dict[int, dict[str, Telemetry]] = {}
         self.agent_rejected: dict[str, int] = dict(counters.get("agent_rejected", {}))
         self._rejected_before = counters.get("rejected", 0)
         self.logged = sealed.last  # the last tick handed to the recorder (or given up on)
@@ -203,8 +271,7 @@ class Coordinator:
         self._telemetry = Inbox(
             session, keys.all_telemetry, TelemetryBatch, max_bytes=TELEMETRY_MAX_BYTES
         )
-        self._items: deque[Telemetry] = deque()  # a batch's telemetry not decoded into place yet
-        self._newest: dict[str, int] = {}  # each agent's newest step whose telemetry came
+        self.intake = TelemetryIntake(self.names, self.logged)
         self._decoded_at: dict[int, float] = {}  # when each pending report was decoded
         # Agent steps recorded without their telemetry (it came too late, or never).
         self.telemetry_missing = counters.get("telemetry_missing", 0)
@@ -312,29 +379,21 @@ class Coordinator:
             self.received += 1
             if self.last is None or report.tick > self.last.tick:
                 self.last = report
-        # Telemetry comes about in tick order: decode it up to the pending reports' steps.
         horizon = self.logged + PENDING
-        while self._items or (got := self._telemetry.next()) is not None:
-            if not self._items:
-                key, batch = got
-                name = self._keys.last_chunk(key)
-                if batch.agent != name or name not in self.names:
-                    self._telemetry.reject(key, f"telemetry of {batch.agent}")
-                    continue
-                bad = [t.tick for t in batch.items if not 0 <= t.tick < self.sc.ticks]
-                if bad:
-                    self._telemetry.reject(key, f"telemetry of {name} at tick {bad[0]}")
-                    continue
-                self._items.extend(batch.items)
-            tel = self._items.popleft()
-            self.agent_rejected[tel.agent] = max(
-                self.agent_rejected.get(tel.agent, 0), tel.rejected_bad
-            )
-            self._newest[tel.agent] = max(self._newest.get(tel.agent, -1), tel.tick)
-            if tel.tick >= self.logged:  # else it came after its tick was recorded
-                self.telemetry.setdefault(tel.tick, {})[tel.agent] = tel
-            if tel.tick > horizon:
-                break
+        self.intake.release(self.logged, horizon)
+        while (got := self._telemetry.next_payload()) is not None:
+            key, batch, payload = got
+            name = self._keys.last_chunk(key)
+            if batch.agent != name or name not in self.names:
+                self._telemetry.reject(key, f"telemetry of {batch.agent}")
+                continue
+            bad = [t.tick for t in batch.items if not 0 <= t.tick < self.sc.ticks]
+            if bad:
+                self._telemetry.reject(key, f"telemetry of {name} at tick {bad[0]}")
+                continue
+            for tel in batch.items:
+                self.agent_rejected[name] = max(self.agent_rejected.get(name, 0), tel.rejected_bad)
+            self.intake.take(batch, payload, self.logged, horizon)
 
     def _skip_gap(self) -> None:
         """Give up on the ticks before the earliest pending one. Reports come in order on one
@@ -343,8 +402,7 @@ class Coordinator:
         first = min(self.pending)
         self.lost += first - self.logged - 1
         log.error("no report for ticks %d..%d: recording without them", self.logged + 1, first - 1)
-        for tick in [t for t in self.telemetry if t < first - 1]:
-            del self.telemetry[tick]
+        self.intake.drop_before(first - 1)
         self.logged = first - 1
 
     def _ready(self) -> bool:
@@ -352,13 +410,12 @@ class Coordinator:
         tick = self.logged + 1
         if tick not in self.pending:
             return len(self.pending) >= PENDING  # a gap that will not fill (see _skip_gap)
-        step = self.telemetry.get(tick - 1, {})
-        if len(step) == len(self.names):
+        if self.intake.complete(tick - 1):
             return True
         later = self._decoded_at.get(tick + TELEMETRY_BATCH + 1)
         if later is not None and time.monotonic() - later >= TELEMETRY_GRACE_S:
             return True
-        return all(n in step or self._newest.get(n, -1) >= tick for n in self.names)
+        return self.intake.not_coming(tick - 1)
 
     def _flush(self, final: bool = False) -> int:
         """Record reports whose telemetry is in (or waited long enough), at most FLUSH_BATCH of
@@ -376,7 +433,7 @@ class Coordinator:
                 self._waiting_since = self._waiting_since or now
                 if now - self._waiting_since < TELEMETRY_WAIT_S:
                     break
-            step = self.telemetry.pop(tick - 1, {})
+            step = self.intake.pop(tick - 1)
             self.telemetry_missing += len(self.names) - len(step)
             report = self.pending.pop(tick)
             self._decoded_at.pop(tick, None)
