@@ -4,6 +4,7 @@ telemetry and logs them, nothing more. The default blueprint is in deploy/output
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import time
@@ -193,8 +194,8 @@ class Recorder:
         self.fov = fov
         self.heatmap_cell = heatmap_cell
         self.run_id = run_id
-        self._trails: dict[int | str, list[np.ndarray]] = {}
-        self._last: dict[str, bytes] = {}  # what each entity showed when last logged
+        self._trails: dict[str, list[np.ndarray]] = {}
+        self._last: dict[str, bytes] = {}  # a digest of what each entity showed when last logged
         self._radio: list[int] | None = None  # the radio totals of the last report logged
         # Not yet sent, per entity: how to make its columns, then the ticks and each one's row.
         self._rows: dict[str, tuple[Callable[[list], object], list[int], list]] = {}
@@ -226,11 +227,27 @@ class Recorder:
         else:
             self.rec.set_sinks(rr.FileSink(str(path)), rr.GrpcSink(self.live))
 
-    def follow(self, report: TickReport | None) -> None:
-        """Go on after `report`, recorded before (by a coordinator that was restarted): the
-        per-tick radio counts are differences from its totals."""
+    def state(self) -> dict:
+        """What the recording of the next tick depends on from the ticks before it: what each
+        entity last showed (as a digest: an entity unchanged is not logged again) and each
+        robot's trail. A coordinator keeps it with each segment it seals (`follow`)."""
+        return {
+            "last": dict(self._last),
+            "trails": {e: np.array(t, dtype=np.float32).tobytes() for e, t in self._trails.items()},
+        }
+
+    def follow(self, report: TickReport | None, state: dict | None = None) -> None:
+        """Go on after `report`, recorded before (by a coordinator that was restarted), as if
+        this recorder had recorded every tick up to it: the per-tick radio counts are
+        differences from its totals, and `state` (that of `state()` then) says what was shown."""
         if report is not None:
             self._radio = [getattr(report, what) for what in RADIO]
+        if state is not None:
+            self._last = dict(state["last"])
+            self._trails = {
+                e: list(np.frombuffer(b, dtype=np.float32).reshape(-1, 2).copy())
+                for e, b in state["trails"].items()
+            }
 
     def flush(self) -> None:
         """Wait until everything logged is in the file."""
@@ -403,7 +420,7 @@ class Recorder:
         """Whether `data` differs from what `entity` last showed (and remember it). Rerun shows
         the latest value logged, so logging an unchanged one again only costs time: most robots
         hold still, or keep their plan and particles, on most ticks."""
-        key = np.ascontiguousarray(data).tobytes()
+        key = hashlib.blake2b(np.ascontiguousarray(data), digest_size=16).digest()
         if self._last.get(entity) == key:
             return False
         self._last[entity] = key

@@ -295,7 +295,7 @@ class Coordinator:
                 self.names,
                 live,
             )
-            self.recorder.follow(self._recorded)
+            self.recorder.follow(self._recorded, counters.get("recorder"))
 
     @property
     def rejected(self) -> int:
@@ -312,6 +312,7 @@ class Coordinator:
             "agent_rejected": self.agent_rejected,
             "rejected": self.rejected,
             "telemetry_missing": self.telemetry_missing,
+            "recorder": None if self.recorder is None else self.recorder.state(),
         }
 
     def _seal(self, final: bool = False) -> None:

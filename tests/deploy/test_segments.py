@@ -7,9 +7,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import msgpack
 import numpy as np
+from recordings import recording_differs
 
-from comms.messages import TickReport
+from comms.messages import Telemetry, TickReport
 from deploy.output.net import merge
 from deploy.output.recorder import Recorder
 from deploy.output.segments import load_sealed, seal, segment_path
@@ -74,3 +76,52 @@ def test_sealed_segments_merge_into_one_recording(tmp_path):
     rows = sum(int(line.split(" with ")[1].split()[0]) for line in listing.splitlines()
                if column in line)  # fmt: skip
     assert rows == 9
+
+
+def _moving(tick: int) -> TickReport:
+    """ugv-0 walks along the top row and back; ugv-1 holds still."""
+    col = tick % 8 if tick % 16 < 8 else 7 - tick % 8
+    return TickReport(
+        tick, tick / 100, np.array([[0, col], [5, 5]], np.int32), None, np.zeros((8, 8), np.uint8),
+        (), sent=tick, delivered=0, dropped_range=0, dropped_other=0,
+    )  # fmt: skip
+
+
+def _belief(tick: int) -> list[Telemetry]:
+    still = np.full((2, 3, 2), 4, np.int32)  # ugv-1's belief never changes
+    return [Telemetry("ugv-1", tick - 1, path=np.array([[5, 5]], np.int32), particles=still)]
+
+
+def test_a_restarted_recorder_goes_on_as_if_it_had_not_stopped(tmp_path):
+    """A coordinator restarted from a sealed segment makes a new Recorder that follows the
+    state kept with the seal: the segments merged hold what one recorder of every tick holds
+    (trails that reach back before the restart, and nothing unchanged logged again)."""
+    occupancy = np.zeros((8, 8), bool)
+    names = ["ugv-0", "ugv-1"]
+
+    def recorder(path: Path) -> Recorder:
+        return Recorder(path, "run-x", occupancy, names, 2.0, None, trail_ticks=20)
+
+    one = recorder(tmp_path / "one.rrd")
+    for tick in range(1, 31):
+        one.log_tick(_moving(tick), _belief(tick))
+    one.close()
+
+    def restarted(name: str, keep_state: bool) -> Path:
+        first = recorder(tmp_path / f"{name}-1.rrd")
+        for tick in range(1, 13):
+            first.log_tick(_moving(tick), _belief(tick))
+        first.close()
+        state = msgpack.unpackb(msgpack.packb(first.state(), use_bin_type=True), raw=False)
+        then = recorder(tmp_path / f"{name}-13.rrd")
+        then.follow(_moving(12), state if keep_state else None)
+        for tick in range(13, 31):
+            then.log_tick(_moving(tick), _belief(tick))
+        then.close()
+        merge([tmp_path / f"{name}-1.rrd", tmp_path / f"{name}-13.rrd"], tmp_path / f"{name}.rrd")
+        return tmp_path / f"{name}.rrd"
+
+    assert recording_differs(tmp_path / "one.rrd", restarted("kept", True)) == ""
+    without = recording_differs(tmp_path / "one.rrd", restarted("lost", False))
+    for entity in ("/ugv/0/trail", "/ugv/1", "/ugv/1/belief", "/ugv/1/plan"):
+        assert f"'{entity}'" in without.splitlines()[0], without
