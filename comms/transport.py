@@ -266,20 +266,25 @@ class AgentLink:
     Telemetry goes out in batches (TELEMETRY_BATCH steps, or TELEMETRY_FLUSH_S, whichever comes
     first; `flush_telemetry` sends what waits now). It is kept (encoded) until the coordinator
     acks its tick, and sent again whenever a coordinator comes up: a restarted coordinator
-    records what its predecessor lost."""
+    records what its predecessor lost. With a `log` (deploy.runtime.checkpoint.TelemetryLog)
+    what is kept is on disk as well, and a restarted agent starts with what its earlier life
+    kept: it sends that again, and not the telemetry of the steps it steps again."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, name: str) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, name: str, log: Any = None) -> None:
         self.name = name
         self._world = WORLD
         self._obs_in = Receiver(session, keys.obs(name), Observation)
         self._acks_in = Receiver(session, keys.ack, Ack)
         self._cmd_out = Sender(session, keys.cmd(name))
         self._telemetry_out = Sender(session, keys.telemetry(name), express=False)
-        self._kept: deque[tuple[int, bytes]] = deque()  # (tick, payload) not yet acked
-        self._unsent = 0  # the newest of those, not sent yet
+        self._log = log
+        # (tick, payload) not yet acked: at start, what an earlier life kept, to send again.
+        self._kept: deque[tuple[int, bytes]] = deque(log.kept if log is not None else ())
+        self._unsent = len(self._kept)  # the newest of those, not sent yet
         self._unsent_since = 0.0  # when the oldest of them was kept
         self.acked = -1  # the coordinator's last ack (a tick of the world's reports)
-        self._latest = -1  # the tick of the latest telemetry sent
+        self._latest = self._kept[-1][0] if self._kept else -1  # the latest telemetry's tick
+        self._had = self._latest  # telemetry up to this tick came with the log
         self.presence = Presence(session, keys, name)  # after the subscriber: then we are reachable
 
     @property
@@ -301,7 +306,12 @@ class AgentLink:
 
     def send_telemetry(self, telemetry: Any) -> None:
         """Keep `telemetry` to send with the next batch, and send the batch if it is due."""
-        self._kept.append((telemetry.tick, encode(telemetry)))
+        if telemetry.tick <= self._had:  # a step stepped again: its earlier life's is kept
+            return
+        payload = encode(telemetry)
+        if self._log is not None:
+            self._log.append(telemetry.tick, payload)
+        self._kept.append((telemetry.tick, payload))
         self._latest = max(self._latest, telemetry.tick)
         if not self._unsent:
             self._unsent_since = time.monotonic()
@@ -343,6 +353,8 @@ class AgentLink:
                 self.acked = max(self.acked, got[1].tick)
         while self._kept and self._kept[0][0] < self.acked:
             self._kept.popleft()  # (a tick recorded without it, unsent ones too: not needed)
+        if self._log is not None:
+            self._log.acked(self.acked)
         self._unsent = min(self._unsent, len(self._kept))
         if (COORDINATOR, True) in self.presence.poll():
             self._put_batches([payload for _, payload in self._kept])
@@ -368,6 +380,8 @@ class AgentLink:
         return True
 
     def close(self) -> None:
+        if self._log is not None:
+            self._log.close()
         self.presence.close()
         self._acks_in.close()
         self._obs_in.close()

@@ -14,7 +14,7 @@ from comms import trace
 from comms.keys import Keys
 from comms.session import open_client
 from comms.transport import AgentLink
-from deploy.runtime.checkpoint import FULL_EVERY, StepStore, agent_references
+from deploy.runtime.checkpoint import FULL_EVERY, StepStore, TelemetryLog, agent_references
 from deploy.runtime.child import (
     CONNECT_TIMEOUT_MS,
     add_child_arguments,
@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
     if team is None or team.scenario != sc:
         team = build_team(sc)
     agent = make_agent(team, args.name)
-    store, resume, replayed = None, None, []
+    store, resume, replayed, kept = None, None, [], None
     if args.checkpoints is not None:
         # A plug-in whose step is not a function of its state and observation (see README, Your
         # own planner) asks to be saved whole every step, since its log could not be replayed.
@@ -56,9 +56,10 @@ def main(argv: list[str] | None = None, team: Team | None = None) -> int:
             agent, resume = restored.agent, (restored.tick, restored.command)
             replayed = store.replayed
             log.info("resumed %s from its checkpoint of tick %d", args.name, restored.tick)
+        kept = TelemetryLog(args.checkpoints, args.name, args.instance)
     secure = credentials(args, args.name)
     with open_client(args.endpoint, CONNECT_TIMEOUT_MS, secure) as session:
-        link = AgentLink(session, Keys(args.run), args.name)
+        link = AgentLink(session, Keys(args.run), args.name, kept)
         log.info("up: %s on %s", args.name, args.endpoint)
         try:
             check = is_plugin_agent(sc, args.name)  # the built-in agents' output is known to pass

@@ -450,6 +450,90 @@ class ReportLog:
             self._out = None
 
 
+_TICK = struct.Struct("<q")  # a telemetry log record's step, before its payload
+
+
+class TelemetryLog:
+    """An agent's telemetry not yet acknowledged by the coordinator, on disk, as ReportLog keeps
+    the world's reports: what comms.transport.AgentLink keeps in memory, written as it is kept.
+    So an agent restarted while the coordinator is gone too (the whole run killed, a machine
+    with both on it) still sends what its earlier life had sent or kept; its checkpoint holds
+    only the steps since its last whole save.
+
+    Files `{name}.telemetry.{life}-{first step}.log`, a life per process start and a new file
+    every `per_file` steps; each begins with a record of the run's instance (a file of another
+    run is removed), then framed (step, payload) records. A file goes once every step in it is
+    acknowledged. `kept`, at start, is what the earlier lives left, one payload a step, in order
+    of the steps."""
+
+    def __init__(self, directory: Path, name: str, instance: str, per_file: int = 250) -> None:
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.per_file = per_file
+        self._prefix = f"{name}.telemetry."
+        self._instance = instance.encode()
+        self._files: list[tuple[int, int, Path]] = []  # (first step, last step, path), in order
+        self._out = None
+        by_step: dict[int, bytes] = {}
+        life = 0
+        for path in sorted(self.directory.glob(f"{self._prefix}*.log")):
+            life = max(life, int(path.name[len(self._prefix) :].split("-")[0]))
+            steps = self._recover(path, by_step)
+            if steps:
+                self._files.append((min(steps), max(steps), path))
+            else:
+                path.unlink()
+        self._life = life + 1
+        self.kept: list[tuple[int, bytes]] = sorted(by_step.items())
+
+    def _recover(self, path: Path, by_step: dict[int, bytes]) -> list[int]:
+        """The steps of `path`'s whole records (into `by_step`); the file is cut after the last,
+        and is emptied if it belongs to another run."""
+        steps, good = [], 0
+        with open(path, "r+b") as f:
+            records = _records(f.read())
+            header = next(records, None)
+            if header is not None and header[1] == self._instance:
+                good = header[0]
+                for end, body in records:
+                    if len(body) < _TICK.size:
+                        break
+                    (step,) = _TICK.unpack_from(body)
+                    by_step[step] = body[_TICK.size :]
+                    steps.append(step)
+                    good = end
+            f.truncate(good)
+        return steps
+
+    def append(self, step: int, payload: bytes) -> None:
+        if self._out is None or step - self._files[-1][0] >= self.per_file:
+            if self._out is not None:
+                self._out.close()
+            path = self.directory / f"{self._prefix}{self._life:04d}-{step:09d}.log"
+            self._out = open(path, "wb")  # noqa: SIM115
+            self._out.write(_framed(self._instance))
+            self._files.append((step, step, path))
+        self._out.write(_framed(_TICK.pack(step) + payload))
+        self._out.flush()
+        first, last, path = self._files[-1]
+        self._files[-1] = (first, max(last, step), path)
+
+    def acked(self, tick: int) -> None:
+        """The coordinator recorded every tick up to `tick`: the telemetry of the steps before it
+        (that of step t goes with the report of tick t + 1) is not needed any more."""
+        while self._files and self._files[0][1] < tick:
+            _, _, path = self._files.pop(0)
+            if not self._files and self._out is not None:
+                self._out.close()
+                self._out = None
+            path.unlink(missing_ok=True)
+
+    def close(self) -> None:
+        if self._out is not None:
+            self._out.close()
+            self._out = None
+
+
 FULL_EVERY = 32  # a process's whole state is saved every this many steps ...
 # ... or once the process has spent this much CPU since the last, which bounds what a restart
 # replays. CPU, not wall time: at 40 UGVs on 2 cores a round start takes 2 s of wall time but 0.1 s

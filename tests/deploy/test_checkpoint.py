@@ -259,6 +259,35 @@ def test_report_log_keeps_what_is_not_acked_across_a_restart(tmp_path):
     resumed.close()
 
 
+def test_telemetry_log_keeps_an_agent_s_telemetry_until_acked_across_lives(tmp_path):
+    from deploy.runtime.checkpoint import TelemetryLog
+
+    def files() -> list[str]:
+        return sorted(p.name for p in tmp_path.glob("ugv-0.telemetry.*.log"))
+
+    log = TelemetryLog(tmp_path, "ugv-0", "run-a", per_file=10)
+    assert log.kept == []
+    for step in range(25):
+        log.append(step, b"payload-%d" % step)
+    assert files() == [f"ugv-0.telemetry.0001-{s:09d}.log" for s in (0, 10, 20)]
+    log.acked(12)  # the telemetry of steps 0..11 is recorded: a file goes when all of it is
+    assert len(files()) == 2
+    # Killed while appending step 24: a torn record, cut off when the next life opens it.
+    last = tmp_path / files()[-1]
+    last.write_bytes(last.read_bytes()[:-3])
+    again = TelemetryLog(tmp_path, "ugv-0", "run-a", per_file=10)
+    assert again.kept == [(s, b"payload-%d" % s) for s in range(10, 24)]
+    again.append(24, b"again-24")  # the next life's files come after the earlier life's
+    assert files()[-1] == f"ugv-0.telemetry.0002-{24:09d}.log"
+    again.acked(25)
+    assert files() == []
+    again.close()
+    # Another run's files (the same folder used again) are removed, not taken up.
+    TelemetryLog(tmp_path, "ugv-0", "run-a").append(3, b"x")
+    assert TelemetryLog(tmp_path, "ugv-0", "run-b").kept == [] and files() == []
+    assert TelemetryLog(tmp_path, "ugv-1", "run-a").kept == []  # (each agent its own)
+
+
 # --- large arrays: a base file plus the items that changed --------------------------------------
 
 
