@@ -20,13 +20,13 @@ def rrd(*args: str | Path) -> subprocess.CompletedProcess:
     )
 
 
-def recording_differs(a: Path, b: Path) -> str:
-    """'' where two recordings hold the same data, the agents' own timings aside; else what
-    `rerun rrd compare` says of them. Each is first compacted into one chunk per entity (`rerun
+def recording_differs(a: Path, b: Path, measured: tuple[str, ...] = ()) -> str:
+    """'' where two recordings hold the same data, the agents' own timings and the entities
+    `measured` (of the machine, not the simulation) aside; else what `rerun rrd compare` says. Each is first compacted into one chunk per entity (`rerun
     rrd optimize` without limits): where a recording was cut into batches and segments depends
     on its run's timing and faults, and the comparison matches chunks."""
     whole = ("--max-size", "64GiB", "--max-rows", UNLIMITED, "--max-rows-if-unsorted", UNLIMITED)
-    drops = [arg for entity in WALL_CLOCK for arg in ("--drop-entity", entity)]
+    drops = [arg for entity in (*WALL_CLOCK, *measured) for arg in ("--drop-entity", entity)]
     canonical = []
     for path in (a, b):
         kept, canon = path.with_suffix(".timeless.rrd"), path.with_suffix(".canonical.rrd")

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import zenoh
 from launching import kill_run, vpm_command
+from recordings import recording_differs
 
 from comms.messages import (
     Ack,
@@ -173,6 +174,19 @@ def _recorded_whole(out: Path, ticks: int) -> None:
     assert not (out / "segments").exists()
 
 
+def _same_as_inprocess(out: Path, summary: dict, *sets: str) -> dict:
+    """The distributed run in `out` equals the in-process run of the same settings: its result
+    bit for bit, and its recording (every tick's metrics once, each agent's beliefs and plans)."""
+    ticks = load_scenario("paper-ugv", list(sets)).ticks
+    _recorded_whole(out, ticks)
+    here = out.parent / f"{out.name}-inprocess"
+    local = run_inprocess(load_scenario("paper-ugv", list(sets)), here, progress=False)
+    assert summary["latency_per_tick"] == local["latency_per_tick"]
+    differs = recording_differs(out / "run.rrd", here / "run.rrd")
+    assert not differs, differs
+    return local
+
+
 @pytest.mark.timeout(240)
 def test_distributed_equals_inprocess_and_records(launch, tmp_path):
     from deploy.cli import main
@@ -200,6 +214,8 @@ def test_distributed_equals_inprocess_and_records(launch, tmp_path):
     for path in ("world/occupancy", "world/latency", "ugv/0", "ugv/4/trail", "uav/fov",
                  "uav/particles", "metrics/avg_latency", "metrics/radio/dropped_range"):  # fmt: skip
         assert path in stats, path
+    differs = recording_differs(out / "run.rrd", tmp_path / "ip" / "run.rrd")
+    assert not differs, differs  # every tick's beliefs and plans came, each in its place
 
 
 @pytest.mark.timeout(240)
@@ -210,8 +226,8 @@ def test_vpm_planners_distributed_equal_inprocess(launch):
             "ugv.comm_range=10", "ugv.tq=15"]  # fmt: skip
     proc, out, _ = launch(*_sets(*sets))
     _finish(proc)
-    dist, local = _summary(out), _inprocess(*sets)
-    assert dist["latency_per_tick"] == local["latency_per_tick"]
+    dist = _summary(out)
+    local = _same_as_inprocess(out, dist, *sets)
     assert dist["messages"] == local["messages"] and dist["messages"]["delivered"] > 0
 
 
@@ -300,16 +316,22 @@ def _kill_during_run(
     kills: list[tuple[int, tuple[str, ...]]],
     extra: tuple = (),
     flags: tuple = (),
+    sealed: bool = False,
 ):
     """A QUICK run of `ticks` at `rate` (and the `extra` sets, and `vpm run`'s `flags`) in which,
     at each (tick, names) of `kills`, those processes are killed with SIGKILL (one killed before,
-    once its restart is up); returns the run's folder, its summary and the supervisor's stderr."""
+    once its restart is up; with `sealed`, not before the coordinator sealed a segment); returns
+    the run's folder, its summary and the supervisor's stderr."""
     proc, out, endpoint = launch(*_sets(*QUICK, f"ticks={ticks}", *extra), "--rate", rate, *flags)
     killed: dict[str, int] = {}
     with _connect(endpoint, out) as session:
         tap = Tap(session, "vpm/*/metrics")
         for at, names in kills:
             tap.wait_tick(at)
+            deadline = time.monotonic() + 60
+            while sealed and not list((out / "segments").glob("*.meta")):
+                assert time.monotonic() < deadline, "the coordinator never sealed a segment"
+                time.sleep(0.05)
             deadline = time.monotonic() + 60
             while any(_pids(out)[n] == killed.get(n) for n in names):  # a restart under way
                 assert time.monotonic() < deadline
@@ -333,13 +355,12 @@ def test_kill_9_of_agents_leaves_the_result_bit_identical(launch):
     second = int(rng.integers(0.6 * ticks, 0.8 * ticks))
     kills = [(first, ("ugv-1", "uav")), (second, ("ugv-1",))]
     out, summary, _ = _kill_during_run(launch, ticks, "25", kills, flags=("--trace",))
-    assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
+    _same_as_inprocess(out, summary, *QUICK, f"ticks={ticks}")
     assert summary["restarts_by_agent"] == {"ugv-1": 2, "uav": 1}
     assert summary["deadline_misses"] == 0 and summary["complete"]
     # Telemetry not sent yet when a process died is made again by its restart.
     assert summary["telemetry_missing"] == 0
     assert "resumed ugv-1 from its checkpoint" in (out / "logs" / "ugv-1.log").read_text()
-    _recorded_whole(out, ticks)
     from deploy.output.trace import breakdown, load
 
     traces = load([out])
@@ -350,29 +371,28 @@ def test_kill_9_of_agents_leaves_the_result_bit_identical(launch):
 
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize(
-    "name, ticks, rate",
-    # The coordinator's run is longer than a segment (600 ticks or 10 s), so a kill may fall
-    # after a seal.
-    [("world", 120, "25"), ("coordinator", 1000, "100")],
+    "name, ticks, rate, kill_from",
+    # The coordinator is killed after its first seal (600 ticks, or 10 s), so it goes on from a
+    # sealed segment; a kill before any seal is tested below (killed with the world).
+    [("world", 120, "25", 24), ("coordinator", 1000, "100", 620)],
 )
-def test_kill_9_of_the_world_or_the_coordinator_loses_nothing(launch, name, ticks, rate):
+def test_kill_9_of_the_world_or_the_coordinator_loses_nothing(launch, name, ticks, rate, kill_from):
     """Killed at a random tick, the world is restarted from its checkpoint of the last tick on
     the same endpoint (every client reconnects), the coordinator from its sealed segments (the
     world and the agents send again what it had not sealed): the result and the recording equal
     a clean run's."""
-    at = int(np.random.default_rng().integers(0.2 * ticks, 0.8 * ticks))
-    out, summary, err = _kill_during_run(launch, ticks, rate, [(at, (name,))])
-    assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
+    at = int(np.random.default_rng().integers(kill_from, 0.8 * ticks + 1))
+    sealed = name == "coordinator"
+    out, summary, err = _kill_during_run(launch, ticks, rate, [(at, (name,))], sealed=sealed)
     assert summary["restarts_by_agent"] == {name: 1}, err
     assert summary["complete"] and summary["deadline_misses"] == 0
     assert summary["messages"]["rejected_bad"] == 0
-    if name == "world":
-        # Not yet for the coordinator: a restarted one can still record a few steps without
-        # their telemetry (32 of 7000 in one CI run of four; docs/distributed.md, Faults).
-        assert summary["telemetry_missing"] == 0
-    if name == "world":
-        assert "resumed the world from its checkpoint" in (out / "logs" / "world.log").read_text()
-    _recorded_whole(out, ticks)
+    assert summary["telemetry_missing"] == 0
+    said = (out / "logs" / f"{name}.log").read_text()
+    assert (
+        "resumed the world from its checkpoint" if name == "world" else "resumed from sealed"
+    ) in said
+    _same_as_inprocess(out, summary, *QUICK, f"ticks={ticks}")
 
 
 @pytest.mark.timeout(300)
@@ -396,10 +416,10 @@ def test_world_and_coordinator_killed_in_the_same_tick(launch):
     ticks = 150
     at = int(np.random.default_rng().integers(0.2 * ticks, 0.8 * ticks))
     out, summary, err = _kill_during_run(launch, ticks, "25", [(at, ("world", "coordinator"))])
-    assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
     assert summary["restarts_by_agent"] == {"world": 1, "coordinator": 1}, err
     assert summary["complete"] and summary["deadline_misses"] == 0
-    _recorded_whole(out, ticks)
+    assert summary["telemetry_missing"] == 0
+    _same_as_inprocess(out, summary, *QUICK, f"ticks={ticks}")
 
 
 @pytest.mark.timeout(300)
@@ -419,9 +439,10 @@ def test_a_run_killed_whole_is_resumed_to_the_same_result(launch, tmp_path):
     done = subprocess.run(resume, capture_output=True, text=True, timeout=200, env=_env())
     assert done.returncode == 0, done.stderr
     summary = _summary(out)
-    assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
     assert summary["complete"] and summary["resumes"] == 1 and summary["deadline_misses"] == 0
-    _recorded_whole(out, ticks)
+    # Each agent's telemetry log: what the killed ones kept and their checkpoints do not hold.
+    assert summary["telemetry_missing"] == 0
+    _same_as_inprocess(out, summary, *QUICK, f"ticks={ticks}")
     again = subprocess.run(resume, capture_output=True, text=True, timeout=60, env=_env())
     assert again.returncode == 0 and "finished; nothing to do" in again.stdout
     assert _summary(out) == summary
@@ -706,9 +727,8 @@ def test_kill_9_of_the_zygote_leaves_the_result_bit_identical(launch):
     ticks = 150
     at = int(np.random.default_rng().integers(0.2 * ticks, 0.8 * ticks))
     out, summary, err = _kill_during_run(launch, ticks, "25", [(at, ("zygote",))])
-    assert summary["latency_per_tick"] == _inprocess(*QUICK, f"ticks={ticks}")["latency_per_tick"]
     forked = ["world", "uav", *(f"ugv-{i}" for i in range(5))]
     assert summary["restarts_by_agent"] == dict.fromkeys(forked, 1), err
     assert summary["complete"] and summary["deadline_misses"] == 0
     assert "the zygote is gone" in err
-    _recorded_whole(out, ticks)
+    _same_as_inprocess(out, summary, *QUICK, f"ticks={ticks}")

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from recordings import recording_differs
 
 from deploy.runtime import netns
 from deploy.runtime.local import run_inprocess
@@ -56,6 +57,22 @@ def leaves_nothing():
 def _inprocess(ticks: int, *sets: str) -> list[float]:
     sc = load_scenario("paper-ugv", [f"ticks={ticks}", *sets])
     return run_inprocess(sc, None, progress=False, record=False)["latency_per_tick"]
+
+
+def _same_as_inprocess(tmp_path: Path, summary: dict, ticks: int) -> None:
+    """The emulated run's result and recording (tick by tick, the agents' own timings aside)
+    equal the in-process run's."""
+    here = tmp_path / "inprocess"
+    local = run_inprocess(load_scenario("paper-ugv", [f"ticks={ticks}"]), here, progress=False)
+    assert summary["latency_per_tick"] == local["latency_per_tick"]
+    # (and the bytes each emulated host's interface counted, which only it records)
+    net = [
+        f"/metrics/net/{h['name']}/bytes_{way}"
+        for h in summary["hosts"]
+        for way in ("sent", "received")
+    ]
+    differs = recording_differs(tmp_path / "emu" / "run.rrd", here / "run.rrd", tuple(net))
+    assert not differs, differs
 
 
 def _emulate(tmp_path: Path, *args: str, timeout: float = 240) -> dict:
@@ -148,12 +165,13 @@ def test_killed_host_comes_back_and_the_run_completes(tmp_path):
 @pytest.mark.timeout(300)
 def test_faults_under_wait_leave_the_result_bit_identical(tmp_path):
     """The default policy: the clock waits for a cut-off host and for a killed one, whose agents
-    resume from their checkpoints; the run equals the clean in-process run, with no miss."""
+    resume from their checkpoints; the run and its recording equal the clean in-process run's,
+    with no miss."""
     summary = _emulate(
         tmp_path, "--hosts", "3", "--ticks", "120", "--rate", "25",
         "--partition", "h2:30:20", "--kill-host", "h1:70:20",
     )  # fmt: skip
-    assert summary["latency_per_tick"] == _inprocess(120)
+    _same_as_inprocess(tmp_path, summary, 120)
     assert summary["deadline_misses"] == 0
     kinds = [(f["kind"], f["host"]) for f in summary["faults"]]
     assert kinds == [("partition", "h2"), ("kill-host", "h1")]
@@ -176,8 +194,9 @@ def test_the_world_s_host_killed_whole_is_resumed_to_the_same_result(tmp_path):
         tmp_path, "--hosts", "3", "--ticks", "120", "--rate", "25", "--placement", str(placement),
         "--kill-host", "h0:40:10",
     )  # fmt: skip
-    assert summary["latency_per_tick"] == _inprocess(120)
+    _same_as_inprocess(tmp_path, summary, 120)
     assert summary["deadline_misses"] == 0 and summary["resumes"] == 1
+    assert summary["telemetry_missing"] == 0  # ugv-0 died with the coordinator: its log had it
     (fault,) = summary["faults"]
     assert (fault["kind"], fault["host"]) == ("kill-host", "h0") and fault["tick"] >= 40
     assert fault["ended_by"] == "the world's clock waiting for it"
