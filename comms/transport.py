@@ -278,9 +278,13 @@ class AgentLink:
         self._cmd_out = Sender(session, keys.cmd(name))
         self._telemetry_out = Sender(session, keys.telemetry(name), express=False)
         self._log = log
-        # (tick, payload) not yet acked: at start, what an earlier life kept, to send again.
-        self._kept: deque[tuple[int, bytes]] = deque(log.kept if log is not None else ())
-        self._unsent = len(self._kept)  # the newest of those, not sent yet
+        # (tick, payload) not yet acked: at start, what an earlier life kept, sent again when a
+        # coordinator is seen to be up (as all that is kept is).
+        self._kept: deque[tuple[int, bytes]] = deque()
+        if log is not None:
+            self._kept.extend(log.kept)
+            log.kept = []  # (held here only)
+        self._unsent = 0  # the newest of those, not sent yet
         self._unsent_since = 0.0  # when the oldest of them was kept
         self.acked = -1  # the coordinator's last ack (a tick of the world's reports)
         self._latest = self._kept[-1][0] if self._kept else -1  # the latest telemetry's tick

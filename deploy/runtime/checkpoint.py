@@ -477,7 +477,10 @@ class TelemetryLog:
         by_step: dict[int, bytes] = {}
         life = 0
         for path in sorted(self.directory.glob(f"{self._prefix}*.log")):
-            life = max(life, int(path.name[len(self._prefix) :].split("-")[0]))
+            number = path.name[len(self._prefix) :].split("-")[0]
+            if not number.isdigit():  # not one of ours
+                continue
+            life = max(life, int(number))
             steps = self._recover(path, by_step)
             if steps:
                 self._files.append((min(steps), max(steps), path))

@@ -76,10 +76,13 @@ RECORDER_NICENESS = 10
 # What the world and the agents send is taken out of Zenoh's queues at every look (at most
 # FLUSH_BATCH recorded ticks apart), as bytes: a sample left waiting in Zenoh's queue may pin a
 # whole 64 kB receive buffer, and a report with its step's telemetry takes about 8 kB decoded
-# against 3 kB as bytes. Only the next PENDING reports and their telemetry are decoded. Zenoh's
-# queues are not let fill before BACKLOG messages of a kind wait here (its thread would wait, then
-# the world's router, which drops a link blocked for 5 s: whole stretches of reports lost), so a
-# recorder slower than the world keeps a backlog of about 3 kB per tick it is behind.
+# against 3 kB as bytes. Only the next PENDING reports are decoded, and kept decoded only the
+# telemetry of their steps: a batch that begins past them is checked (decoded) as it comes and
+# kept as bytes until they reach it (TelemetryIntake), decoded again then. Zenoh's queues are not
+# let fill before BACKLOG reports wait here (its thread would wait, then the world's router,
+# which drops a link blocked for 5 s: whole stretches of reports lost), so a recorder slower than
+# the world keeps a backlog of about 3 kB per tick it is behind, bounded by how far the world
+# may run past the last ack (its ahead_max).
 BACKLOG = 1 << 20
 PENDING = 64
 FLUSH_BATCH = 4
@@ -107,7 +110,7 @@ log = logging.getLogger(__name__)
 
 class Inbox(Receiver):
     """A polled Receiver whose messages are taken out of Zenoh's queue as bytes as soon as they
-    are there (freeing its receive buffer) and decoded one by one, in order, when needed."""
+    are there (freeing its receive buffer) and decoded one by one, in order, when asked for."""
 
     def __init__(
         self,
@@ -198,7 +201,8 @@ class TelemetryIntake:
         return len(self.steps.get(step, ())) == len(self.names)
 
     def not_coming(self, step: int) -> bool:
-        """Whether every agent whose telemetry of `step` is not in has sent a later step's."""
+        """Whether every agent whose telemetry of `step` is not in has sent a later step's since
+        its stream reached back to the first step needed (the latest in the order they came)."""
         got = self.steps.get(step, {})
         return all(n in got or self._latest.get(n, -1) > step for n in self.names)
 
@@ -423,6 +427,8 @@ class Coordinator:
         them unless `final`; returns how many."""
         done = 0
         while self.pending and (final or done < FLUSH_BATCH):
+            # (a gap skipped, or a final flush, may move past what was set aside)
+            self.intake.release(self.logged, self.logged + PENDING)
             tick = self.logged + 1
             if tick not in self.pending:
                 if not (final or len(self.pending) >= PENDING):

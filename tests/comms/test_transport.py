@@ -159,7 +159,8 @@ def test_telemetry_goes_in_batches_and_is_sent_again_for_a_new_coordinator(pair,
 @pytest.mark.timeout(60)
 def test_an_agent_restarted_sends_what_its_earlier_life_kept(pair, tmp_path):
     """With a TelemetryLog, what a killed agent kept (sent or not) is on disk: its restart
-    sends it again once, and not the steps it steps again from its checkpoint."""
+    sends it again once a coordinator is up, once, and not the steps it steps again from its
+    checkpoint."""
     from deploy.runtime.checkpoint import TelemetryLog
 
     router, client = pair
@@ -172,16 +173,24 @@ def test_an_agent_restarted_sends_what_its_earlier_life_kept(pair, tmp_path):
     log = TelemetryLog(tmp_path, "ugv-0", "run-a")
     assert [step for step, _ in log.kept] == list(range(11))
     again = AgentLink(client, KEYS, "ugv-0", log)
-    for t in range(6, 14):  # replayed from its checkpoint of step 6, then two new steps
+    assert log.kept == []  # (handed over)
+    for t in range(6, 14):  # replayed from its checkpoint of step 6, then three new steps
         again.send_telemetry(Telemetry("ugv-0", t, plan_s=2.0))
     again.flush_telemetry()
-    items = [t for _ in range(2) if (got := tel_in.recv(5)) for t in got[1].items]
+    assert [t.tick for t in tel_in.recv(5)[1].items] == [11, 12, 13]
+    coordinator = Presence(router, KEYS, COORDINATOR)  # then a coordinator comes up
+    deadline = time.monotonic() + 5
+    while (got := tel_in.recv(0.1)) is None and time.monotonic() < deadline:
+        again.world_seen()
+    items = list(got[1].items)
     assert [(t.tick, t.plan_s) for t in items] == [(t, 1.0) for t in range(11)] + [
         (11, 2.0),
         (12, 2.0),
         (13, 2.0),
     ]
+    again.world_seen()
     assert tel_in.recv(0.3) is None
+    coordinator.close()
     again.close()
     # Another run's log in the same folder is not taken up.
     assert TelemetryLog(tmp_path, "ugv-0", "run-b").kept == []

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from launching import kill_run, vpm_command
 
+from comms.messages import encode
 from comms.session import free_port
 from deploy.bench.soak import (
     Samples,
@@ -122,6 +123,10 @@ class _Inbox:
     def next(self) -> tuple[str, object] | None:
         return self.items.pop(0) if self.items else None
 
+    def next_payload(self) -> tuple[str, object, bytes] | None:
+        got = self.next()
+        return None if got is None else (*got, encode(got[1]))
+
     def reject(self, key: str, why: str) -> None:
         self.rejected += 1
 
@@ -138,8 +143,11 @@ class _Recorder:
     def log_tick(self, report, telemetry) -> None:
         self.ticks.append(report.tick)
 
-    def follow(self, report) -> None:
+    def follow(self, report, state=None) -> None:
         pass
+
+    def state(self) -> dict:
+        return {"last": {}, "trails": {}}
 
     def rotate(self, path) -> None:
         self.close()  # the old file is complete

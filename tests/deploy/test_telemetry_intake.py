@@ -60,13 +60,13 @@ def test_a_stream_that_goes_back_tells_only_what_it_sent_again():
     """An agent restarted from its checkpoint sends again from there: the latest step heard of is
     lower again, and tells nothing of the steps after it until they come once more."""
     intake = TelemetryIntake(NAMES, first_step=0)
-    _take(intake, "ugv-1", list(range(0, 30)))
-    _take(intake, "ugv-1", [20, 21])
-    assert not intake.not_coming(40)
-    _take(intake, "ugv-1", [45])
-    assert intake.not_coming(40) == ("ugv-0" in intake.steps.get(40, {}))
-    _take(intake, "ugv-0", [40])
-    assert intake.not_coming(40)
+    _take(intake, "ugv-0", list(range(0, 50)))
+    _take(intake, "ugv-1", list(range(0, 20)) + list(range(22, 30)))  # 20, 21 not taken
+    assert intake.not_coming(20) and intake.not_coming(21)
+    _take(intake, "ugv-1", [15, 16])  # restarted from its checkpoint of step 15
+    assert not intake.not_coming(20) and not intake.not_coming(21)
+    _take(intake, "ugv-1", [17, 18, 19, 22])  # it did not take 20 and 21 this time either
+    assert intake.not_coming(20) and intake.not_coming(21) and not intake.not_coming(30)
 
 
 def test_batches_past_the_horizon_wait_as_bytes_until_it_reaches_them():
