@@ -846,6 +846,37 @@ def _emulate(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- diff -----------------------------------------------------------------------------------------
+
+
+def _diff_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "runs",
+        nargs=2,
+        metavar="RUN",
+        type=Path,
+        help="two run folders (summary.json and run.rrd), or two .rrd files",
+    )
+    parser.add_argument("--json", action="store_true", help="print the differences as JSON")
+
+
+def _diff(args: argparse.Namespace) -> int:
+    """Exit 0 when the two are the same run, 1 when they differ, 2 when they cannot be compared."""
+    from deploy.output.diff import DiffError, diff_runs
+
+    for path in args.runs:
+        if not path.exists():
+            print(f"vpm: error: {path}: no such run folder or recording", file=sys.stderr)
+            return 2
+    try:
+        found = diff_runs(*args.runs)
+    except DiffError as e:
+        print(f"vpm: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(found.to_json(), indent=2) if args.json else found)
+    return 0 if found.same else 1
+
+
 # --- replay ---------------------------------------------------------------------------------------
 
 
@@ -974,6 +1005,9 @@ COMMANDS: tuple[Command, ...] = (
     ),
     Command("render", "draw a scenario's start as a PNG", _render_arguments, _render),
     Command("replay", "open a recording in the Rerun viewer", _replay_arguments, _replay),
+    Command(
+        "diff", "say whether two runs are the same run, or how they differ", _diff_arguments, _diff
+    ),
     Command("experiment", "reproduce a figure of the paper", _experiment_arguments, _experiment),
     Command("train-uav", "train the UAV's PPO policy", _train_uav_arguments, _train_uav),
     Command("bench", "run a benchmark and print its figures as JSON", _bench_arguments, _bench),

@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 import zenoh
 from launching import kill_run, vpm_command
-from recordings import recording_differs
 
 from comms.messages import (
     Ack,
@@ -31,6 +30,7 @@ from comms.messages import (
     encode,
 )
 from comms.session import free_port
+from deploy.output.diff import diff_runs
 from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import load_scenario
 
@@ -175,15 +175,16 @@ def _recorded_whole(out: Path, ticks: int) -> None:
 
 
 def _same_as_inprocess(out: Path, summary: dict, *sets: str) -> dict:
-    """The distributed run in `out` equals the in-process run of the same settings: its result
-    bit for bit, and its recording (every tick's metrics once, each agent's beliefs and plans)."""
+    """The distributed run in `out` is the in-process run of the same settings (`vpm diff`): its
+    result bit for bit, its radio's counts, and its recording tick by tick (every tick's metrics
+    once, each agent's beliefs and plans)."""
     ticks = load_scenario("paper-ugv", list(sets)).ticks
     _recorded_whole(out, ticks)
     here = out.parent / f"{out.name}-inprocess"
     local = run_inprocess(load_scenario("paper-ugv", list(sets)), here, progress=False)
     assert summary["latency_per_tick"] == local["latency_per_tick"]
-    differs = recording_differs(out / "run.rrd", here / "run.rrd")
-    assert not differs, differs
+    found = diff_runs(out, here)
+    assert found.same, f"{found}\n{found.detail}"
     return local
 
 
@@ -214,8 +215,8 @@ def test_distributed_equals_inprocess_and_records(launch, tmp_path):
     for path in ("world/occupancy", "world/latency", "ugv/0", "ugv/4/trail", "uav/fov",
                  "uav/particles", "metrics/avg_latency", "metrics/radio/dropped_range"):  # fmt: skip
         assert path in stats, path
-    differs = recording_differs(out / "run.rrd", tmp_path / "ip" / "run.rrd")
-    assert not differs, differs  # every tick's beliefs and plans came, each in its place
+    found = diff_runs(out, tmp_path / "ip")  # every tick's beliefs and plans came, in place
+    assert found.same and found.results, f"{found}\n{found.detail}"
 
 
 @pytest.mark.timeout(240)

@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 
 import pytest
-from recordings import recording_differs
 
+from deploy.output.diff import diff_runs
 from deploy.runtime import netns
 from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import load_scenario
@@ -60,19 +60,13 @@ def _inprocess(ticks: int, *sets: str) -> list[float]:
 
 
 def _same_as_inprocess(tmp_path: Path, summary: dict, ticks: int) -> None:
-    """The emulated run's result and recording (tick by tick, the agents' own timings aside)
-    equal the in-process run's."""
+    """The emulated run is the in-process run (`vpm diff`): its result, its radio's counts, and
+    its recording tick by tick."""
     here = tmp_path / "inprocess"
     local = run_inprocess(load_scenario("paper-ugv", [f"ticks={ticks}"]), here, progress=False)
     assert summary["latency_per_tick"] == local["latency_per_tick"]
-    # (and the bytes each emulated host's interface counted, which only it records)
-    net = [
-        f"/metrics/net/{h['name']}/bytes_{way}"
-        for h in summary["hosts"]
-        for way in ("sent", "received")
-    ]
-    differs = recording_differs(tmp_path / "emu" / "run.rrd", here / "run.rrd", tuple(net))
-    assert not differs, differs
+    found = diff_runs(tmp_path / "emu", here)  # (the hosts' bytes only it records: left out)
+    assert found.same, f"{found}\n{found.detail}"
 
 
 def _emulate(tmp_path: Path, *args: str, timeout: float = 240) -> dict:
@@ -172,7 +166,7 @@ def test_faults_under_wait_leave_the_result_bit_identical(tmp_path):
         "--partition", "h2:30:20", "--kill-host", "h1:70:20",
     )  # fmt: skip
     _same_as_inprocess(tmp_path, summary, 120)
-    assert summary["deadline_misses"] == 0
+    assert summary["deadline_misses"] == 0 and summary["telemetry_missing"] == 0
     kinds = [(f["kind"], f["host"]) for f in summary["faults"]]
     assert kinds == [("partition", "h2"), ("kill-host", "h1")]
     h1 = tmp_path / "emu" / "hosts" / "h1" / "logs"

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
-from recordings import recording_differs
 
 from comms.messages import Telemetry, TickReport
+from deploy.output.diff import diff_runs
 from deploy.output.net import merge
 from deploy.output.recorder import Recorder
 from deploy.output.segments import load_sealed, seal, segment_path
@@ -121,7 +121,10 @@ def test_a_restarted_recorder_goes_on_as_if_it_had_not_stopped(tmp_path):
         merge([tmp_path / f"{name}-1.rrd", tmp_path / f"{name}-13.rrd"], tmp_path / f"{name}.rrd")
         return tmp_path / f"{name}.rrd"
 
-    assert recording_differs(tmp_path / "one.rrd", restarted("kept", True)) == ""
-    without = recording_differs(tmp_path / "one.rrd", restarted("lost", False))
-    for entity in ("/ugv/0/trail", "/ugv/1", "/ugv/1/belief", "/ugv/1/plan"):
-        assert f"'{entity}'" in without.splitlines()[0], without
+    assert diff_runs(tmp_path / "one.rrd", restarted("kept", True)).same
+    without = diff_runs(tmp_path / "one.rrd", restarted("lost", False))
+    # (a trail cut short; what held still, and a clear of the links, logged again)
+    assert without.entities == [
+        "/comms/links", "/ugv/0/trail", "/ugv/1", "/ugv/1/belief", "/ugv/1/plan", "/ugv/1/trail",
+        "/ugv/1/vision",
+    ]  # fmt: skip
