@@ -206,6 +206,12 @@ class TelemetryIntake:
         got = self.steps.get(step, {})
         return all(n in got or self._latest.get(n, -1) > step for n in self.names)
 
+    def unheard(self, step: int) -> bool:
+        """Whether an agent whose telemetry of `step` is not in has not been heard from back to
+        the first step needed: it may still be sending what it kept."""
+        got = self.steps.get(step, {})
+        return any(n not in got and n not in self._latest for n in self.names)
+
     def pop(self, step: int) -> dict[str, Telemetry]:
         return self.steps.pop(step, {})
 
@@ -276,6 +282,7 @@ class Coordinator:
             session, keys.all_telemetry, TelemetryBatch, max_bytes=TELEMETRY_MAX_BYTES
         )
         self.intake = TelemetryIntake(self.names, self.logged)
+        self._started = time.monotonic()
         self._decoded_at: dict[int, float] = {}  # when each pending report was decoded
         # Agent steps recorded without their telemetry (it came too late, or never).
         self.telemetry_missing = counters.get("telemetry_missing", 0)
@@ -417,8 +424,13 @@ class Coordinator:
             return len(self.pending) >= PENDING  # a gap that will not fill (see _skip_gap)
         if self.intake.complete(tick - 1):
             return True
+        now = time.monotonic()
         later = self._decoded_at.get(tick + TELEMETRY_BATCH + 1)
-        if later is not None and time.monotonic() - later >= TELEMETRY_GRACE_S:
+        # An agent not heard from since this coordinator came up resends what it kept at its next
+        # look, after the step it is in (seconds, at a round start of 40 UGVs): the grace is not
+        # for it until TELEMETRY_WAIT_S after the start.
+        heard = now - self._started >= TELEMETRY_WAIT_S or not self.intake.unheard(tick - 1)
+        if later is not None and now - later >= TELEMETRY_GRACE_S and heard:
             return True
         return self.intake.not_coming(tick - 1)
 

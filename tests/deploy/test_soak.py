@@ -293,6 +293,47 @@ def test_coordinator_backlog_is_bounded_and_a_lost_tick_is_given_up(coordinator,
     assert summary["complete"] is False and summary["ticks"] == 8
 
 
+def test_an_agent_not_heard_from_since_the_start_is_waited_for_once(coordinator, monkeypatch):
+    """A coordinator (re)started gets the world's kept reports at once; an agent in a long step
+    resends its kept telemetry only after it. The 1 s grace (here 0.05 s) does not give up on an
+    agent not heard from since the start until TELEMETRY_WAIT_S (here 0.6 s) after it; then it
+    does, for an agent that sends nothing at all."""
+    import time
+
+    import deploy.runtime.coordinator as coord_mod
+    from comms.messages import Telemetry, TelemetryBatch
+
+    monkeypatch.setattr(coord_mod, "TELEMETRY_GRACE_S", 0.05)
+    monkeypatch.setattr(coord_mod, "TELEMETRY_WAIT_S", 0.6)
+    coord, recorder = coordinator
+    coord._started = time.monotonic()
+
+    def send(agent: str, steps) -> None:
+        items = tuple(Telemetry(agent, s) for s in steps)
+        coord._telemetry.items.append((f"vpm/t/telemetry/{agent}", TelemetryBatch(agent, items)))
+
+    for agent in coord.names:
+        if agent not in ("ugv-3", "uav"):
+            send(agent, range(20))
+    coord._metrics.items += [("vpm/t/metrics", _report(t)) for t in range(1, 21)]
+    coord._take(0)
+    time.sleep(0.1)  # the grace is over
+    coord._take(0)
+    assert coord._flush() == 0  # ugv-3 and the UAV have not been heard from
+    send("ugv-3", range(20))  # ugv-3's step is over: it sends what it kept
+    coord._take(0)
+    assert coord._flush() == 0  # the UAV, still not
+    while time.monotonic() - coord._started < 0.6:
+        time.sleep(0.02)
+    coord._take(0)
+    while coord._flush():
+        coord._take(0)
+    assert recorder.ticks == list(range(1, 12))  # (each with a report 9 ticks on)
+    assert coord.telemetry_missing == 11  # the UAV's, and only its
+    coord._flush(final=True)  # (the world gone: the rest without waiting)
+    assert recorder.ticks == list(range(1, 21)) and coord.telemetry_missing == 20
+
+
 def test_inbox_takes_bytes_now_and_decodes_them_in_order():
     import time
 
