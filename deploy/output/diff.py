@@ -15,13 +15,12 @@ compare` matches chunks), then compared with `rerun rrd compare --unordered`.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from deploy.output.net import rerun_binary
+from deploy.output.net import rerun_rrd
 
 MEASURED = ("/metrics/planning/", "/metrics/net/")  # entity path prefixes
 UNLIMITED = str(1 << 40)
@@ -69,21 +68,10 @@ class Difference:
 
 
 def _rerun(*args: str | Path) -> subprocess.CompletedProcess:
-    binary = rerun_binary()
-    if binary is None:
-        raise DiffError("the rerun command (from the rerun-sdk package) is not installed")
-    env = {**os.environ, "RERUN_ANALYTICS": "0"}
     try:
-        return subprocess.run(
-            [binary, "rrd", *map(str, args)],
-            capture_output=True,
-            text=True,
-            timeout=RERUN_TIMEOUT_S,
-            env=env,
-            stdin=subprocess.DEVNULL,
-        )
-    except subprocess.TimeoutExpired as e:
-        raise DiffError(f"rerun rrd {args[0]} took over {RERUN_TIMEOUT_S:g} s") from e
+        return rerun_rrd(*args, timeout_s=RERUN_TIMEOUT_S)
+    except RuntimeError as e:
+        raise DiffError(str(e)) from None
 
 
 def _checked(*args: str | Path) -> str:

@@ -26,6 +26,28 @@ def rerun_binary() -> str | None:
     return str(beside) if beside.is_file() else shutil.which("rerun")
 
 
+def rerun_rrd(*args: str | Path, timeout_s: float) -> subprocess.CompletedProcess:
+    """`rerun rrd ARGS`, its output captured (as text) and Rerun's analytics off. Raises
+    RuntimeError, saying why, when the rerun binary is missing, cannot start, or runs past
+    `timeout_s`; its exit code is the caller's to judge."""
+    viewer = rerun_binary()
+    if viewer is None:
+        raise RuntimeError("the rerun binary (from the rerun-sdk package) is not installed")
+    try:
+        return subprocess.run(
+            [viewer, "rrd", *map(str, args)],
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            env={**os.environ, "RERUN_ANALYTICS": "0"},
+            stdin=subprocess.DEVNULL,
+        )
+    except subprocess.TimeoutExpired:
+        raise RuntimeError(f"rerun rrd {args[0]} took over {timeout_s:g} s") from None
+    except OSError as e:
+        raise RuntimeError(f"rerun rrd {args[0]} could not start: {e}") from None
+
+
 class NetRecording:
     """`metrics/net/<host>/bytes_sent` and `.../bytes_received`: bytes in each tick."""
 
@@ -65,18 +87,9 @@ def merge(paths: list[Path], out: Path, timeout_s: float = 600.0) -> None:
     if len(paths) == 1:
         tmp.write_bytes(paths[0].read_bytes())
     else:
-        viewer = rerun_binary()
-        if viewer is None:
-            raise RuntimeError("the rerun binary is not installed")
         try:
-            done = subprocess.run(
-                [viewer, "rrd", "merge", "-o", str(tmp), *map(str, paths)],
-                capture_output=True,
-                text=True,
-                timeout=timeout_s,
-                env={**os.environ, "RERUN_ANALYTICS": "0"},
-            )
-        except (OSError, subprocess.TimeoutExpired) as e:
+            done = rerun_rrd("merge", "-o", tmp, *paths, timeout_s=timeout_s)
+        except RuntimeError as e:
             tmp.unlink(missing_ok=True)
             raise RuntimeError(f"rerun rrd merge failed: {e}") from None
         if done.returncode != 0:
