@@ -371,7 +371,49 @@ def _records(data: bytes) -> Iterator[tuple[int, bytes]]:
         yield at, body
 
 
-class ReportLog:
+class _RollingLog:
+    """Append-only files of framed records, each of a tick, a new file every `per_file` ticks;
+    a file goes once the ticks in it are all past need (`_forget`). The subclass names and opens
+    each new file (`_new_file`) and reads back what it left after a crash."""
+
+    def __init__(self, directory: Path, per_file: int) -> None:
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.per_file = per_file
+        self._files: list[tuple[int, int, Path]] = []  # (first tick, last tick, path), in order
+        self._out = None
+
+    def _new_file(self, tick: int) -> tuple[Path, Any]:
+        """The path and the open file for records from `tick` on."""
+        raise NotImplementedError
+
+    def _write(self, tick: int, body: bytes) -> None:
+        if self._out is None or tick - self._files[-1][0] >= self.per_file:
+            if self._out is not None:
+                self._out.close()
+            path, self._out = self._new_file(tick)
+            self._files.append((tick, tick, path))
+        self._out.write(_framed(body))
+        self._out.flush()
+        first, last, path = self._files[-1]
+        self._files[-1] = (first, max(last, tick), path)
+
+    def _forget(self, upto: int) -> None:
+        """Remove the files whose every tick is at most `upto`."""
+        while self._files and self._files[0][1] <= upto:
+            _, _, path = self._files.pop(0)
+            if not self._files and self._out is not None:
+                self._out.close()
+                self._out = None
+            path.unlink(missing_ok=True)
+
+    def close(self) -> None:
+        if self._out is not None:
+            self._out.close()
+            self._out = None
+
+
+class ReportLog(_RollingLog):
     """The world's reports not yet acknowledged by the coordinator (world.server.Journal), on disk.
 
     Append-only files of length-and-CRC framed reports, a new file every `per_file` ticks; a file
@@ -380,11 +422,7 @@ class ReportLog:
     record, or reports of a tick whose checkpoint was lost and that the world will send anew."""
 
     def __init__(self, directory: Path, upto: int = 0, per_file: int = 250) -> None:
-        self.directory = Path(directory)
-        self.directory.mkdir(parents=True, exist_ok=True)
-        self.per_file = per_file
-        self._files: list[tuple[int, int, Path]] = []  # (first tick, last tick, path), in order
-        self._out = None
+        super().__init__(directory, per_file)
         for path in sorted(self.directory.glob("reports-*.log")):
             ticks = self._recover(path, upto)
             if ticks:
@@ -414,26 +452,15 @@ class ReportLog:
             f.truncate(good)
         return ticks
 
+    def _new_file(self, tick: int) -> tuple[Path, Any]:
+        path = self.directory / f"reports-{tick:09d}.log"
+        return path, open(path, "ab")  # noqa: SIM115
+
     def append(self, report: TickReport) -> None:
-        if self._out is None or report.tick - self._files[-1][0] >= self.per_file:
-            if self._out is not None:
-                self._out.close()
-            path = self.directory / f"reports-{report.tick:09d}.log"
-            self._out = open(path, "ab")  # noqa: SIM115
-            self._files.append((report.tick, report.tick, path))
-        body = encode(report)
-        self._out.write(_framed(body))
-        self._out.flush()
-        first, _, path = self._files[-1]
-        self._files[-1] = (first, report.tick, path)
+        self._write(report.tick, encode(report))
 
     def acked(self, tick: int) -> None:
-        while self._files and self._files[0][1] <= tick:
-            _, _, path = self._files.pop(0)
-            if not self._files and self._out is not None:
-                self._out.close()
-                self._out = None
-            path.unlink(missing_ok=True)
+        self._forget(tick)
 
     def unacked(self) -> list[TickReport]:
         if self._out is not None:
@@ -444,16 +471,11 @@ class ReportLog:
             for _, body in _records(path.read_bytes())
         ]
 
-    def close(self) -> None:
-        if self._out is not None:
-            self._out.close()
-            self._out = None
-
 
 _TICK = struct.Struct("<q")  # a telemetry log record's step, before its payload
 
 
-class TelemetryLog:
+class TelemetryLog(_RollingLog):
     """An agent's telemetry not yet acknowledged by the coordinator, on disk, as ReportLog keeps
     the world's reports: what comms.transport.AgentLink keeps in memory, written as it is kept.
     So an agent restarted while the coordinator is gone too (the whole run killed, a machine
@@ -467,13 +489,9 @@ class TelemetryLog:
     of the steps."""
 
     def __init__(self, directory: Path, name: str, instance: str, per_file: int = 250) -> None:
-        self.directory = Path(directory)
-        self.directory.mkdir(parents=True, exist_ok=True)
-        self.per_file = per_file
+        super().__init__(directory, per_file)
         self._prefix = f"{name}.telemetry."
         self._instance = instance.encode()
-        self._files: list[tuple[int, int, Path]] = []  # (first step, last step, path), in order
-        self._out = None
         by_step: dict[int, bytes] = {}
         life = 0
         for path in sorted(self.directory.glob(f"{self._prefix}*.log")):
@@ -508,33 +526,19 @@ class TelemetryLog:
             f.truncate(good)
         return steps
 
+    def _new_file(self, step: int) -> tuple[Path, Any]:
+        path = self.directory / f"{self._prefix}{self._life:04d}-{step:09d}.log"
+        out = open(path, "wb")  # noqa: SIM115
+        out.write(_framed(self._instance))
+        return path, out
+
     def append(self, step: int, payload: bytes) -> None:
-        if self._out is None or step - self._files[-1][0] >= self.per_file:
-            if self._out is not None:
-                self._out.close()
-            path = self.directory / f"{self._prefix}{self._life:04d}-{step:09d}.log"
-            self._out = open(path, "wb")  # noqa: SIM115
-            self._out.write(_framed(self._instance))
-            self._files.append((step, step, path))
-        self._out.write(_framed(_TICK.pack(step) + payload))
-        self._out.flush()
-        first, last, path = self._files[-1]
-        self._files[-1] = (first, max(last, step), path)
+        self._write(step, _TICK.pack(step) + payload)
 
     def acked(self, tick: int) -> None:
         """The coordinator recorded every tick up to `tick`: the telemetry of the steps before it
         (that of step t goes with the report of tick t + 1) is not needed any more."""
-        while self._files and self._files[0][1] < tick:
-            _, _, path = self._files.pop(0)
-            if not self._files and self._out is not None:
-                self._out.close()
-                self._out = None
-            path.unlink(missing_ok=True)
-
-    def close(self) -> None:
-        if self._out is not None:
-            self._out.close()
-            self._out = None
+        self._forget(tick - 1)
 
 
 FULL_EVERY = 32  # a process's whole state is saved every this many steps ...
