@@ -429,8 +429,11 @@ class Coordinator:
         # An agent not heard from since this coordinator came up resends what it kept at its next
         # look, after the step it is in (seconds, at a round start of 40 UGVs): the grace is not
         # for it until TELEMETRY_WAIT_S after the start.
-        heard = now - self._started >= TELEMETRY_WAIT_S or not self.intake.unheard(tick - 1)
-        if later is not None and now - later >= TELEMETRY_GRACE_S and heard:
+        if (
+            later is not None
+            and now - later >= TELEMETRY_GRACE_S
+            and (now - self._started >= TELEMETRY_WAIT_S or not self.intake.unheard(tick - 1))
+        ):
             return True
         return self.intake.not_coming(tick - 1)
 
