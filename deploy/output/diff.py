@@ -119,8 +119,8 @@ def recordings_differ(a: Path, b: Path, work: Path) -> tuple[list[str], str]:
 
 
 def results_differ(a: dict, b: dict) -> list[str]:
-    """How two summaries' results differ: the per-tick latency (bit for bit), its average, and
-    the radio's counts."""
+    """How two summaries' results differ: the per-tick latency (bit for bit) and the radio's
+    counts."""
     out = []
     la, lb = a.get("latency_per_tick"), b.get("latency_per_tick")
     if la is None or lb is None:
@@ -140,11 +140,9 @@ def results_differ(a: dict, b: dict) -> list[str]:
                 f"latency_per_tick differs from tick {first + 1} on "
                 f"({la[first]!r} against {lb[first]!r}; at most {worst:.3g} apart)"
             )
-    if a.get("messages") != b.get("messages"):
-        keys = sorted(set(a.get("messages") or {}) | set(b.get("messages") or {}))
-        changed = [
-            k for k in keys if (a.get("messages") or {}).get(k) != (b.get("messages") or {}).get(k)
-        ]
+    ma, mb = a.get("messages") or {}, b.get("messages") or {}
+    changed = [k for k in sorted(set(ma) | set(mb)) if ma.get(k) != mb.get(k)]
+    if changed:
         out.append(f"radio counts differ: {', '.join(changed)}")
     return out
 
