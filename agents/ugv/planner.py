@@ -248,17 +248,42 @@ def _work(n_free: int, slots: int) -> Work:
 
 
 @njit(cache=True, nogil=True)
+def _rollout_starts(xs, row) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct cells the simulated robots start on, in any simulation, and which of them
+    each starts on: (cells (K,), which (S, N), -1 where a robot is not simulated). A greedy
+    rollout (rrt.greedy_chain) depends only on its start and the round's believed latency, and
+    the robots' samples share their starts: at 40 UGVs on 250x250, the 74 robots simulated in a
+    round (the planning robot in each of the 10 simulations among them) started on 14 cells."""
+    sims, n = xs.shape
+    starts = np.empty(sims * n, dtype=np.int64)
+    m = 0
+    for s in range(sims):
+        for j in range(n):
+            if row[s, j] >= 0:
+                starts[m] = xs[s, j]
+                m += 1
+    cells = np.unique(starts[:m])
+    which = np.full((sims, n), -1, dtype=np.int64)
+    for s in range(sims):
+        for j in range(n):
+            if row[s, j] >= 0:
+                which[s, j] = np.searchsorted(cells, xs[s, j])
+    return cells, which
+
+
+@njit(cache=True, nogil=True)
 def _simulate_one(
-    x, rows, row, order, me, n_nodes, edge, rollout, sight, rrt, h, l0, l0_cost, positions, team,
-    work, slot,
+    x, rows, row, order, me, n_nodes, edge, chains, lengths, which, sight, rrt, h, l0_cost,
+    positions, team, work, slot,
 ):  # fmt: skip
     """One simulation: RRTs from the sampled positions x (N,), then robot by robot in `order`
     the path that lowers the objective most given those already given. Fills `positions`
     (N, tq) and `team` (n_free,): the ticks on which robot `me`'s teammates see each cell.
     Robot j's RRT samples are rows[row[j]]; a teammate with none (row[j] < 0: beyond the
     interaction reach, see `simulation_samples`) is not simulated: it stays on x[j] and sees
-    nothing. Uses row `slot` of the scratch `work` and leaves it as `Work` says. Returns how many
-    were skipped."""
+    nothing. Robot j's greedy rollout, hung from its RRT's root, is chains[which[j]] (from
+    `_simulate_all`, for the starts `_rollout_starts` found; -1: no rollout). Uses row `slot` of the scratch `work` and leaves
+    it as `Work` says. Returns how many were skipped."""
     free_rc, vis_ptr, vis_idx = sight.free_rc, sight.vis_ptr, sight.vis_idx
     step_ptr, step_idx = sight.step_ptr, sight.step_idx
     grid_index = rrt.grid_index
@@ -268,8 +293,8 @@ def _simulate_one(
     base, base_cost = work.base[slot], work.base_cost[slot]
     base[:] = 0
     base_cost[:] = l0_cost
-    # Scratch for every teammate's rollout and tree walk, each left as it was found.
-    seen_at, walk_since = work.seen_at[slot], work.walk_since[slot]
+    # Scratch for every teammate's tree walk, left as it was found.
+    walk_since = work.walk_since[slot]
     walk_seen, walk_cur = work.walk_seen[slot], work.walk_cur[slot]
     skipped = 0
     for j in order:
@@ -281,11 +306,8 @@ def _simulate_one(
             x[j], rows[row[j]], n_nodes, edge, free_rc, grid_index, rrt.edge_masks, rrt.offset_k,
             rrt.reach,
         )  # fmt: skip
-        if rollout:
-            chain = greedy_chain_in(
-                x[j], tq, l0, rate, l_max, free_rc, grid_index, vis_ptr, vis_idx, seen_at
-            )
-            nodes, parent = with_chain(nodes, parent, chain)
+        if which[j] >= 0:
+            nodes, parent = with_chain(nodes, parent, chains[which[j], : lengths[which[j]]])
         paths, length = rrt_tree_paths(nodes, parent, tq, free_rc, grid_index)
         gains = tree_gains_in(
             nodes, parent, paths, length, sight, base.reshape(1, n_free),
@@ -319,11 +341,26 @@ def _simulate_all(
     team = np.zeros((sims, sight.free_rc.shape[0]), dtype=np.uint64)
     skipped = np.zeros(sims, dtype=np.int64)
     l0_cost = h.prefix[h.tq]  # every cell's cost when no robot sees it
+    # Each distinct start's rollout once, before the simulations that hang it from their RRTs.
+    if rollout:
+        cells, which = _rollout_starts(xs, row)
+    else:
+        cells, which = np.empty(0, dtype=np.int64), np.full((sims, n), -1, dtype=np.int64)
+    chains = np.empty((cells.shape[0], h.tq), dtype=np.int64)
+    lengths = np.zeros(cells.shape[0], dtype=np.int64)
+    for slot in prange(slots):
+        for u in range(slot, cells.shape[0], slots):
+            chain = greedy_chain_in(
+                cells[u], h.tq, l0, h.rate, h.l_max, sight.free_rc, rrt.grid_index,
+                sight.vis_ptr, sight.vis_idx, work.seen_at[slot],
+            )  # fmt: skip
+            chains[u, : chain.shape[0]] = chain
+            lengths[u] = chain.shape[0]
     for slot in prange(slots):
         for s in range(slot, sims, slots):
             skipped[s] = _simulate_one(
-                xs[s], rows, row[s], orders[s], me, n_nodes, edge, rollout, sight, rrt, h, l0,
-                l0_cost, positions[s], team[s], work, slot,
+                xs[s], rows, row[s], orders[s], me, n_nodes, edge, chains, lengths, which[s],
+                sight, rrt, h, l0_cost, positions[s], team[s], work, slot,
             )  # fmt: skip
     return positions, team, skipped
 

@@ -16,6 +16,7 @@ from agents.ugv.planner import (
     PlannerMap,
     PlannerParams,
     Work,
+    _rollout_starts,
     _simulate_one,
     _work,
     beyond_reach,
@@ -29,6 +30,7 @@ from agents.ugv.planner import (
     update_position,
 )
 from agents.ugv.reference import masks_by_cell, reference_round
+from agents.ugv.rrt import greedy_chain
 from world.maps import random_map
 from world.visibility import VisibilityTable
 
@@ -60,9 +62,19 @@ def test_simulate_is_its_simulations_one_by_one(pm, seed, rollout):
     for s in range(sims):
         one_positions = np.empty((n, params.tq), dtype=np.int64)
         one_team = np.zeros(pm.n_free, dtype=np.uint64)
+        # Each robot's rollout made for it alone (simulate makes one per distinct start).
+        chains = np.zeros((n, params.tq), dtype=np.int64)
+        lengths = np.zeros(n, dtype=np.int64)
+        which = np.where(row[s] >= 0, np.arange(n), -1) if rollout else np.full(n, -1)
+        for j in range(n):
+            chain = greedy_chain(
+                xs[s, j], params.tq, l0, params.rate, params.l_max, pm.free_rc,
+                pm.free_index_grid, pm.lists.vis_ptr, pm.lists.vis_idx,
+            )  # fmt: skip
+            chains[j, : len(chain)], lengths[j] = chain, len(chain)
         _simulate_one(
-            xs[s], rows, row[s], orders[s], me, params.rrt_nodes, params.rrt_edge, rollout,
-            pm.lists, pm.rrt, h, l0, l0_cost, one_positions, one_team, work, 0,
+            xs[s], rows, row[s], orders[s], me, params.rrt_nodes, params.rrt_edge, chains,
+            lengths, which, pm.lists, pm.rrt, h, l0_cost, one_positions, one_team, work, 0,
         )  # fmt: skip
         np.testing.assert_array_equal(positions[s], one_positions)
         np.testing.assert_array_equal(team[s], one_team)
@@ -75,6 +87,15 @@ def test_simulate_is_its_simulations_one_by_one(pm, seed, rollout):
             for c, ticks in reference_visits(positions[s, j], pm.sight).items():
                 want[c] |= np.uint64(sum(1 << (t - 1) for t in ticks))
         np.testing.assert_array_equal(team[s], want)
+
+
+def test_rollout_starts_are_each_simulated_robot_s_start_once():
+    xs = np.array([[5, 9, 5, 2], [9, 9, 7, 2], [5, 3, 5, 2]])
+    row = np.array([[0, 1, -1, 2], [3, 4, 5, -1], [6, -1, 7, 8]])
+    cells, which = _rollout_starts(xs, row)
+    np.testing.assert_array_equal(cells, [2, 5, 7, 9])  # 3 starts only a robot not simulated
+    np.testing.assert_array_equal(which >= 0, row >= 0)
+    np.testing.assert_array_equal(cells[which[row >= 0]], xs[row >= 0])
 
 
 def test_simulations_leave_their_kept_scratch_as_they_found_it(pm):
