@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 
 from agents.base import UAV_NAME, ugv_index
 from comms.messages import Telemetry, TickReport
@@ -52,7 +53,7 @@ TRAIL_TICKS = 50  # the default of record.trail_ticks
 # at most that far behind. The two images go so too up to IMAGE_COLUMN_BYTES, their format
 # logged once, static: an rr.Image a tick cost about 0.3 ms each whatever its size, half the
 # recorder's time at 50x50. A larger one is logged as it comes: at 250x250 its bytes are the
-# cost, and batching them took more time, not less (docs/distributed.md, An eleventh pass).
+# cost, and batching them took more time, not less (docs/performance-log.md, An eleventh pass).
 BATCH = 64
 LIVE_S = 0.5
 BATCH_BYTES = 16 << 20  # and whenever the rows kept reach this much (a team with large beliefs)
@@ -100,13 +101,30 @@ def _points(rows: list[np.ndarray]):
     return rr.Points2D.columns(positions=np.concatenate(rows)).partition([len(r) for r in rows])
 
 
+# Rerun's type for a batch of line strips. Strips of unequal lengths handed to Rerun as arrays
+# are converted one by one in its Python (about 10 us each: the trails, a strip a robot and
+# tick, were a sixth of a coordinator's time at paper-ugv); built here in one go, as Arrow.
+_STRIPS = rr.components.LineStrip2DBatch([]).as_arrow_array().type
+
+
+def _strip_array(strips: list[np.ndarray]) -> pa.Array:
+    """The Arrow array of `strips` ((k, 2) arrays of points), as Rerun would make it."""
+    offsets = np.zeros(len(strips) + 1, dtype=np.int32)
+    np.cumsum([len(strip) for strip in strips], out=offsets[1:])
+    flat = np.concatenate(strips).astype(np.float32).reshape(-1) if strips else np.zeros(0)
+    points = pa.FixedSizeListArray.from_arrays(
+        pa.array(flat, pa.float32()), type=_STRIPS.value_type
+    )
+    return pa.ListArray.from_arrays(pa.array(offsets), points, type=_STRIPS)
+
+
 def _strips(rows: list[np.ndarray]):  # one strip a row
-    return rr.LineStrips2D.columns(strips=rows)
+    return rr.LineStrips2D.columns(strips=_strip_array(rows))
 
 
 def _strip_sets(rows: list[list[np.ndarray]]):  # any number of strips a row
     strips = [strip for row in rows for strip in row]
-    return rr.LineStrips2D.columns(strips=strips).partition([len(r) for r in rows])
+    return rr.LineStrips2D.columns(strips=_strip_array(strips)).partition([len(r) for r in rows])
 
 
 def _ellipse_centres(rows: list[np.ndarray]):
@@ -168,6 +186,35 @@ def belief_errors(group: Sequence[Telemetry], truth: np.ndarray) -> list[float]:
     return out
 
 
+class _Trail:
+    """The last `length` cells a robot stood on (centres, float32), oldest first: a window
+    sliding along a buffer twice as long, moved back to its start once it reaches the end."""
+
+    def __init__(self, length: int, points: np.ndarray | None = None) -> None:
+        self.length = length
+        self._buf = np.empty((2 * length, 2), dtype=np.float32)
+        self._start = self._end = 0
+        if points is not None:
+            for point in points[-length:]:
+                self.append(point)
+
+    def __len__(self) -> int:
+        return self._end - self._start
+
+    def append(self, point: np.ndarray) -> None:
+        if self._end == len(self._buf):
+            kept = self._end - self._start
+            self._buf[:kept] = self._buf[self._start : self._end]
+            self._start, self._end = 0, kept
+        self._buf[self._end] = point
+        self._end += 1
+        self._start = max(self._start, self._end - self.length)
+
+    def points(self) -> np.ndarray:
+        """(len, 2): a copy, oldest first."""
+        return self._buf[self._start : self._end].copy()
+
+
 class Recorder:
     def __init__(
         self,
@@ -194,7 +241,7 @@ class Recorder:
         self.fov = fov
         self.heatmap_cell = heatmap_cell
         self.run_id = run_id
-        self._trails: dict[str, list[np.ndarray]] = {}
+        self._trails: dict[str, _Trail] = {}
         self._last: dict[str, bytes] = {}  # a digest of what each entity showed when last logged
         self._radio: list[int] | None = None  # the radio totals of the last report logged
         # Not yet sent, per entity: how to make its columns, then the ticks and each one's row.
@@ -233,7 +280,7 @@ class Recorder:
         robot's trail. A coordinator keeps it with each segment it seals (`follow`)."""
         return {
             "last": dict(self._last),
-            "trails": {e: np.array(t, dtype=np.float32).tobytes() for e, t in self._trails.items()},
+            "trails": {e: t.points().tobytes() for e, t in self._trails.items()},
         }
 
     def follow(self, report: TickReport | None, state: dict | None = None) -> None:
@@ -245,7 +292,7 @@ class Recorder:
         if state is not None:
             self._last = dict(state["last"])
             self._trails = {
-                e: list(np.frombuffer(b, dtype=np.float32).reshape(-1, 2).copy())
+                e: _Trail(self.trail_ticks, np.frombuffer(b, dtype=np.float32).reshape(-1, 2))
                 for e, b in state["trails"].items()
             }
 
@@ -435,10 +482,11 @@ class Recorder:
     def _log_trail(self, entity: str, centre: np.ndarray) -> None:
         if not self.trail_ticks:
             return
-        trail = self._trails.setdefault(entity, [])  # the last trail_ticks cells it stood on
+        trail = self._trails.get(entity)
+        if trail is None:
+            trail = self._trails[entity] = _Trail(self.trail_ticks)
         trail.append(centre[0])
-        del trail[: -self.trail_ticks]
-        self._later(f"{entity}/trail", _strips, np.array(trail))
+        self._later(f"{entity}/trail", _strips, trail.points())
 
     def _log_ugv(self, i: int, pos: np.ndarray) -> None:
         centre = _centre(pos)
