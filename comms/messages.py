@@ -409,26 +409,41 @@ def _cell(v: Any, what: str) -> tuple[int, int]:
 
 
 def _array(v: Any, what: str, dtype: str) -> np.ndarray:
-    if not isinstance(v, dict) or set(v) != {"__nd__"} or not isinstance(v["__nd__"], dict):
+    # (Checked with `type(...) is` and lengths, not isinstance and sets: what msgpack decodes is
+    # plain dicts, lists, ints and bytes, and this runs three times for every telemetry item.)
+    if type(v) is not dict or len(v) != 1 or type(a := v.get("__nd__")) is not dict:
         raise BadMessage(f"{what}: expected an array")
-    a = v["__nd__"]
-    keys = set(a)
-    if keys not in ({"dtype", "shape", "data"}, {"dtype", "shape", "data", "z"}):
+    n_keys = len(a)
+    if not (
+        (n_keys == 3 or (n_keys == 4 and "z" in a))
+        and "dtype" in a
+        and "shape" in a
+        and "data" in a
+    ):
         raise BadMessage(f"{what}: expected a {dtype} array")
     if a["dtype"] != dtype or dtype not in _ARRAY_DTYPES or a.get("z", True) is not True:
         raise BadMessage(f"{what}: expected a {dtype} array")
-    shape = [_int(s, f"{what}.shape", 0, _MAX_ARRAY_ITEMS) for s in _list(a["shape"], what, 4)]
+    shape = _list(a["shape"], what, 4)
+    for n in shape:
+        if type(n) is not int or not 0 <= n <= _MAX_ARRAY_ITEMS:
+            _int(n, f"{what}.shape", 0, _MAX_ARRAY_ITEMS)  # raises, saying why
     # Exact (np.prod wrapped around in 64 bits). The dims other than zeros are bounded as well:
     # numpy refuses to make even an empty array whose other dims multiply past its limits.
     count = math.prod(shape)
     data = a["data"]
-    if not isinstance(data, bytes) or math.prod(max(n, 1) for n in shape) > _MAX_ARRAY_ITEMS:
+    if type(data) is not bytes or (
+        count == 0 and math.prod(max(n, 1) for n in shape) > _MAX_ARRAY_ITEMS
+    ):
+        raise BadMessage(f"{what}: bad array data")
+    if count > _MAX_ARRAY_ITEMS:
         raise BadMessage(f"{what}: bad array data")
     expected = count * _ITEMSIZE[dtype]
     if "z" in a:
         data = _inflate(data, expected, what)
     if len(data) != expected:
         raise BadMessage(f"{what}: {len(data)} bytes do not fill shape {shape}")
+    if count == 0:  # (an empty plan or weights: the same array, without three numpy calls)
+        return np.empty(shape, dtype=dtype)
     return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
 
 
@@ -559,7 +574,7 @@ def _command(r: dict) -> Command:
 
 
 def _float(v: Any, what: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
         raise BadMessage(f"{what}: expected a finite number, got {_shown(v)}")
     return float(v)
 

@@ -151,6 +151,18 @@ def test_compressed_arrays_round_trip_and_bombs_are_refused():
         decode(_share(_array("uint8", [10], zlib.compress(b"\x00" * 10), z=1), good))
 
 
+@pytest.mark.parametrize("particles", [(0, 0, 2), (3, 0, 2), (0, 5, 2)])
+def test_an_empty_array_decodes_to_its_shape_and_dtype_writable(particles):
+    sent = Telemetry(
+        "ugv-1", 4, 0.0, np.zeros((0, 2), np.int32), np.zeros(particles, np.int32), np.zeros(0)
+    )
+    got = decode(encode(sent), Telemetry)
+    for field in ("path", "particles", "weights"):
+        want, have = getattr(sent, field), getattr(got, field)
+        assert (have.shape, have.dtype) == (want.shape, want.dtype)
+        assert have.flags.writeable and have.flags.c_contiguous
+
+
 def test_an_empty_array_s_compressed_data_is_not_inflated_whole():
     """zlib's max_length of 0 means no limit: a shape of zero items once let 20 KB of payload
     inflate to 20 MB before it was refused."""
