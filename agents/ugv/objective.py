@@ -185,6 +185,24 @@ def base_costs_all(bases: np.ndarray, h: Horizon) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
+def base_costs_near(bases, h, grid_index, row, col, reach, out):
+    """base_costs_all written into `out` (S, n_free) for the cells at most `reach` rows and
+    columns from (row, col) alone; the rest of `out` is left as it was. A walk of a tree grown at
+    (row, col) for tq ticks reads the costs of the cells seen from cells at most tq unit moves
+    away, so a reach of tq + floor(vision range) holds every cost it reads: at 40 UGVs on
+    250x250 that is an eighth of the map, and the rest took 1.4 ms of a 30 ms plan."""
+    rows, cols = grid_index.shape
+    for r in range(max(0, row - reach), min(rows, row + reach + 1)):
+        for c in range(max(0, col - reach), min(cols, col + reach + 1)):
+            cell = grid_index[r, c]
+            if cell >= 0:
+                for s in range(bases.shape[0]):
+                    out[s, cell] = cell_cost(bases[s, cell], cell, h.prefix, h.tq, h.rate,
+                                             h.l_max, h.sat)  # fmt: skip
+    return out
+
+
+@njit(cache=True, nogil=True)
 def latency_after(mask: np.uint64, l0: float, ticks: int, rate: float, l_max: float) -> float:
     """A cell's latency after `ticks` ticks, seen on the ticks set in `mask` (closed form)."""
     low = mask & ((np.uint64(1) << np.uint64(ticks)) - np.uint64(1))

@@ -27,7 +27,7 @@ from agents.ugv.objective import (
     Sight,
     SightArrays,
     add_path,
-    base_costs_all,
+    base_costs_near,
     latency_after,
     or_path,
 )
@@ -450,6 +450,17 @@ def update_position(
     return np.take_along_axis(at_tp, pick, axis=1)
 
 
+def own_tree_costs(pm: PlannerMap, root: int, bases: np.ndarray, horizon: Horizon) -> np.ndarray:
+    """Each cell's cost given `bases` (S, n_free), as `objective.base_costs_all` gives it, for
+    every cell a tree grown at `root` can see within the horizon: its paths are 4-connected
+    walks of at most tq steps, and a cell is seen from at most the vision range away. The others
+    are not computed, and their entries hold whatever was in memory."""
+    row, col = pm.free_rc[root]
+    reach = horizon.tq + int(math.floor(pm.table.radius))
+    out = np.empty(bases.shape)
+    return base_costs_near(bases, horizon, pm.free_index_grid, int(row), int(col), reach, out)
+
+
 def find_best_path(
     pm: PlannerMap,
     root: int,
@@ -462,7 +473,7 @@ def find_best_path(
     """The robot's own RRT from its true position; the path of length tq that lowers the
     objective most on average over the simulations. Returns (positions (tq,), mean gain)."""
     nodes, parent, paths, length = grow_tree(pm, root, params, rng, l0)
-    costs = base_costs_all(bases, horizon)
+    costs = own_tree_costs(pm, root, bases, horizon)
     gains = tree_gains(nodes, parent, paths, length, pm.lists, bases, costs, horizon)
     best = int(np.argmax(gains))  # the first of equals: staying put (0) wins ties
     return paths[best], float(gains[best])

@@ -7,8 +7,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.ugv.objective import Horizon, base_costs, path_gain, path_visits
-from agents.ugv.planner import PlannerMap, PlannerParams, grow_tree
+from agents.ugv.objective import (
+    Horizon,
+    base_costs,
+    base_costs_all,
+    base_costs_near,
+    path_gain,
+    path_visits,
+)
+from agents.ugv.planner import PlannerMap, PlannerParams, grow_tree, own_tree_costs
 from agents.ugv.tree import tree_gains, tree_gains_in, walk_state
 from world.maps import random_map
 from world.visibility import VisibilityTable
@@ -58,3 +65,28 @@ def test_tree_gains_equal_path_gains(pm, seed, tq, sims, rate):
             ]
         )
         assert got[q] == pytest.approx(expected, abs=1e-8)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), tq=st.integers(1, 45), sims=st.integers(1, 3))
+def test_a_tree_walk_reads_only_the_costs_near_its_root(pm, seed, tq, sims):
+    # find_best_path computes the costs of the cells its tree can see (own_tree_costs): with
+    # every other cost NaN, a walk that read one would give NaN gains.
+    rng = np.random.default_rng(seed)
+    l0 = rng.random(pm.n_free)
+    h = Horizon.build(l0, tq, 0.05, 1.0)
+    bases = rng.integers(0, 1 << tq, size=(sims, pm.n_free), dtype=np.uint64)
+    bases[rng.random(bases.shape) < 0.7] = 0  # most cells unseen by the teammates
+    root = int(rng.integers(pm.n_free))
+    tree = grow_tree(pm, root, PlannerParams(tp=1, tq=tq, rollout=True), rng, l0)
+    full = base_costs_all(bases, h)
+    row, col = pm.free_rc[root]
+    reach = tq + int(np.floor(pm.table.radius))
+    near = base_costs_near(
+        bases, h, pm.free_index_grid, int(row), int(col), reach, np.full(bases.shape, np.nan)
+    )
+    want = tree_gains(*tree, pm.lists, bases, full, h)
+    assert tree_gains(*tree, pm.lists, bases, near, h).tobytes() == want.tobytes()
+    known = ~np.isnan(near)
+    assert near[known].tobytes() == full[known].tobytes()
+    assert own_tree_costs(pm, root, bases, h)[known].tobytes() == full[known].tobytes()
