@@ -11,7 +11,7 @@ copies each payload into a shared-memory buffer and puts that). Printed as JSON:
 trip, the sender's CPU per message and the share of payloads that came through shared memory (after
 a few untimed ones: Zenoh makes its pool at first need), then each way's round trip over `off`'s.
 The sizes bracket what a run sends: a paper-ugv report is about 3 KB, and the largest message of a
-40-UGV run on 250x250 (a report) about 14 KB (docs/distributed.md, A sixth pass).
+40-UGV run on 250x250 (a report) about 14 KB (docs/performance-log.md, A sixth pass).
 
 Figures, never asserted (a test runs it small, as a smoke test).
 """

@@ -16,7 +16,7 @@
 - where the overhead goes: each process's CPU time per tick in the 11-process run (from /proc,
   over 20-90% of its ticks), and their sum: with fewer cores than processes, a tick waits for it.
   That sum (a mean) over the cores this run may use is about the least a tick can take while the
-  lockstep is bound by CPU (docs/distributed.md, A seventh pass: on one core and on two the median
+  lockstep is bound by CPU (docs/performance-log.md, A seventh pass: on one core and on two the median
   tick was within 7% of it). The cores are its CPU affinity, or a cgroup's CPU quota (a
   container's `--cpus`) rounded up where that is less.
 """
