@@ -281,9 +281,9 @@ def _simulate_one(
     (N, tq) and `team` (n_free,): the ticks on which robot `me`'s teammates see each cell.
     Robot j's RRT samples are rows[row[j]]; a teammate with none (row[j] < 0: beyond the
     interaction reach, see `simulation_samples`) is not simulated: it stays on x[j] and sees
-    nothing. Robot j's greedy rollout, hung from its RRT's root, is chains[which[j]] (from
-    `_simulate_all`, for the starts `_rollout_starts` found; -1: no rollout). Uses row `slot` of the scratch `work` and leaves
-    it as `Work` says. Returns how many were skipped."""
+    nothing. Robot j's greedy rollout, hung from its RRT's root, is chains[which[j]] (made by
+    `_simulate_all` for the starts `_rollout_starts` found; -1: no rollout). Uses row `slot` of
+    the scratch `work` and leaves it as `Work` says. Returns how many were skipped."""
     free_rc, vis_ptr, vis_idx = sight.free_rc, sight.vis_ptr, sight.vis_idx
     step_ptr, step_idx = sight.step_ptr, sight.step_idx
     grid_index = rrt.grid_index

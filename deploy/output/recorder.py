@@ -194,7 +194,7 @@ class _Trail:
         self.length = length
         self._buf = np.empty((2 * length, 2), dtype=np.float32)
         self._start = self._end = 0
-        if points is not None:
+        if points is not None and length:  # (a recorder without trails keeps none)
             for point in points[-length:]:
                 self.append(point)
 

@@ -295,3 +295,24 @@ def test_trail_length_is_a_setting(tmp_path):
             if column in line
         )
     assert counts == {0: 0, 2: 4}
+
+
+def test_trails_go_on_from_a_kept_state_as_they_were(tmp_path):
+    occupancy = np.zeros((6, 6), bool)
+    rec = Recorder(tmp_path / "a.rrd", "r", occupancy, ["ugv-0"], 2.0, None, trail_ticks=3)
+    for tick in range(1, 6):  # ugv-0 walks along row 0
+        rec.log_tick(_report(tick, [[0, tick], [5, 5]]))
+    state = rec.state()
+    rec.close()
+    want = np.array([[3.5, 0.5], [4.5, 0.5], [5.5, 0.5]], np.float32)  # (x, y) cell centres
+    assert state["trails"]["ugv/0"] == want.tobytes()
+    for trail in (3, 2, 0):  # the same setting, a shorter one, none
+        again = Recorder(tmp_path / f"b{trail}.rrd", "r", occupancy, ["ugv-0"], 2.0, None,
+                         trail_ticks=trail)  # fmt: skip
+        again.follow(None, state)
+        if trail:
+            assert again._trails["ugv/0"].points().tobytes() == want[-trail:].tobytes()
+        else:
+            assert all(len(t) == 0 for t in again._trails.values())
+        again.log_tick(_report(6, [[1, 5], [5, 5]]))
+        again.close()
