@@ -83,10 +83,12 @@ def heatmap_image(
     coarse = weight_heatmap(particles, weights, shape, cell)
     top = coarse.max()
     level = coarse / top if top > 0 else coarse
-    fine = np.kron(level, np.ones((cell, cell)))[:rows, :cols]
+    # Each square's alpha, then the squares spread to the map's cells (in bytes: spreading the
+    # floats first and rounding every cell gave the same bytes, and took 0.7 ms at 250x250).
+    alpha = np.round(160 * level).astype(np.uint8)
     img = np.zeros((rows, cols, 4), dtype=np.uint8)
     img[..., 0], img[..., 1] = 255, 120
-    img[..., 3] = np.round(160 * fine).astype(np.uint8)
+    img[..., 3] = alpha.repeat(cell, axis=0).repeat(cell, axis=1)[:rows, :cols]
     return img
 
 

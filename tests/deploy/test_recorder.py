@@ -14,7 +14,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from comms.messages import Telemetry, TickReport
-from deploy.output.recorder import Recorder, belief_error, belief_errors, latency_image
+from deploy.output.recorder import (
+    Recorder,
+    belief_error,
+    belief_errors,
+    heatmap_image,
+    latency_image,
+)
 
 
 def _rrd(*args) -> str:
@@ -316,3 +322,18 @@ def test_trails_go_on_from_a_kept_state_as_they_were(tmp_path):
             assert all(len(t) == 0 for t in again._trails.values())
         again.log_tick(_report(6, [[1, 5], [5, 5]]))
         again.close()
+
+
+@pytest.mark.parametrize("shape,cell", [((50, 50), 10), ((47, 61), 10), ((23, 9), 4), ((5, 5), 7)])
+def test_the_heatmap_is_each_square_s_alpha_at_every_cell_of_it(shape, cell):
+    from agents.uav.lpf import weight_heatmap
+
+    rng = np.random.default_rng(cell)
+    particles = rng.integers(0, min(shape), size=(4, 10, 2))  # 4 robots' particles
+    weights = rng.random(4)
+    img = heatmap_image(particles, weights, cell, shape)
+    coarse = weight_heatmap(particles, weights, shape, cell)
+    fine = np.kron(coarse / coarse.max(), np.ones((cell, cell)))[: shape[0], : shape[1]]
+    assert img.shape == (*shape, 4) and img.dtype == np.uint8
+    assert (img[..., 3] == np.round(160 * fine).astype(np.uint8)).all()
+    assert (img[..., 0] == 255).all() and (img[..., 1] == 120).all() and (img[..., 2] == 0).all()
