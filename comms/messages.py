@@ -431,11 +431,12 @@ def _array(v: Any, what: str, dtype: str) -> np.ndarray:
     # numpy refuses to make even an empty array whose other dims multiply past its limits.
     count = math.prod(shape)
     data = a["data"]
-    if type(data) is not bytes or (
-        count == 0 and math.prod(max(n, 1) for n in shape) > _MAX_ARRAY_ITEMS
+    # (With no zero dim, the dims' product is the count: only an empty shape is multiplied out.)
+    if (
+        type(data) is not bytes
+        or count > _MAX_ARRAY_ITEMS
+        or (count == 0 and math.prod(max(n, 1) for n in shape) > _MAX_ARRAY_ITEMS)
     ):
-        raise BadMessage(f"{what}: bad array data")
-    if count > _MAX_ARRAY_ITEMS:
         raise BadMessage(f"{what}: bad array data")
     expected = count * _ITEMSIZE[dtype]
     if "z" in a:
