@@ -387,6 +387,13 @@ class _RollingLog:
         """The path and the open file for records from `tick` on."""
         raise NotImplementedError
 
+    def _adopt(self, path: Path, ticks: list[int]) -> None:
+        """Keep `path`, found at start and holding records of `ticks`, or remove it if none."""
+        if ticks:
+            self._files.append((min(ticks), max(ticks), path))
+        else:
+            path.unlink()
+
     def _write(self, tick: int, body: bytes) -> None:
         if self._out is None or tick - self._files[-1][0] >= self.per_file:
             if self._out is not None:
@@ -424,11 +431,7 @@ class ReportLog(_RollingLog):
     def __init__(self, directory: Path, upto: int = 0, per_file: int = 250) -> None:
         super().__init__(directory, per_file)
         for path in sorted(self.directory.glob("reports-*.log")):
-            ticks = self._recover(path, upto)
-            if ticks:
-                self._files.append((ticks[0], ticks[-1], path))
-            else:
-                path.unlink()
+            self._adopt(path, self._recover(path, upto))
 
     def _recover(self, path: Path, upto: int) -> list[int]:
         """The ticks of `path`'s whole records up to `upto`; the file is cut after the last."""
@@ -499,11 +502,7 @@ class TelemetryLog(_RollingLog):
             if not number.isdigit():  # not one of ours
                 continue
             life = max(life, int(number))
-            steps = self._recover(path, by_step)
-            if steps:
-                self._files.append((min(steps), max(steps), path))
-            else:
-                path.unlink()
+            self._adopt(path, self._recover(path, by_step))
         self._life = life + 1
         self.kept: list[tuple[int, bytes]] = sorted(by_step.items())
 
