@@ -29,3 +29,18 @@ def kill_run(proc: subprocess.Popen, out: Path) -> None:
                 kill(pid, signal.SIGKILL)
     with contextlib.suppress(subprocess.TimeoutExpired):
         proc.wait(5)
+
+
+def same_as_inprocess(run: Path, summary: dict, sets: list[str], here: Path) -> dict:
+    """Assert that the run in `run` (its summary `summary`) is the in-process run of paper-ugv
+    with `sets`, made in `here` (`vpm diff`): its result bit for bit, its radio's counts, and its
+    recording tick by tick. Returns the in-process run's summary."""
+    from deploy.output.diff import diff_runs
+    from deploy.runtime.local import run_inprocess
+    from deploy.scenario.config import load_scenario
+
+    local = run_inprocess(load_scenario("paper-ugv", sets), here, progress=False)
+    assert summary["latency_per_tick"] == local["latency_per_tick"]
+    found = diff_runs(run, here)
+    assert found.same, f"{found}\n{found.detail}"
+    return local

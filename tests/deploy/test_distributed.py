@@ -17,7 +17,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from launching import kill_run, vpm_command
+from launching import kill_run, same_as_inprocess, vpm_command
 
 from comms.messages import (
     Ack,
@@ -178,14 +178,8 @@ def _same_as_inprocess(out: Path, summary: dict, *sets: str) -> dict:
     """The distributed run in `out` is the in-process run of the same settings (`vpm diff`): its
     result bit for bit, its radio's counts, and its recording tick by tick (every tick's metrics
     once, each agent's beliefs and plans)."""
-    ticks = load_scenario("paper-ugv", list(sets)).ticks
-    _recorded_whole(out, ticks)
-    here = out.parent / f"{out.name}-inprocess"
-    local = run_inprocess(load_scenario("paper-ugv", list(sets)), here, progress=False)
-    assert summary["latency_per_tick"] == local["latency_per_tick"]
-    found = diff_runs(out, here)
-    assert found.same, f"{found}\n{found.detail}"
-    return local
+    _recorded_whole(out, load_scenario("paper-ugv", list(sets)).ticks)
+    return same_as_inprocess(out, summary, list(sets), out.parent / f"{out.name}-inprocess")
 
 
 @pytest.mark.timeout(240)

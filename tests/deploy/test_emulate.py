@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 
 import pytest
+from launching import same_as_inprocess
 
-from deploy.output.diff import diff_runs
 from deploy.runtime import netns
 from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import load_scenario
@@ -62,11 +62,8 @@ def _inprocess(ticks: int, *sets: str) -> list[float]:
 def _same_as_inprocess(tmp_path: Path, summary: dict, ticks: int) -> None:
     """The emulated run is the in-process run (`vpm diff`): its result, its radio's counts, and
     its recording tick by tick."""
-    here = tmp_path / "inprocess"
-    local = run_inprocess(load_scenario("paper-ugv", [f"ticks={ticks}"]), here, progress=False)
-    assert summary["latency_per_tick"] == local["latency_per_tick"]
-    found = diff_runs(tmp_path / "emu", here)  # (the hosts' bytes only it records: left out)
-    assert found.same, f"{found}\n{found.detail}"
+    # (the hosts' bytes, which only it records, are left out)
+    same_as_inprocess(tmp_path / "emu", summary, [f"ticks={ticks}"], tmp_path / "inprocess")
 
 
 def _emulate(tmp_path: Path, *args: str, timeout: float = 240) -> dict:
