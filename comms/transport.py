@@ -47,11 +47,19 @@ TELEMETRY_MAX_BYTES = DEFAULT_MAX_BYTES + 1024
 
 
 class Channel:
-    """What a subscriber callback hands over: (key, payload bytes), bounded."""
+    """What a subscriber callback hands over: (key, payload bytes), at most `maxsize` waiting
+    (give or take one a Zenoh thread, which may put at once).
+
+    A `queue.SimpleQueue`, in C: `queue.Queue`'s lock and conditions are Python, and a message
+    took 1.0-1.9 us to put and 0.9-1.3 us to take through them against 0.1-0.3 us each (a round
+    trip between two threads through two: 21-33 against 14-15 us), on the path of every
+    observation and command (docs/performance-log.md, A sixteenth pass).
+    """
 
     def __init__(self, max_bytes: int = DEFAULT_MAX_BYTES, maxsize: int = CHANNEL_SIZE) -> None:
         self.max_bytes = max_bytes
-        self._queue: queue.Queue[tuple[str, bytes | None]] = queue.Queue(maxsize)
+        self.maxsize = maxsize
+        self._queue: queue.SimpleQueue[tuple[str, bytes | None]] = queue.SimpleQueue()
         self.oversized = 0  # counted in the callback, reported by the reader
         self.overflowed = 0
 
@@ -62,12 +70,12 @@ class Channel:
             item = (key, None)  # the reader counts and logs it; the bytes are never copied
         else:
             item = (key, sample.payload.to_bytes())
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            if not self.overflowed:
-                log.error("channel for %s is full: dropping messages (reader too slow)", key)
-            self.overflowed += 1
+        if self._queue.qsize() < self.maxsize:
+            self._queue.put(item)
+            return
+        if not self.overflowed:
+            log.error("channel for %s is full: dropping messages (reader too slow)", key)
+        self.overflowed += 1
 
     def get(self, timeout: float | None) -> tuple[str, bytes | None] | None:
         try:

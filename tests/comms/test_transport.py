@@ -83,6 +83,28 @@ def test_receiver_passes_good_and_drops_bad(pair, caplog):
 
 
 @pytest.mark.timeout(60)
+def test_a_full_channel_drops_what_comes_after_and_says_so_once(pair, caplog):
+    router, client = pair
+    rx = Receiver(client, KEYS.obs("ugv-0"), Observation, maxsize=8)
+    tx = Sender(router, KEYS.obs("ugv-0"))
+    _settle()
+    with caplog.at_level(logging.ERROR, logger="comms.transport"):
+        for t in range(20):
+            tx.send(Observation("ugv-0", t, (0, 0)))
+        deadline = time.monotonic() + 10
+        while rx.channel.overflowed < 12 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert rx.channel.overflowed == 12
+    assert [m.tick for _, m in rx.drain()] == list(range(8))  # the first ones, in order
+    assert rx.recv(0.05) is None  # and a wait that times out gives nothing
+    assert len([r for r in caplog.records if "is full" in r.getMessage()]) == 1
+    tx.send(Observation("ugv-0", 20, (0, 0)))  # room again
+    got = rx.recv(5)
+    assert got is not None and got[1].tick == 20
+    rx.close()
+
+
+@pytest.mark.timeout(60)
 def test_sender_round_trip_keeps_order(pair):
     router, client = pair
     rx = Receiver(client, KEYS.obs("ugv-0"), Observation)
