@@ -78,9 +78,11 @@ class Channel:
         self.overflowed += 1
 
     def get(self, timeout: float | None) -> tuple[str, bytes | None] | None:
+        """The next item, waiting up to `timeout` (None: forever; 0 or less: not at all). One
+        reader a channel: what it finds waiting stays there until it takes it."""
+        if timeout is not None and timeout <= 0:
+            return None if self._queue.empty() else self._queue.get_nowait()
         try:
-            if timeout is not None and timeout <= 0:
-                return self._queue.get_nowait()
             return self._queue.get(timeout=timeout)
         except queue.Empty:
             return None
@@ -204,7 +206,7 @@ class Presence:
 
     def __init__(self, session: zenoh.Session, keys: Keys, name: str | None = None) -> None:
         self.keys = keys
-        self._events: queue.Queue[tuple[str, bool]] = queue.Queue()
+        self._events: queue.SimpleQueue[tuple[str, bool]] = queue.SimpleQueue()
         self.alive: set[str] = set()
         self.seen: set[str] = set()  # every name that was ever up
         self._sub = session.liveliness().declare_subscriber(
@@ -221,17 +223,15 @@ class Presence:
     def poll(self) -> list[tuple[str, bool]]:
         """Changes since the last poll, in order: (name, up); `alive` and `seen` follow them."""
         changes = []
-        while True:
-            try:
-                name, up = self._events.get_nowait()
-            except queue.Empty:
-                return changes
+        while not self._events.empty():  # (polled every tick, mostly empty: no exception)
+            name, up = self._events.get_nowait()
             if up:
                 self.alive.add(name)
                 self.seen.add(name)
             else:
                 self.alive.discard(name)
             changes.append((name, up))
+        return changes
 
     def wait_for(self, names: Iterable[str], timeout: float) -> set[str]:
         """Wait until every name is up or `timeout` passes; returns the names still missing."""
