@@ -244,7 +244,7 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="DIR",
         type=Path,
         help="go on with the distributed run in DIR, stopped before its end (its supervisor "
-        "killed, the machine down), with the settings it was started with; the result is the "
+        "killed, the machine shut down), with the settings it was started with; the result is the "
         "same as if it had never stopped",
     )
     add_secure_arguments(parser)
