@@ -133,6 +133,23 @@ def usable(obs: Observation, name: str, last: int, ticks: int) -> bool:
     return obs.agent == name and last < obs.tick < ticks
 
 
+def _log_gap(name: str, tick: int, last: int, first: bool) -> None:
+    """Say that `name` steps `tick` without having stepped every tick since `last`: the world
+    went on without it (`--on-fault skip`, or a step slower than the ticks), or it came back from
+    a checkpoint older than the world's tick, which a power cut can leave (checkpoints are not
+    fsynced). Under `--on-fault wait` after a kill neither happens, and the run is the clean
+    run's; with a gap it is not. Only the first is a warning: under skip, gaps can come every
+    tick."""
+    missed = f"tick {last + 1}" if tick == last + 2 else f"ticks {last + 1}..{tick - 1}"
+    log.log(
+        logging.WARNING if first else logging.INFO,
+        "%s steps tick %d without having stepped %s: the world went on without it, or its "
+        "checkpoint was behind the world's (a power cut); the run is not the clean run's from here"
+        "%s",
+        name, tick, missed, "" if first else " (again)",
+    )  # fmt: skip
+
+
 def run_agent(
     agent: Agent,
     link: Link,
@@ -160,6 +177,7 @@ def run_agent(
     plans, and after the run's last step.
     """
     last, answered = resume if resume is not None else (-1, None)
+    gaps = 0  # times it stepped a tick with the one before it not stepped (see _log_gap)
     for telemetry in replayed:
         if check and _refused(telemetry, Telemetry, agent.name, telemetry.tick):
             return AGENT_OUTPUT
@@ -186,6 +204,9 @@ def run_agent(
             obs = good.pop()  # behind after a slow step: act on the newest
             for stale in good:
                 link.ignore(f"superseded observation for tick {stale.tick}")
+            if obs.tick > last + 1:
+                gaps += 1
+                _log_gap(agent.name, obs.tick, last, first=gaps == 1)
             if trace.ON:
                 trace.mark("obs", obs.tick)
             if plans is not None and plans(obs.tick):
