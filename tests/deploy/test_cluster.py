@@ -218,6 +218,11 @@ def test_resume_keeps_whole_rows_and_refuses_other_settings(tmp_path, capsys):
     assert main(["experiment", "horizon", *small, "--workers", "1", "--resume", str(cut)]) == 0
     assert "2 of 3 episodes done, 1 to run" in capsys.readouterr().err
     assert (cut / "horizon.csv").read_bytes() == (full / "horizon.csv").read_bytes()
+    # A power cut: the last row cut short and a zeroed block after it (no newline: left out too).
+    (cut / "horizon.csv").write_bytes(data[: len(data) - 6] + b"\x00" * 4096)
+    assert main(["experiment", "horizon", *small, "--workers", "1", "--resume", str(cut)]) == 0
+    assert "2 of 3 episodes done, 1 to run" in capsys.readouterr().err
+    assert (cut / "horizon.csv").read_bytes() == (full / "horizon.csv").read_bytes()
     # Other settings than the sweep in the folder had: refused, naming the setting.
     other = [*small[:-2], "12", "--no-progress"]  # --ticks 12
     assert main(["experiment", "horizon", *other, "--resume", str(cut)]) == 2
