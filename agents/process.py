@@ -133,20 +133,22 @@ def usable(obs: Observation, name: str, last: int, ticks: int) -> bool:
     return obs.agent == name and last < obs.tick < ticks
 
 
-def _log_gap(name: str, tick: int, last: int, first: bool) -> None:
+def _log_gap(name: str, tick: int, last: int, gaps: int) -> None:
     """Say that `name` steps `tick` without having stepped every tick since `last`: the world
     went on without it (`--on-fault skip`, or a step slower than the ticks), or it came back from
     a checkpoint older than the world's tick, which a power cut can leave (checkpoints are not
     fsynced). Under `--on-fault wait` after a kill neither happens, and the run is the clean
-    run's; with a gap it is not. Only the first is a warning: under skip, gaps can come every
-    tick."""
+    run's; with a gap it is not. The first gap is a warning; under skip gaps can come every tick,
+    so of the later ones only the 2nd, 4th, 8th, ... are logged (info), with their count."""
+    if gaps > 1 and gaps & (gaps - 1):
+        return
     missed = f"tick {last + 1}" if tick == last + 2 else f"ticks {last + 1}..{tick - 1}"
     log.log(
-        logging.WARNING if first else logging.INFO,
+        logging.WARNING if gaps == 1 else logging.INFO,
         "%s steps tick %d without having stepped %s: the world went on without it, or its "
         "checkpoint was behind the world's (a power cut); the run is not the clean run's from here"
         "%s",
-        name, tick, missed, "" if first else " (again)",
+        name, tick, missed, "" if gaps == 1 else f" (gap {gaps}; logged at powers of two)",
     )  # fmt: skip
 
 
@@ -206,7 +208,7 @@ def run_agent(
                 link.ignore(f"superseded observation for tick {stale.tick}")
             if obs.tick > last + 1:
                 gaps += 1
-                _log_gap(agent.name, obs.tick, last, first=gaps == 1)
+                _log_gap(agent.name, obs.tick, last, gaps)
             if trace.ON:
                 trace.mark("obs", obs.tick)
             if plans is not None and plans(obs.tick):

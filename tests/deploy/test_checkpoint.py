@@ -217,23 +217,22 @@ def test_asked_again_it_answers_the_same_and_never_steps_twice():
 def test_a_tick_stepped_after_a_gap_is_said_once_as_a_warning(caplog):
     """An agent that steps a tick without the one before (the world went on without it, or it
     came back from a checkpoint a power cut left behind the world's) says so: the run is not the
-    clean run's from there. A restart that resumes where the world is says nothing."""
+    clean run's from there. Later gaps are info, at powers of two (under skip they can come every
+    tick). A restart that resumes where the world is says nothing."""
     obs = [Observation("a", t, (0, 0)) for t in range(10)]
     with caplog.at_level(logging.INFO, logger="agents.process"):
-        link = Link([[obs[0]], [obs[1]], [obs[5]], [obs[6]], [obs[9]]])
+        link = Link([[obs[0]], [obs[3]], [obs[5]], [obs[7]], [obs[9]]])
         assert run_agent(Counting(), link, 10) == 0
-    said = [
-        (r.levelno, r.getMessage()) for r in caplog.records if "without having" in r.getMessage()
-    ]
-    assert [level for level, _ in said] == [logging.WARNING, logging.INFO]
-    assert "steps tick 5 without having stepped ticks 2..4" in said[0][1]
-    assert "steps tick 9 without having stepped ticks 7..8" in said[1][1]
+    said = [(r.levelno, r.getMessage()) for r in caplog.records if "without" in r.getMessage()]
+    assert [level for level, _ in said] == [logging.WARNING, logging.INFO, logging.INFO]
+    assert "steps tick 3 without having stepped ticks 1..2:" in said[0][1]
+    assert "steps tick 5 without having stepped tick 4:" in said[1][1] and "(gap 2;" in said[1][1]
+    assert "steps tick 9 without having stepped tick 8:" in said[2][1] and "(gap 4;" in said[2][1]
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="agents.process"):
-        link = Link([[obs[3]], [obs[4]], [obs[6]]])
+        link = Link([[obs[3]], [obs[4]], [obs[5]]])
         assert run_agent(Counting(), link, 10, resume=(2, Command("a", 2, (4,)))) == 0
-    said = [r.getMessage() for r in caplog.records if "without having" in r.getMessage()]
-    assert len(said) == 1 and "stepped tick 5:" in said[0]  # one tick missed: said as one
+    assert not [r for r in caplog.records if "without" in r.getMessage()]
 
 
 # --- the world's report log ---------------------------------------------------------------------
