@@ -20,11 +20,11 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from agents.uav.heatmap import UAV_CELL_VALUE, heatmap_shape, sum_weights
 from world.errors import ParamError
 from world.fov import fov_bounds
 from world.grid import DELTAS, free_cells, random_walk_moves
 
-UAV_CELL_VALUE = -100.0  # the paper's heatmap value of the coarse cell holding the UAV
 N_MOVES = len(DELTAS)  # STAY, NORTH, SOUTH, EAST, WEST: world.grid.random_walk_moves's choices
 
 
@@ -56,19 +56,6 @@ class LPFConfig:
             raise ParamError(f"LPFConfig.scatter must be in [0, 1], got {self.scatter}")
         if self.weight_gain < 0:
             raise ParamError(f"LPFConfig.weight_gain must be >= 0, got {self.weight_gain}")
-
-
-def heatmap_shape(shape: tuple[int, int], cell: int) -> tuple[int, int]:
-    return -(-shape[0] // cell), -(-shape[1] // cell)
-
-
-def weight_heatmap(
-    particles: np.ndarray, weights: np.ndarray, shape: tuple[int, int], cell: int
-) -> np.ndarray:
-    """The heatmap's weight sums alone (no UAV mark), from particles (R, P, 2) and weights (R,)."""
-    out = np.zeros(heatmap_shape(shape, cell))
-    _heatmap_numpy(particles, weights, cell, out)
-    return out
 
 
 # --- numba kernels -----------------------------------------------------------------------------
@@ -205,15 +192,9 @@ def _update_latency_numpy(weights, detected, gain):
     weights[:] = np.where(detected, 0.0, weights + gain)
 
 
-def _heatmap_numpy(particles, weights, cell, out):
-    out[:] = 0.0
-    flat = particles.reshape(-1, 2) // cell
-    np.add.at(out, (flat[:, 0], flat[:, 1]), np.repeat(weights, particles.shape[1]))
-
-
 _BACKENDS = {
     "numba": (motion_kernel, resample_kernel, update_latency_kernel, heatmap_kernel),
-    "numpy": (_motion_numpy, _resample_numpy, _update_latency_numpy, _heatmap_numpy),
+    "numpy": (_motion_numpy, _resample_numpy, _update_latency_numpy, sum_weights),
 }
 
 

@@ -12,7 +12,8 @@ from typing import Protocol
 import numpy as np
 
 from agents.params import POLICIES
-from agents.uav.lpf import UAV_CELL_VALUE, heatmap_kernel, heatmap_shape
+from agents.uav.heatmap import UAV_CELL_VALUE, heatmap_shape
+from agents.uav.lpf import heatmap_kernel
 from agents.uav.observation import UAVState, egocentric_observation
 from world.errors import ParamError
 from world.grid import EAST, NORTH, SOUTH, WEST

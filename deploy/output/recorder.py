@@ -15,6 +15,7 @@ import numpy as np
 import pyarrow as pa
 
 from agents.base import UAV_NAME, ugv_index
+from agents.uav.heatmap import weight_heatmap
 from comms.messages import Telemetry, TickReport
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
@@ -75,10 +76,6 @@ def heatmap_image(
 ) -> np.ndarray:
     """RGBA at map resolution of the sums of particle weights per coarse `cell` x `cell` square
     (each of robot r's particles carries W_r); alpha up to 160 at the hottest square, 0 at none."""
-    # Imported here: it is a numba kernel, and importing numba (0.15 s) before the coordinator
-    # is up kept the world waiting at tick 0; from here it loads while the ticks run.
-    from agents.uav.lpf import weight_heatmap
-
     rows, cols = shape
     coarse = weight_heatmap(particles, weights, shape, cell)
     top = coarse.max()

@@ -227,7 +227,7 @@ def test_the_world_server_imports_cryptography_only_for_a_secure_run():
 
 def test_the_coordinator_s_module_imports_neither_numba_nor_rerun():
     """It declares its presence, which the world's tick 0 waits for, before it makes its
-    recorder (Rerun) and before its first UAV heatmap (a numba kernel)."""
+    recorder (Rerun)."""
     code = (
         "import sys\nimport deploy.runtime.coordinator\n"
         "print('numba' in sys.modules, 'rerun' in sys.modules)\n"
@@ -235,3 +235,19 @@ def test_the_coordinator_s_module_imports_neither_numba_nor_rerun():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["False", "False"]
+
+
+def test_the_recorder_draws_the_uav_s_heatmap_without_numba():
+    """The coordinator needs no kernel: importing numba for the heatmap's sums took 0.25 s of its
+    CPU during every distributed run's first ticks."""
+    code = (
+        "import sys\nimport numpy as np\nfrom deploy.output.recorder import heatmap_image\n"
+        "img = heatmap_image(np.zeros((2, 3, 2), np.int32), np.ones(2), 10, (50, 50))\n"
+        "print(img.shape, 'numba' in sys.modules)\n"
+    )
+    env = {**os.environ, "RERUN_ANALYTICS": "0"}
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["(50,", "50,", "4)", "False"]

@@ -13,6 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from agents.uav.heatmap import weight_heatmap
 from comms.messages import Telemetry, TickReport
 from deploy.output.recorder import (
     Recorder,
@@ -326,8 +327,6 @@ def test_trails_go_on_from_a_kept_state_as_they_were(tmp_path):
 
 @pytest.mark.parametrize("shape,cell", [((50, 50), 10), ((47, 61), 10), ((23, 9), 4), ((5, 5), 7)])
 def test_the_heatmap_is_each_square_s_alpha_at_every_cell_of_it(shape, cell):
-    from agents.uav.lpf import weight_heatmap
-
     rng = np.random.default_rng(cell)
     particles = rng.integers(0, min(shape), size=(4, 10, 2))  # 4 robots' particles
     weights = rng.random(4)
