@@ -36,6 +36,15 @@ LEASE_MS = 3000
 KEEP_ALIVE = 4
 # How often a router retries a lost link: quickly at first, then at most once a second.
 RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}
+# Zenoh sends a message of 3 KB or more between two processes of one host through shared memory,
+# from a 16 MB pool in /dev/shm per process that sends one, mapped by every process it reaches
+# (the world's router and the coordinator map every pool of the run). A run's messages are capped
+# at 256 KB (comms.messages.DEFAULT_MAX_BYTES), where copying them costs less than the pool does:
+# with it off, 40 UGVs on 250x250 ran at 7.99-8.25 ticks/s distributed against 6.36-6.69 with it,
+# held no 700 MB of RAM in /dev/shm and no 1 GB coordinator, and left nothing there after the run;
+# paper-ugv's whole run took 0.1-0.8 s less (docs/performance-log.md, A seventeenth pass). Across
+# machines it never applied.
+SHARED_MEMORY = False
 
 
 def loopback_endpoint(port: int) -> str:
@@ -92,12 +101,15 @@ def make_config(
     connect_timeout_ms: int = 10_000,
     secure: Credentials | None = None,
     acl: dict | None = None,
+    shared_memory: bool = SHARED_MEMORY,
 ) -> zenoh.Config:
     """A zenoh.Config that does exactly what the arguments say, and no scouting.
 
     `connect_timeout_ms` -1 means keep trying for ever (a host router waiting for its world).
     With `secure`, every endpoint is tls/ with mutual authentication by those credentials; `acl`
-    is a router's access_control section (comms.secure.access_control)."""
+    is a router's access_control section (comms.secure.access_control). `shared_memory` keeps
+    Zenoh's shared-memory transport on, as Zenoh's own default has it (`vpm bench shm` measures
+    it); a run's sessions have it off (see SHARED_MEMORY)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     for endpoint in (*listen, *connect):
@@ -111,6 +123,8 @@ def make_config(
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
+    if not shared_memory:
+        conf.insert_json5("transport/shared_memory/enabled", "false")
     if connect:  # keep trying, briskly, for a while: the router may be starting beside us
         conf.insert_json5("connect/timeout_ms", json.dumps(connect_timeout_ms))
         # A client tries every 50 ms at most: a run's processes start at once, and the world

@@ -45,10 +45,11 @@ def _held_in_shm() -> set[str]:
 
 @pytest.fixture(scope="session", autouse=True)
 def zenoh_shm_swept():
-    """Every Zenoh session (its shared-memory transport is on by default) makes a file in
-    /dev/shm, and leaves it for the next Zenoh process to sweep once its own process is gone; a
-    session of the suite starts hundreds of processes, and left 11-23 files (25-166 MB) there. Those
-    that appeared during the session and no live process holds go with it."""
+    """A Zenoh session with its shared-memory transport on (Zenoh's default: `vpm bench shm`
+    and the tests' own plain sessions; a run's are off) makes a file in /dev/shm, and leaves it
+    for the next Zenoh process to sweep once its own process is gone: with every session on, a
+    session of the suite left 11-23 files (25-166 MB) there. Those that appeared during the
+    session and no live process holds go with it."""
     before = set(SHM.glob("*.zenoh")) if SHM.is_dir() else set()
     yield
     if SHM.is_dir():

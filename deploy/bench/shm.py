@@ -1,13 +1,14 @@
 """`vpm bench shm`: what Zenoh's shared memory does for this project's messages on one host.
 
 Zenoh (1.10, as measured) puts messages of 3072 bytes or more between two processes of one host
-through shared memory on its own (`transport/shared_memory`, on by default; this project's sessions
-keep the default), and a sender may also put a shared-memory buffer of its own making (`zenoh.shm`).
-A router (as the world's session) puts payloads to a client in another process (as an agent's or the
-coordinator's), which takes each out as bytes (as the codec needs them) and answers with its length
-and whether it came through shared memory. Three ways, per payload size: `off` (shared memory
-disabled in both sessions), `default` (the sessions as a run opens them) and `buffer` (the sender
-copies each payload into a shared-memory buffer and puts that). Printed as JSON: the median round
+through shared memory on its own (`transport/shared_memory`, on by Zenoh's default; a run's
+sessions turn it off: comms.session.SHARED_MEMORY), and a sender may also put a shared-memory
+buffer of its own making (`zenoh.shm`). A router (as the world's session) puts payloads to a
+client in another process (as an agent's or the coordinator's), which takes each out as bytes (as
+the codec needs them) and answers with its length and whether it came through shared memory.
+Three ways, per payload size: `off` (the sessions as a run opens them), `zenoh` (Zenoh's default,
+shared memory on in both sessions) and `buffer` (on, and the sender copies each payload into a
+shared-memory buffer and puts that). Printed as JSON: the median round
 trip, the sender's CPU per message and the share of payloads that came through shared memory (after
 a few untimed ones: Zenoh makes its pool at first need), then each way's round trip over `off`'s.
 The sizes bracket what a run sends: a paper-ugv report is about 3 KB, and the largest message of a
@@ -33,7 +34,7 @@ from comms.transport import Channel
 SIZES = (3_000, 14_000, 100_000, 300_000, 3_000_000)
 ROUNDS = 200
 WARM_UP = 20  # round trips of each size before the timed ones
-WAYS = ("off", "default", "buffer")
+WAYS = ("off", "zenoh", "buffer")
 _DATA, _ACK, _ALIVE = "vpm-bench/shm/data", "vpm-bench/shm/ack", "vpm-bench/shm/alive"
 _POOL = 64 << 20  # the sender's own shared-memory pool, enough for a few of the largest payloads
 WAIT_S = 30.0  # for the echo process to come up, or for the next message either way
@@ -44,13 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _config(mode: str, endpoint: str, way: str) -> zenoh.Config:
+    on = way != "off"
     if mode == "router":
-        conf = make_config(mode, listen=[endpoint])
-    else:
-        conf = make_config(mode, connect=[endpoint])
-    if way == "off":
-        conf.insert_json5("transport/shared_memory/enabled", "false")
-    return conf
+        return make_config(mode, listen=[endpoint], shared_memory=on)
+    return make_config(mode, connect=[endpoint], shared_memory=on)
 
 
 class _Arrivals(Channel):

@@ -34,6 +34,14 @@ def test_config_says_exactly_what_was_asked():
 
 
 @pytest.mark.parametrize("mode", ["peer", "client", "router"])
+def test_shared_memory_is_off_unless_asked_for(mode):
+    listen = [loopback_endpoint(7449)] if mode != "client" else []
+    assert _get(make_config(mode, listen=listen), "transport/shared_memory/enabled") is False
+    on = make_config(mode, listen=listen, shared_memory=True)
+    assert _get(on, "transport/shared_memory/enabled") is True
+
+
+@pytest.mark.parametrize("mode", ["peer", "client", "router"])
 def test_multicast_is_off_in_every_mode(mode):
     conf = make_config(mode, listen=[loopback_endpoint(7449)] if mode != "client" else [])
     assert _get(conf, "scouting/multicast/enabled") is False

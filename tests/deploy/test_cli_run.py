@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import types
+from pathlib import Path
 
 import pytest
 from launching import vpm_command
@@ -45,13 +46,18 @@ def _vpm_run(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.mark.timeout(180)
 def test_run_distributed_as_a_process(tmp_path):
+    """It also keeps nothing in /dev/shm: a run's sessions have Zenoh's shared memory off
+    (comms.session.SHARED_MEMORY), which put a 16 MB pool there for each process that sent."""
     out = tmp_path / "dist"
+    shm = Path("/dev/shm")
+    before = set(shm.glob("*.zenoh"))
     done = _vpm_run("--out", str(out), "--no-progress")
     assert done.returncode == 0, done.stderr
     assert "listening on tcp/127.0.0.1:" in done.stdout and str(out / "run.rrd") in done.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert summary["mode"] == "distributed" and summary["ticks"] == 20
     assert summary["listen"].startswith("tcp/127.0.0.1:")
+    assert set(shm.glob("*.zenoh")) <= before
 
 
 @pytest.mark.timeout(180)
