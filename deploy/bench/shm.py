@@ -8,9 +8,12 @@ client in another process (as an agent's or the coordinator's), which takes each
 the codec needs them) and answers with its length and whether it came through shared memory.
 Three ways, per payload size: `off` (the sessions as a run opens them), `zenoh` (Zenoh's default,
 shared memory on in both sessions) and `buffer` (on, and the sender copies each payload into a
-shared-memory buffer and puts that). Printed as JSON: the median round
-trip, the sender's CPU per message and the share of payloads that came through shared memory (after
-a few untimed ones: Zenoh makes its pool at first need), then each way's round trip over `off`'s.
+shared-memory buffer and puts that). Printed as JSON: the median round trip, the sender's CPU per
+message and the share of payloads that came through shared memory (after a few untimed ones: Zenoh
+makes its pool at first need), then each way's round trip over `off`'s. Two processes trading one
+payload at a time reuse the first pages of one pool; a 40-UGV run's 43 processes walked through 43
+pools and faulted each into several processes, which is why runs have it off
+(docs/performance-log.md, A seventeenth pass) though this bench favours it.
 The sizes bracket what a run sends: a paper-ugv report is about 3 KB, and the largest message of a
 40-UGV run on 250x250 (a report) about 14 KB (docs/performance-log.md, A sixth pass).
 
