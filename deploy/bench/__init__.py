@@ -30,6 +30,25 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
 _EXTRAS = {"marl": "marl", "uav": "rl"}
 
 
+def met(
+    figures: dict,
+    targets: dict[str, float],
+    floors: tuple[str, ...] = (),
+    judged: dict[str, str] | None = None,
+) -> dict[str, bool | None]:
+    """Whether each target is met: the figure of the same name (or the one `judged` names for
+    it) at most the target, or, for the names in `floors`, at least it; None where the figure is
+    missing (a run too short to tell)."""
+    out: dict[str, bool | None] = {}
+    for name, target in targets.items():
+        value = figures.get((judged or {}).get(name, name))
+        if value is None:
+            out[name] = None
+        else:
+            out[name] = value >= target if name in floors else value <= target
+    return out
+
+
 def add_run_arguments(parser: argparse.ArgumentParser, ticks: int, before: str) -> None:
     """--ticks N and repeated --set KEY=VALUE (as `overrides`): what a benchmark of a whole run
     takes; `before` says which of the benchmark's own settings the --set come after."""

@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from deploy.bench import add_run_arguments
+from deploy.bench import add_run_arguments, met
 from deploy.bench.soak import Sampler, memory_figures
 from deploy.runtime.child import STATS_FILE
 from deploy.runtime.distributed import default_endpoint, run_distributed
@@ -48,7 +48,12 @@ TARGETS = {
     "distributed_ticks_s": 5.0,
     "distributed_startup_s": 5.0,
     "agent_rss_mb_peak_max": 150.0,
+    # The same bound on PSS: RSS counts every page an agent shares with its zygote (numba, the
+    # kernels, the tables) in full in every agent; PSS splits each among the processes sharing
+    # it, and is what an agent adds to its host's memory.
+    "agent_pss_mb_peak_max": 150.0,
 }
+FLOORS = ("inprocess_ticks_s", "distributed_ticks_s")  # targets that are lower bounds
 WORLD_PROFILE_TICKS = 10
 TOP = 6  # the world's costliest functions listed
 
@@ -121,7 +126,7 @@ def bench_scale(ticks: int = DEFAULT_TICKS, overrides: list[str] | None = None) 
         for name, mb in pss.items():
             if name.startswith(("ugv-", "uav")):
                 pss_peaks[name] = max(mb, pss_peaks.get(name, 0.0))
-    return {
+    figures = {
         "benchmark": "scale",
         "scenario": f"{sc.name}: {sc.map.rows}x{sc.map.cols}, {sc.map.obstacles} obstacles, "
         f"{sc.ugv.count} UGVs ({sc.ugv.planner}), ranges {sc.ugv.vis_range:g}/"
@@ -149,6 +154,8 @@ def bench_scale(ticks: int = DEFAULT_TICKS, overrides: list[str] | None = None) 
         **world,
         "targets": TARGETS,
     }
+    figures["met"] = met(figures, TARGETS, FLOORS)
+    return figures
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -39,6 +39,7 @@ from comms.keys import WORLD, Keys
 from comms.messages import Command, Observation, decode, encode
 from comms.session import open_client, open_router
 from comms.transport import AgentLink, Presence, Receiver, Sender
+from deploy.bench import met
 from deploy.runtime.certs import default_names, make_certs
 from deploy.runtime.child import agent_names, usable_cores
 from deploy.runtime.distributed import default_endpoint, run_distributed
@@ -51,6 +52,9 @@ BARE_LOCKSTEP_MS = 1.0  # plain-Zenoh bare lockstep, first measured on the 2-cor
 # The goals these figures are held to (docs/distributed.md, Costs); the start-up is paper-ugv's.
 # (the wall ratio's target is of whole processes: whole_process_ratios)
 TARGETS = {"wall_ratio": 1.3, "overhead_ms_11_processes": 2.0, "startup_s": 1.5}
+# The wall-ratio target is of whole processes, as a user runs them: judged on the median of the
+# alternated pairs (the bench's own `wall_ratio` runs its distributed episode from a warm process).
+JUDGED = {"wall_ratio": "whole_process_ratio_median"}
 
 
 def _planner_available(sc: Scenario) -> Scenario:
@@ -395,6 +399,7 @@ def bench_transport(
         "checkpoint_ms_per_tick": checkpoint_ms(sc),
         "targets": TARGETS,
     }
+    figures["met"] = met(figures, TARGETS, judged=JUDGED)
     return figures
 
 

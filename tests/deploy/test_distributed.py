@@ -666,6 +666,9 @@ def test_bench_transport_smoke():
         assert isinstance(figures[key], float), key
     assert isinstance(figures["cpu_ms_per_tick_by_process"], dict)  # empty if too short to tell
     assert figures["cores"] >= 1
+    # The wall ratio is judged on the whole processes' median, not the bench's warm-process one.
+    assert figures["met"]["wall_ratio"] is (figures["whole_process_ratio_median"] <= 1.3)
+    assert figures["met"]["startup_s"] is (figures["startup_s"] <= 1.5)
     json.dumps(figures)
 
 
