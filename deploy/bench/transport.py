@@ -50,7 +50,6 @@ from deploy.scenario.team import build_team, make_agent, make_lockstep
 WHOLE_PAIRS = 3  # alternated pairs of whole `vpm run` processes
 BARE_LOCKSTEP_MS = 1.0  # plain-Zenoh bare lockstep, first measured on the 2-core dev machine
 # The goals these figures are held to (docs/distributed.md, Costs); the start-up is paper-ugv's.
-# (the wall ratio's target is of whole processes: whole_process_ratios)
 TARGETS = {"wall_ratio": 1.3, "overhead_ms_11_processes": 2.0, "startup_s": 1.5}
 # The wall-ratio target is of whole processes, as a user runs them: judged on the median of the
 # alternated pairs (the bench's own `wall_ratio` runs its distributed episode from a warm process).
