@@ -7,9 +7,20 @@ import time
 
 import numpy as np
 
+from deploy.bench import met
 from deploy.bench.timing import best_of
 from world.maps import random_map
 from world.visibility import VisibilityTable
+
+TARGETS = {
+    "episode_s": 5.0,
+    "episode_s_goal": 1.0,
+    "round_speedup_vs_reference": 200,
+    "us_per_path_50x50_r5": round(8 / 3, 2),
+    "us_per_path_120x120_r15": round(25 / 3, 2),
+}
+FLOORS = ("round_speedup_vs_reference",)  # targets that are lower bounds
+JUDGED = {"episode_s_goal": "episode_s"}  # the goal is the same figure as its target, lower
 
 
 def _paper_planner(size: int, obstacles: int, radius: float, ugvs: int, seed: int = 0):
@@ -112,12 +123,7 @@ def bench_planner(reference: bool = True) -> dict:
     t0 = time.perf_counter()
     run_inprocess(fig2, None, progress=False, record=False)
     out["fig2_ticks_per_s"] = round(60 / (time.perf_counter() - t0), 1)
-    out["targets"] = {
-        "episode_s": 5.0,
-        "episode_s_goal": 1.0,
-        "round_speedup_vs_reference": 200,
-        "us_per_path_50x50_r5": round(8 / 3, 2),
-        "us_per_path_120x120_r15": round(25 / 3, 2),
-    }
+    out["targets"] = TARGETS
+    out["met"] = met(out, TARGETS, FLOORS, JUDGED)
     out["reference_cpp_ieranik_vpm_us_per_path"] = {"50x50_r5": 8, "120x120_r15": 25}
     return out

@@ -10,6 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
+from deploy.bench import met
+
+# Both are lower bounds: steps and samples a second.
+TARGETS = {"env_steps_per_s_vectorised": 20_000, "ppo_train_samples_per_s": 2_000}
+
 
 def _single_env_steps_per_s(steps: int, seed: int) -> float:
     from agents.uav.env import UAVSearchEnv
@@ -71,15 +76,17 @@ def bench_uav(
 
     torch.set_num_threads(threads)
     samples, settings = _train_samples_per_s(train_updates, seed)
-    return {
+    out = {
         "env_steps_per_s_single": round(_single_env_steps_per_s(single_steps, seed)),
         "env_steps_per_s_vectorised": round(_vector_env_steps_per_s(num_envs, vector_steps, seed)),
         "vectorised_num_envs": num_envs,
         "ppo_train_samples_per_s": round(samples),
         "ppo_settings": settings,
         "torch_threads": threads,
-        "targets": {"env_steps_per_s_vectorised": 20_000, "ppo_train_samples_per_s": 2_000},
+        "targets": TARGETS,
     }
+    out["met"] = met(out, TARGETS, floors=tuple(TARGETS))
+    return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -5,10 +5,14 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from deploy.bench import met
 from deploy.bench.timing import best_of, per_call
 from world.latency import LatencyField, LatencyParams, _tick, step_latency
 from world.maps import random_free_cells, random_map
 from world.visibility import VisibilityTable, disk_offsets
+
+TARGETS = {"table_build_s": 0.2, "tick_us": 5, "speedup_vs_numpy": 100, "table_mb_500x500_r15": 100}
+FLOORS = ("speedup_vs_numpy",)  # targets that are lower bounds
 
 
 def numpy_visible_mask(occupancy: np.ndarray, origin, radius: float, step: float = 0.05):
@@ -158,7 +162,7 @@ def bench_visibility(
     big = random_map(500, 500, 1000, (4, 11), rng)
     big_build_s = best_of(lambda: VisibilityTable.build(big, radius), 1)
     big_mb = VisibilityTable.build(big, radius).nbytes / 2**20
-    return {
+    out = {
         "benchmark": "visibility",
         "map": f"{size}x{size}, {obstacles} obstacles, radius {radius}, {ugvs} UGVs",
         "free_cells": int((~occ).sum()),
@@ -173,11 +177,8 @@ def bench_visibility(
         "speedup_vs_numpy": round(numpy_tick_s / tick_s, 1),
         "table_mb_500x500_r15": round(big_mb, 2),
         "table_build_s_500x500_r15": round(big_build_s, 3),
-        "targets": {
-            "table_build_s": 0.2,
-            "tick_us": 5,
-            "speedup_vs_numpy": 100,
-            "table_mb_500x500_r15": 100,
-        },
+        "targets": TARGETS,
         "reference_cpp_ieranik_vpm": {"table_build_s": 0.38, "tick_us": 220},
     }
+    out["met"] = met(out, TARGETS, FLOORS)
+    return out
