@@ -7,7 +7,7 @@ lists: a robot stepping one cell changes only the cells that come into or go out
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from world.visibility import VisibilityTable, trailing_zeros
 
@@ -48,9 +48,148 @@ def _expand(masks: np.ndarray, off_lin: np.ndarray, free_lin: np.ndarray, free_i
     return ptr, idx
 
 
+# The four unit steps, in Sight's direction order: north, south, east, west.
+STEPS = np.array([[-1, 0], [1, 0], [0, 1], [0, -1]], dtype=np.int64)
+
+
+def _shifted(offsets: np.ndarray, sign: int) -> np.ndarray:
+    """(4, K): for direction d, the index of offset k + sign * STEPS[d] in `offsets`, else -1.
+
+    A cell at offset k from b = a + STEPS[d] is at offset k + STEPS[d] from a (sign +1), and a
+    cell at offset k from a is at offset k - STEPS[d] from b (sign -1)."""
+    reach = int(np.abs(offsets).max(initial=0)) + 1
+    side = 2 * reach + 1
+    where = np.full((side, side), -1, dtype=np.int64)
+    where[offsets[:, 0] + reach, offsets[:, 1] + reach] = np.arange(len(offsets))
+    moved = offsets[None, :, :] + sign * STEPS[:, None, :]  # inside `where`: one cell past reach
+    return where[moved[..., 0] + reach, moved[..., 1] + reach]
+
+
 @njit(cache=True)
-def _step_lists(free_rc, grid_index, vis_ptr, vis_idx):
-    """For each cell and direction: the cells coming into view and going out of view."""
+def _not_in(row: np.ndarray, other: np.ndarray, shift: np.ndarray) -> int:
+    """How many offsets set in `row` map (by `shift`) to no offset set in `other`."""
+    n = 0
+    for w in range(row.shape[0]):
+        word = row[w]
+        while word:
+            kk = shift[w * 64 + np.int64(trailing_zeros(word))]
+            if kk < 0 or not (other[kk >> 6] >> np.uint64(kk & 63)) & np.uint64(1):
+                n += 1
+            word &= word - np.uint64(1)
+    return n
+
+
+@njit(cache=True)
+def _fill_not_in(row, other, shift, origin, off_lin, free_index, out, q) -> None:
+    """Write from out[q] on the table rows of those offsets of `row`, seen from cell `origin`."""
+    for w in range(row.shape[0]):
+        word = row[w]
+        while word:
+            k = w * 64 + np.int64(trailing_zeros(word))
+            kk = shift[k]
+            if kk < 0 or not (other[kk >> 6] >> np.uint64(kk & 63)) & np.uint64(1):
+                out[q] = free_index[origin + off_lin[k]]
+                q += 1
+            word &= word - np.uint64(1)
+
+
+@njit(cache=True)
+def _neighbour(free_rc, grid_index, a: int, d: int) -> int:
+    r, c = free_rc[a, 0] + STEPS[d, 0], free_rc[a, 1] + STEPS[d, 1]
+    if not (0 <= r < grid_index.shape[0] and 0 <= c < grid_index.shape[1]):
+        return -1
+    return grid_index[r, c]
+
+
+@njit(cache=True, parallel=True)
+def _step_lists(masks, off_lin, free_lin, free_index, free_rc, grid_index, ahead, behind):
+    """For each cell and direction: the cells coming into view and going out of view, each list
+    in the order of the offsets (as the view lists are). Straight from the bit masks, each cell
+    on its own: a step from a to b brings in what b sees at an offset that a, one cell behind,
+    does not (`ahead` maps the offset), and takes out what a sees that b does not (`behind`)."""
+    n = masks.shape[0]
+    counts = np.zeros(n * 8 + 1, dtype=np.int64)
+    for a in prange(n):
+        for d in range(4):
+            b = _neighbour(free_rc, grid_index, a, d)
+            if b >= 0:
+                s = (a * 4 + d) * 2
+                counts[s + 1] = _not_in(masks[b], masks[a], ahead[d])
+                counts[s + 2] = _not_in(masks[a], masks[b], behind[d])
+    ptr = np.cumsum(counts)
+    idx = np.empty(ptr[-1], dtype=np.int32)
+    for a in prange(n):
+        for d in range(4):
+            b = _neighbour(free_rc, grid_index, a, d)
+            if b >= 0:
+                s = (a * 4 + d) * 2
+                _fill_not_in(
+                    masks[b], masks[a], ahead[d], free_lin[b], off_lin, free_index, idx, ptr[s]
+                )
+                _fill_not_in(
+                    masks[a], masks[b], behind[d], free_lin[a], off_lin, free_index, idx, ptr[s + 1]
+                )
+    return ptr, idx
+
+
+class Sight:
+    """Who sees whom on a map, and what comes into and goes out of view with each unit step.
+
+    Cells are table rows (0..n_free-1). `vis_ptr`/`vis_idx` (CSR): the cells each cell sees.
+    `step_ptr`/`step_idx` (CSR): for slot (cell * 4 + direction) * 2 the cells coming into view
+    when stepping that way, and for the next slot those going out of view; directions are north,
+    south, east, west (see `step_direction`).
+    """
+
+    def __init__(self, table: VisibilityTable) -> None:
+        rows, cols = table.shape
+        self.n_free = len(table.free_lin)
+        self.free_rc = np.stack([table.free_lin // cols, table.free_lin % cols], axis=1)
+        self.grid_index = table.free_index.reshape(rows, cols)
+        self.vis_ptr, self.vis_idx = _expand(
+            table.masks, table.off_lin, table.free_lin, table.free_index
+        )
+        self.step_ptr, self.step_idx = _step_lists(
+            table.masks,
+            table.off_lin,
+            table.free_lin,
+            table.free_index,
+            self.free_rc,
+            self.grid_index,
+            _shifted(table.offsets, 1),
+            _shifted(table.offsets, -1),
+        )
+
+    @property
+    def max_step(self) -> int:
+        """The longest enter or leave list of a unit step."""
+        return int(np.diff(self.step_ptr).max()) if len(self.step_ptr) > 1 else 0
+
+    @property
+    def arrays(self) -> tuple:
+        return (self.free_rc, self.vis_ptr, self.vis_idx, self.step_ptr, self.step_idx)
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(a.nbytes for a in self.arrays))
+
+    def scratch(self) -> tuple:
+        return (
+            np.zeros(self.n_free, dtype=np.uint64),
+            np.zeros(self.n_free, dtype=np.int64),
+            np.full(self.n_free, -1, dtype=np.int64),
+        )
+
+
+# --- Test oracle -------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def reference_step_lists(free_rc, grid_index, vis_ptr, vis_idx):
+    """What `_step_lists` computes, from the cells' view lists: for each cell and direction, each
+    cell of one end's list, in its order, that the other end's list lacks (marked in a map-sized
+    array). 0.49 s at 250x250 with range 10, against 0.33 s for `_step_lists` on one thread
+    and 0.17 s on two."""
     n = free_rc.shape[0]
     rows, cols = grid_index.shape
     steps = np.array([[-1, 0], [1, 0], [0, 1], [0, -1]])
@@ -91,45 +230,3 @@ def _step_lists(free_rc, grid_index, vis_ptr, vis_idx):
                             idx[fill[s + 1]] = x
                             fill[s + 1] += 1
     return ptr, idx
-
-
-class Sight:
-    """Who sees whom on a map, and what comes into and goes out of view with each unit step.
-
-    Cells are table rows (0..n_free-1). `vis_ptr`/`vis_idx` (CSR): the cells each cell sees.
-    `step_ptr`/`step_idx` (CSR): for slot (cell * 4 + direction) * 2 the cells coming into view
-    when stepping that way, and for the next slot those going out of view; directions are north,
-    south, east, west (see `step_direction`).
-    """
-
-    def __init__(self, table: VisibilityTable) -> None:
-        rows, cols = table.shape
-        self.n_free = len(table.free_lin)
-        self.free_rc = np.stack([table.free_lin // cols, table.free_lin % cols], axis=1)
-        self.grid_index = table.free_index.reshape(rows, cols)
-        self.vis_ptr, self.vis_idx = _expand(
-            table.masks, table.off_lin, table.free_lin, table.free_index
-        )
-        self.step_ptr, self.step_idx = _step_lists(
-            self.free_rc, self.grid_index, self.vis_ptr, self.vis_idx
-        )
-
-    @property
-    def max_step(self) -> int:
-        """The longest enter or leave list of a unit step."""
-        return int(np.diff(self.step_ptr).max()) if len(self.step_ptr) > 1 else 0
-
-    @property
-    def arrays(self) -> tuple:
-        return (self.free_rc, self.vis_ptr, self.vis_idx, self.step_ptr, self.step_idx)
-
-    @property
-    def nbytes(self) -> int:
-        return int(sum(a.nbytes for a in self.arrays))
-
-    def scratch(self) -> tuple:
-        return (
-            np.zeros(self.n_free, dtype=np.uint64),
-            np.zeros(self.n_free, dtype=np.int64),
-            np.full(self.n_free, -1, dtype=np.int64),
-        )

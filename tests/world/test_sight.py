@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from world.sight import Sight, step_direction
+from world.sight import Sight, reference_step_lists, step_direction
 from world.visibility import VisibilityTable
 
 N, S, E, W = range(4)  # Sight's own direction order (not world.grid's move numbers)
@@ -117,3 +117,19 @@ def test_lists_agree_with_the_table(seed, shape, density, radius, picks):
             assert step_direction(sight.free_rc, a, b) == d
             assert sorted(entering(sight, a, d)) == sorted(view(b) - view(a))
             assert sorted(leaving(sight, a, d)) == sorted(view(a) - view(b))
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31),
+    shape=st.tuples(st.integers(1, 16), st.integers(1, 16)),
+    density=st.sampled_from([0.0, 0.1, 0.3, 0.6]),
+    radius=st.sampled_from([0.0, 1.0, 1.5, 3.0, 5.0, 7.9]),
+)
+def test_step_lists_are_the_oracle_s_in_its_order(seed, shape, density, radius):
+    # The planner adds along these lists in floating point, so their order is part of the result.
+    occ = np.random.default_rng(seed).random(shape) < density
+    sight = Sight(VisibilityTable.build(occ, radius))
+    ptr, idx = reference_step_lists(sight.free_rc, sight.grid_index, sight.vis_ptr, sight.vis_idx)
+    assert sight.step_ptr.tolist() == ptr.tolist()
+    assert sight.step_idx.dtype == idx.dtype and sight.step_idx.tolist() == idx.tolist()
