@@ -6,6 +6,7 @@ lists: a robot stepping one cell changes only the cells that come into or go out
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -24,19 +25,32 @@ def step_direction(free_rc: np.ndarray, a: int, b: int) -> int:
     return -1
 
 
-@njit(cache=True)
+if numba.config.DISABLE_JIT:  # as world.visibility does for trailing_zeros
+
+    def popcount(word):
+        return int(word).bit_count()
+else:
+
+    @njit(cache=True)
+    def popcount(word):
+        word = word - ((word >> np.uint64(1)) & np.uint64(0x5555555555555555))
+        word = (word & np.uint64(0x3333333333333333)) + (
+            (word >> np.uint64(2)) & np.uint64(0x3333333333333333)
+        )
+        word = (word + (word >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+        return (word * np.uint64(0x0101010101010101)) >> np.uint64(56)
+
+
+@njit(cache=True, parallel=True)
 def _expand(masks: np.ndarray, off_lin: np.ndarray, free_lin: np.ndarray, free_index: np.ndarray):
     n = masks.shape[0]
     counts = np.zeros(n + 1, dtype=np.int64)
-    for i in range(n):
+    for i in prange(n):
         for w in range(masks.shape[1]):
-            word = masks[i, w]
-            while word:
-                counts[i + 1] += 1
-                word &= word - np.uint64(1)
+            counts[i + 1] += np.int64(popcount(masks[i, w]))
     ptr = np.cumsum(counts)
     idx = np.empty(ptr[n], dtype=np.int32)
-    for i in range(n):
+    for i in prange(n):
         q = ptr[i]
         o = free_lin[i]
         for w in range(masks.shape[1]):
@@ -50,47 +64,41 @@ def _expand(masks: np.ndarray, off_lin: np.ndarray, free_lin: np.ndarray, free_i
 
 # The four unit steps, in Sight's direction order: north, south, east, west.
 STEPS = np.array([[-1, 0], [1, 0], [0, 1], [0, -1]], dtype=np.int64)
+# The step lists are made from each cell's view as a square of rows of bits, a row to a 64-bit
+# word with a spare bit on each side for a one-cell shift: a reach of at most 30 cells. Beyond
+# that the lists come from the view lists (reference_step_lists: the same lists, slower).
+GRID_REACH_MAX = 30
 
 
-def _shifted(offsets: np.ndarray, sign: int) -> np.ndarray:
-    """(4, K): for direction d, the index of offset k + sign * STEPS[d] in `offsets`, else -1.
-
-    A cell at offset k from b = a + STEPS[d] is at offset k + STEPS[d] from a (sign +1), and a
-    cell at offset k from a is at offset k - STEPS[d] from b (sign -1)."""
-    reach = int(np.abs(offsets).max(initial=0)) + 1
-    side = 2 * reach + 1
-    where = np.full((side, side), -1, dtype=np.int64)
-    where[offsets[:, 0] + reach, offsets[:, 1] + reach] = np.arange(len(offsets))
-    moved = offsets[None, :, :] + sign * STEPS[:, None, :]  # inside `where`: one cell past reach
-    return where[moved[..., 0] + reach, moved[..., 1] + reach]
-
-
-@njit(cache=True)
-def _not_in(row: np.ndarray, other: np.ndarray, shift: np.ndarray) -> int:
-    """How many offsets set in `row` map (by `shift`) to no offset set in `other`."""
-    n = 0
-    for w in range(row.shape[0]):
-        word = row[w]
-        while word:
-            kk = shift[w * 64 + np.int64(trailing_zeros(word))]
-            if kk < 0 or not (other[kk >> 6] >> np.uint64(kk & 63)) & np.uint64(1):
-                n += 1
-            word &= word - np.uint64(1)
-    return n
+@njit(cache=True, parallel=True)
+def _view_squares(masks: np.ndarray, offsets: np.ndarray, reach: int) -> np.ndarray:
+    """(n, 2 * reach + 1) uint64: row dr + reach of cell i has bit dc + reach + 1 set when
+    cell i sees offset (dr, dc)."""
+    n = masks.shape[0]
+    squares = np.zeros((n, 2 * reach + 1), dtype=np.uint64)
+    for i in prange(n):
+        for w in range(masks.shape[1]):
+            word = masks[i, w]
+            while word:
+                k = w * 64 + np.int64(trailing_zeros(word))
+                bit = np.uint64(offsets[k, 1] + reach + 1)
+                squares[i, offsets[k, 0] + reach] |= np.uint64(1) << bit
+                word &= word - np.uint64(1)
+    return squares
 
 
 @njit(cache=True)
-def _fill_not_in(row, other, shift, origin, off_lin, free_index, out, q) -> None:
-    """Write from out[q] on the table rows of those offsets of `row`, seen from cell `origin`."""
-    for w in range(row.shape[0]):
-        word = row[w]
-        while word:
-            k = w * 64 + np.int64(trailing_zeros(word))
-            kk = shift[k]
-            if kk < 0 or not (other[kk >> 6] >> np.uint64(kk & 63)) & np.uint64(1):
-                out[q] = free_index[origin + off_lin[k]]
-                q += 1
-            word &= word - np.uint64(1)
+def _moved(squares: np.ndarray, i: int, row: int, dc: int) -> np.uint64:
+    """Row `row` of cell i's square, as seen from a cell `dc` columns to its east (0 past the
+    square's rows)."""
+    if not 0 <= row < squares.shape[1]:
+        return np.uint64(0)
+    word = squares[i, row]
+    if dc == 1:
+        return word >> np.uint64(1)
+    if dc == -1:
+        return word << np.uint64(1)
+    return word
 
 
 @njit(cache=True)
@@ -101,21 +109,44 @@ def _neighbour(free_rc, grid_index, a: int, d: int) -> int:
     return grid_index[r, c]
 
 
+@njit(cache=True)
+def _new_in(squares, x: int, y: int, dr: int, dc: int) -> int:
+    """How many cells x sees that y, at offset (dr, dc) from x, does not."""
+    n = 0
+    for row in range(squares.shape[1]):
+        n += np.int64(popcount(squares[x, row] & ~_moved(squares, y, row + dr, dc)))
+    return n
+
+
+@njit(cache=True)
+def _fill_new_in(squares, x, y, dr, dc, origin, cols, reach, free_index, out, q) -> None:
+    """Write from out[q] on the table rows of the cells x (at linear index `origin`) sees that
+    y does not, in the order of the offsets (row by row, west to east)."""
+    for row in range(squares.shape[1]):
+        word = squares[x, row] & ~_moved(squares, y, row + dr, dc)
+        while word:
+            col = np.int64(trailing_zeros(word)) - reach - 1
+            out[q] = free_index[origin + (row - reach) * cols + col]
+            q += 1
+            word &= word - np.uint64(1)
+
+
 @njit(cache=True, parallel=True)
-def _step_lists(masks, off_lin, free_lin, free_index, free_rc, grid_index, ahead, behind):
+def _step_lists(squares, free_lin, free_index, free_rc, grid_index, reach):
     """For each cell and direction: the cells coming into view and going out of view, each list
-    in the order of the offsets (as the view lists are). Straight from the bit masks, each cell
-    on its own: a step from a to b brings in what b sees at an offset that a, one cell behind,
-    does not (`ahead` maps the offset), and takes out what a sees that b does not (`behind`)."""
-    n = masks.shape[0]
+    in the order of the offsets (as the view lists are). A step from a to b brings in what b
+    sees that a, one cell behind it, does not, and takes out what a sees that b does not: row
+    by row of their view squares (`_view_squares`), one square shifted by the step."""
+    n = squares.shape[0]
+    cols = grid_index.shape[1]
     counts = np.zeros(n * 8 + 1, dtype=np.int64)
     for a in prange(n):
         for d in range(4):
             b = _neighbour(free_rc, grid_index, a, d)
             if b >= 0:
                 s = (a * 4 + d) * 2
-                counts[s + 1] = _not_in(masks[b], masks[a], ahead[d])
-                counts[s + 2] = _not_in(masks[a], masks[b], behind[d])
+                counts[s + 1] = _new_in(squares, b, a, STEPS[d, 0], STEPS[d, 1])
+                counts[s + 2] = _new_in(squares, a, b, -STEPS[d, 0], -STEPS[d, 1])
     ptr = np.cumsum(counts)
     idx = np.empty(ptr[-1], dtype=np.int32)
     for a in prange(n):
@@ -123,11 +154,11 @@ def _step_lists(masks, off_lin, free_lin, free_index, free_rc, grid_index, ahead
             b = _neighbour(free_rc, grid_index, a, d)
             if b >= 0:
                 s = (a * 4 + d) * 2
-                _fill_not_in(
-                    masks[b], masks[a], ahead[d], free_lin[b], off_lin, free_index, idx, ptr[s]
-                )
-                _fill_not_in(
-                    masks[a], masks[b], behind[d], free_lin[a], off_lin, free_index, idx, ptr[s + 1]
+                dr, dc = STEPS[d, 0], STEPS[d, 1]
+                origin_a, origin_b = free_lin[a], free_lin[b]
+                _fill_new_in(squares, b, a, dr, dc, origin_b, cols, reach, free_index, idx, ptr[s])
+                _fill_new_in(
+                    squares, a, b, -dr, -dc, origin_a, cols, reach, free_index, idx, ptr[s + 1]
                 )
     return ptr, idx
 
@@ -149,16 +180,15 @@ class Sight:
         self.vis_ptr, self.vis_idx = _expand(
             table.masks, table.off_lin, table.free_lin, table.free_index
         )
-        self.step_ptr, self.step_idx = _step_lists(
-            table.masks,
-            table.off_lin,
-            table.free_lin,
-            table.free_index,
-            self.free_rc,
-            self.grid_index,
-            _shifted(table.offsets, 1),
-            _shifted(table.offsets, -1),
-        )
+        reach = int(np.floor(table.radius))
+        if reach <= GRID_REACH_MAX:
+            squares = _view_squares(table.masks, table.offsets, reach)
+            lists = _step_lists(
+                squares, table.free_lin, table.free_index, self.free_rc, self.grid_index, reach
+            )
+        else:
+            lists = reference_step_lists(self.free_rc, self.grid_index, self.vis_ptr, self.vis_idx)
+        self.step_ptr, self.step_idx = lists
 
     @property
     def max_step(self) -> int:
@@ -188,8 +218,8 @@ class Sight:
 def reference_step_lists(free_rc, grid_index, vis_ptr, vis_idx):
     """What `_step_lists` computes, from the cells' view lists: for each cell and direction, each
     cell of one end's list, in its order, that the other end's list lacks (marked in a map-sized
-    array). 0.49 s at 250x250 with range 10, against 0.33 s for `_step_lists` on one thread
-    and 0.17 s on two."""
+    array). Sight uses it past GRID_REACH_MAX. At 250x250 with range 10 it takes 0.49 s, and
+    `_view_squares` with `_step_lists` 0.11 s on one thread (0.06 s on two)."""
     n = free_rc.shape[0]
     rows, cols = grid_index.shape
     steps = np.array([[-1, 0], [1, 0], [0, 1], [0, -1]])

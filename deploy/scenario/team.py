@@ -102,7 +102,7 @@ def radio_cell_m(sc: Scenario) -> float:
 def team_sight(team: Team) -> Sight:
     """The map's visibility lists (world.sight.Sight), built once per team: the world's latency
     field and every VPM planner walk the same ones, and building them took 0.5-0.7 s at 250x250
-    with range 10 (0.25-0.4 s since), once for the world and once for the planners, in every
+    with range 10 (0.13-0.2 s since), once for the world and once for the planners, in every
     process that made both (the zygote, the in-process runner)."""
     if "sight" not in team.shared:
         team.shared["sight"] = Sight(team.table)

@@ -123,7 +123,7 @@ def test_the_planner_keys_default_to_the_planners_own_defaults_and_reach_it():
 
 
 def test_the_world_and_the_planners_walk_one_sight_and_leave_it_as_built():
-    """The visibility lists are built once per team (0.25-0.4 s at 250x250) and shared: the
+    """The visibility lists are built once per team (0.13-0.2 s at 250x250) and shared: the
     latency field and every VPM planner only read them, which a short run checks."""
     from comms.messages import Command, decode, encode
     from deploy.scenario.team import build_team, make_agent, make_lockstep

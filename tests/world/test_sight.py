@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from world.sight import Sight, reference_step_lists, step_direction
+from world.sight import GRID_REACH_MAX, Sight, reference_step_lists, step_direction
 from world.visibility import VisibilityTable
 
 N, S, E, W = range(4)  # Sight's own direction order (not world.grid's move numbers)
@@ -119,6 +121,12 @@ def test_lists_agree_with_the_table(seed, shape, density, radius, picks):
             assert sorted(leaving(sight, a, d)) == sorted(view(a) - view(b))
 
 
+def oracle_lists(sight: Sight) -> tuple[list[int], list[int]]:
+    ptr, idx = reference_step_lists(sight.free_rc, sight.grid_index, sight.vis_ptr, sight.vis_idx)
+    assert idx.dtype == sight.step_idx.dtype
+    return ptr.tolist(), idx.tolist()
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     seed=st.integers(0, 2**31),
@@ -130,6 +138,18 @@ def test_step_lists_are_the_oracle_s_in_its_order(seed, shape, density, radius):
     # The planner adds along these lists in floating point, so their order is part of the result.
     occ = np.random.default_rng(seed).random(shape) < density
     sight = Sight(VisibilityTable.build(occ, radius))
-    ptr, idx = reference_step_lists(sight.free_rc, sight.grid_index, sight.vis_ptr, sight.vis_idx)
-    assert sight.step_ptr.tolist() == ptr.tolist()
-    assert sight.step_idx.dtype == idx.dtype and sight.step_idx.tolist() == idx.tolist()
+    assert (sight.step_ptr.tolist(), sight.step_idx.tolist()) == oracle_lists(sight)
+
+
+@pytest.mark.skipif(
+    numba.config.DISABLE_JIT, reason="the rays of a 31-cell disk take 8 s as plain Python"
+)
+def test_step_lists_at_the_widest_view_squares_and_past_them():
+    # A reach of 30 puts a view's row and its shift in all but one bit of a word; at 31 the
+    # lists come from the oracle itself. A map as wide as the reach, and one narrower.
+    occ = np.random.default_rng(7).random((3, 40)) < 0.2
+    for radius in (float(GRID_REACH_MAX), GRID_REACH_MAX + 0.5, GRID_REACH_MAX + 1.0):
+        for grid in (occ, occ[:, :5]):
+            sight = Sight(VisibilityTable.build(grid, radius))
+            assert (sight.step_ptr.tolist(), sight.step_idx.tolist()) == oracle_lists(sight)
+            assert sight.max_step > 0
