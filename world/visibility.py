@@ -159,10 +159,12 @@ def _visible_from(
 
 
 @njit(cache=True, parallel=True)
-def _build_masks(
+def _build_masks_by_rays(
     occ: np.ndarray, free_lin: np.ndarray, offsets: np.ndarray, ptr: np.ndarray, cells: np.ndarray
 ) -> np.ndarray:
-    """Bit k of row i says whether offset k is visible from free cell i (bit-packed, 64 a word)."""
+    """Bit k of row i says whether offset k is visible from free cell i (bit-packed, 64 a word):
+    each offset's S(d) walked until a blocked cell. What `_build_masks` computes, by the
+    definition's own steps; its oracle in the tests (0.35 s at 250x250, range 10, one thread)."""
     rows, cols = occ.shape
     k_total = offsets.shape[0]
     words = (k_total + WORD - 1) // WORD
@@ -173,6 +175,60 @@ def _build_masks(
             r, c = r0 + offsets[k, 0], c0 + offsets[k, 1]
             if 0 <= r < rows and 0 <= c < cols and _ray_clear(occ, r0, c0, k, ptr, cells):
                 masks[i, k // WORD] |= np.uint64(1) << np.uint64(k % WORD)
+    return masks
+
+
+@njit(cache=True)
+def _shadow_masks(k_total: int, ptr: np.ndarray, cells: np.ndarray, reach: int) -> np.ndarray:
+    """(side * side, words) with side = 2 * reach + 1: for the cell at offset e (row-major in the
+    disk's bounding square), the offsets d whose S(d) holds e, which a block at e hides."""
+    side = 2 * reach + 1
+    shadows = np.zeros((side * side, (k_total + WORD - 1) // WORD), dtype=np.uint64)
+    for k in range(k_total):
+        for j in range(ptr[k], ptr[k + 1]):
+            e = (cells[j, 0] + reach) * side + cells[j, 1] + reach
+            shadows[e, k // WORD] |= np.uint64(1) << np.uint64(k % WORD)
+    return shadows
+
+
+@njit(cache=True, parallel=True)
+def _build_masks(
+    occ: np.ndarray, free_lin: np.ndarray, offsets: np.ndarray, ptr: np.ndarray, cells: np.ndarray
+) -> np.ndarray:
+    """Bit k of row i says whether offset k is visible from free cell i (bit-packed, 64 a word).
+
+    Offset d is visible when it lies on the map and no cell of S(d) is blocked, and every S(d)
+    lies in the disk's bounding square. So a cell's row is its offsets on the map, less the
+    shadows (`_shadow_masks`) of the blocked cells in its square: a few word operations for
+    each blocked cell near it, instead of a walk along each of the disk's rays."""
+    rows, cols = occ.shape
+    k_total = offsets.shape[0]
+    words = (k_total + WORD - 1) // WORD
+    reach = 0
+    for k in range(k_total):
+        reach = max(reach, abs(offsets[k, 0]), abs(offsets[k, 1]))
+    side = 2 * reach + 1
+    shadows = _shadow_masks(k_total, ptr, cells, reach)
+    whole = np.zeros(words, dtype=np.uint64)  # every offset
+    for k in range(k_total):
+        whole[k // WORD] |= np.uint64(1) << np.uint64(k % WORD)
+    masks = np.zeros((free_lin.shape[0], words), dtype=np.uint64)
+    for i in prange(free_lin.shape[0]):
+        r0, c0 = free_lin[i] // cols, free_lin[i] % cols
+        row = masks[i]
+        if reach <= r0 < rows - reach and reach <= c0 < cols - reach:
+            row[:] = whole
+        else:  # near an edge: only the offsets on the map
+            for k in range(k_total):
+                r, c = r0 + offsets[k, 0], c0 + offsets[k, 1]
+                if 0 <= r < rows and 0 <= c < cols:
+                    row[k // WORD] |= np.uint64(1) << np.uint64(k % WORD)
+        for er in range(max(-reach, -r0), min(reach, rows - 1 - r0) + 1):
+            for ec in range(max(-reach, -c0), min(reach, cols - 1 - c0) + 1):
+                if occ[r0 + er, c0 + ec]:
+                    shadow = shadows[(er + reach) * side + ec + reach]
+                    for w in range(words):
+                        row[w] &= ~shadow[w]
     return masks
 
 

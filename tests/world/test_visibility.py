@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numba
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -13,6 +14,9 @@ from hypothesis import strategies as st
 from world.maps import load_map, random_map
 from world.visibility import (
     VisibilityTable,
+    _build_masks,
+    _build_masks_by_rays,
+    _rays,
     disk_offsets,
     line_of_sight,
     reference_visible_mask,
@@ -185,6 +189,24 @@ def test_random_paper_maps_match_reference(radius):
         expected = reference_visible_mask(occ, origin, radius)
         np.testing.assert_array_equal(visible_mask(occ, origin, radius), expected)
         np.testing.assert_array_equal(table.mask(origin), expected)
+
+
+AS_PYTHON = pytest.mark.skipif(numba.config.DISABLE_JIT, reason="a minute as plain Python")
+
+
+@pytest.mark.parametrize("radius", [0, 1, 2.5, 7.3, pytest.param(15, marks=AS_PYTHON)])
+@pytest.mark.parametrize("density", [0.0, 0.15, 0.6])
+def test_table_by_shadows_is_the_table_by_rays(radius, density):
+    # Sparse rectangles, a dense scatter, and maps narrower than the disk (every cell near an edge).
+    rng = np.random.default_rng(int(radius * 10 + density * 100))
+    for occ in (random_map(60, 45, 12, (4, 11), rng), rng.random((40, 50)) < density,
+                rng.random((7, 40)) < density):  # fmt: skip
+        free_lin = np.flatnonzero(~occ.ravel()).astype(np.int64)
+        offsets, ptr, cells = _rays(float(radius))
+        np.testing.assert_array_equal(
+            _build_masks(occ, free_lin, offsets, ptr, cells),
+            _build_masks_by_rays(occ, free_lin, offsets, ptr, cells),
+        )
 
 
 @pytest.mark.parametrize("radius", [2.5, 5, 15])
