@@ -41,16 +41,18 @@ else:
         return (word * np.uint64(0x0101010101010101)) >> np.uint64(56)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def _expand(masks: np.ndarray, off_lin: np.ndarray, free_lin: np.ndarray, free_index: np.ndarray):
+    # (One thread: in parallel it took 0.045 s against 0.06 at 250x250, and a parallel kernel
+    # takes longer to load from numba's cache, on every map.)
     n = masks.shape[0]
     counts = np.zeros(n + 1, dtype=np.int64)
-    for i in prange(n):
+    for i in range(n):
         for w in range(masks.shape[1]):
             counts[i + 1] += np.int64(popcount(masks[i, w]))
     ptr = np.cumsum(counts)
     idx = np.empty(ptr[n], dtype=np.int32)
-    for i in prange(n):
+    for i in range(n):
         q = ptr[i]
         o = free_lin[i]
         for w in range(masks.shape[1]):
@@ -68,23 +70,6 @@ STEPS = np.array([[-1, 0], [1, 0], [0, 1], [0, -1]], dtype=np.int64)
 # word with a spare bit on each side for a one-cell shift: a reach of at most 30 cells. Beyond
 # that the lists come from the view lists (reference_step_lists: the same lists, slower).
 GRID_REACH_MAX = 30
-
-
-@njit(cache=True, parallel=True)
-def _view_squares(masks: np.ndarray, offsets: np.ndarray, reach: int) -> np.ndarray:
-    """(n, 2 * reach + 1) uint64: row dr + reach of cell i has bit dc + reach + 1 set when
-    cell i sees offset (dr, dc)."""
-    n = masks.shape[0]
-    squares = np.zeros((n, 2 * reach + 1), dtype=np.uint64)
-    for i in prange(n):
-        for w in range(masks.shape[1]):
-            word = masks[i, w]
-            while word:
-                k = w * 64 + np.int64(trailing_zeros(word))
-                bit = np.uint64(offsets[k, 1] + reach + 1)
-                squares[i, offsets[k, 0] + reach] |= np.uint64(1) << bit
-                word &= word - np.uint64(1)
-    return squares
 
 
 @njit(cache=True)
@@ -132,13 +117,23 @@ def _fill_new_in(squares, x, y, dr, dc, origin, cols, reach, free_index, out, q)
 
 
 @njit(cache=True, parallel=True)
-def _step_lists(squares, free_lin, free_index, free_rc, grid_index, reach):
+def _step_lists(masks, offsets, free_lin, free_index, free_rc, grid_index, reach):
     """For each cell and direction: the cells coming into view and going out of view, each list
-    in the order of the offsets (as the view lists are). A step from a to b brings in what b
-    sees that a, one cell behind it, does not, and takes out what a sees that b does not: row
-    by row of their view squares (`_view_squares`), one square shifted by the step."""
-    n = squares.shape[0]
+    in the order of the offsets (as the view lists are). Each cell's view is first laid out as a
+    square of bit rows (row dr + reach has bit dc + reach + 1 set when the cell sees offset
+    (dr, dc)). A step from a to b brings in what b sees that a, one cell behind it, does not, and
+    takes out what a sees that b does not: row by row, one square shifted by the step."""
+    n = masks.shape[0]
     cols = grid_index.shape[1]
+    squares = np.zeros((n, 2 * reach + 1), dtype=np.uint64)
+    for i in prange(n):
+        for w in range(masks.shape[1]):
+            word = masks[i, w]
+            while word:
+                k = w * 64 + np.int64(trailing_zeros(word))
+                bit = np.uint64(offsets[k, 1] + reach + 1)
+                squares[i, offsets[k, 0] + reach] |= np.uint64(1) << bit
+                word &= word - np.uint64(1)
     counts = np.zeros(n * 8 + 1, dtype=np.int64)
     for a in prange(n):
         for d in range(4):
@@ -182,9 +177,14 @@ class Sight:
         )
         reach = int(np.floor(table.radius))
         if reach <= GRID_REACH_MAX:
-            squares = _view_squares(table.masks, table.offsets, reach)
             lists = _step_lists(
-                squares, table.free_lin, table.free_index, self.free_rc, self.grid_index, reach
+                table.masks,
+                table.offsets,
+                table.free_lin,
+                table.free_index,
+                self.free_rc,
+                self.grid_index,
+                reach,
             )
         else:
             lists = reference_step_lists(self.free_rc, self.grid_index, self.vis_ptr, self.vis_idx)
@@ -219,7 +219,7 @@ def reference_step_lists(free_rc, grid_index, vis_ptr, vis_idx):
     """What `_step_lists` computes, from the cells' view lists: for each cell and direction, each
     cell of one end's list, in its order, that the other end's list lacks (marked in a map-sized
     array). Sight uses it past GRID_REACH_MAX. At 250x250 with range 10 it takes 0.49 s, and
-    `_view_squares` with `_step_lists` 0.11 s on one thread (0.06 s on two)."""
+    `_step_lists` 0.11 s on one thread (0.06 s on two)."""
     n = free_rc.shape[0]
     rows, cols = grid_index.shape
     steps = np.array([[-1, 0], [1, 0], [0, 1], [0, -1]])
