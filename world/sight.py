@@ -67,9 +67,11 @@ def _expand(masks: np.ndarray, off_lin: np.ndarray, free_lin: np.ndarray, free_i
 # The four unit steps, in Sight's direction order: north, south, east, west.
 STEPS = np.array([[-1, 0], [1, 0], [0, 1], [0, -1]], dtype=np.int64)
 # The step lists are made from each cell's view as a square of rows of bits, a row to a 64-bit
-# word with a spare bit on each side for a one-cell shift: a reach of at most 30 cells. Beyond
-# that the lists come from the view lists (reference_step_lists: the same lists, slower).
-GRID_REACH_MAX = 30
+# word: offset column dc at bit dc + reach + 1, so 2 * reach + 1 bits from bit 1, a reach of at
+# most 31 cells. A bit that a one-cell shift moves out of the word, or into bit 0, stands for a
+# column the other square never has, so no other spare bit is needed. Beyond that reach the lists
+# come from the view lists (reference_step_lists: the same lists, slower).
+GRID_REACH_MAX = 31
 
 
 @njit(cache=True)
@@ -96,7 +98,7 @@ def _neighbour(free_rc, grid_index, a: int, d: int) -> int:
 
 @njit(cache=True)
 def _new_in(squares, x: int, y: int, dr: int, dc: int) -> int:
-    """How many cells x sees that y, at offset (dr, dc) from x, does not."""
+    """How many cells x sees that y does not, x lying at offset (dr, dc) from y."""
     n = 0
     for row in range(squares.shape[1]):
         n += np.int64(popcount(squares[x, row] & ~_moved(squares, y, row + dr, dc)))
@@ -123,6 +125,7 @@ def _step_lists(masks, offsets, free_lin, free_index, free_rc, grid_index, reach
     square of bit rows (row dr + reach has bit dc + reach + 1 set when the cell sees offset
     (dr, dc)). A step from a to b brings in what b sees that a, one cell behind it, does not, and
     takes out what a sees that b does not: row by row, one square shifted by the step."""
+    assert reach <= GRID_REACH_MAX  # a row and its shift in one word
     n = masks.shape[0]
     cols = grid_index.shape[1]
     squares = np.zeros((n, 2 * reach + 1), dtype=np.uint64)

@@ -23,6 +23,9 @@ import numpy as np
 from numba import njit, prange
 
 WORD = 64
+# Past this reach a table is built by walking the rays: the shadows' table grows as the fourth
+# power of the reach (1.5 MB at 31 cells, 160 MB at 100) and each cell scans its whole square.
+SHADOW_REACH_MAX = 31
 
 if numba.config.DISABLE_JIT:  # the intrinsic only exists compiled; keep kernels runnable as Python
 
@@ -164,7 +167,8 @@ def _build_masks_by_rays(
 ) -> np.ndarray:
     """Bit k of row i says whether offset k is visible from free cell i (bit-packed, 64 a word):
     each offset's S(d) walked until a blocked cell. What `_build_masks` computes, by the
-    definition's own steps; its oracle in the tests (0.35 s at 250x250, range 10, one thread)."""
+    definition's own steps: the tables past SHADOW_REACH_MAX, and `_build_masks`'s oracle in the
+    tests (0.33 s at 250x250, range 10, one thread, against 0.077 s)."""
     rows, cols = occ.shape
     k_total = offsets.shape[0]
     words = (k_total + WORD - 1) // WORD
@@ -300,7 +304,9 @@ class VisibilityTable:
         free_lin = np.flatnonzero(~occ.ravel()).astype(np.int64)
         free_index = np.full(occ.size, -1, dtype=np.int64)
         free_index[free_lin] = np.arange(len(free_lin))
-        masks = _build_masks(occ, free_lin, offsets, ptr, cells)
+        by_shadows = np.floor(radius) <= SHADOW_REACH_MAX
+        build_masks = _build_masks if by_shadows else _build_masks_by_rays
+        masks = build_masks(occ, free_lin, offsets, ptr, cells)
         off_lin = offsets[:, 0] * cols + offsets[:, 1]
         occ = occ.copy()
         occ.flags.writeable = False

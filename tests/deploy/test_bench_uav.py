@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)  # a fresh install compiles the env's kernels first
 def test_bench_uav_smoke():
     from deploy.bench.uav import TARGETS, bench_uav
 

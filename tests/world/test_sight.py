@@ -8,7 +8,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from world.sight import GRID_REACH_MAX, Sight, reference_step_lists, step_direction
+from world.sight import (
+    GRID_REACH_MAX,
+    Sight,
+    _step_lists,
+    reference_step_lists,
+    step_direction,
+)
 from world.visibility import VisibilityTable
 
 N, S, E, W = range(4)  # Sight's own direction order (not world.grid's move numbers)
@@ -145,11 +151,18 @@ def test_step_lists_are_the_oracle_s_in_its_order(seed, shape, density, radius):
     numba.config.DISABLE_JIT, reason="the rays of a 31-cell disk take 8 s as plain Python"
 )
 def test_step_lists_at_the_widest_view_squares_and_past_them():
-    # A reach of 30 puts a view's row and its shift in all but one bit of a word; at 31 the
-    # lists come from the oracle itself. A map as wide as the reach, and one narrower.
-    occ = np.random.default_rng(7).random((3, 40)) < 0.2
-    for radius in (float(GRID_REACH_MAX), GRID_REACH_MAX + 0.5, GRID_REACH_MAX + 1.0):
-        for grid in (occ, occ[:, :5]):
-            sight = Sight(VisibilityTable.build(grid, radius))
+    # A reach of 31 fills a word but its bit 0 with a view's row; the kernel is called directly
+    # there and at 30, on a map taller and wider than the disk and on one narrower, so rows and
+    # columns run off the square. Past 31, Sight takes the oracle's way.
+    rng = np.random.default_rng(7)
+    for grid in (rng.random((64, 66)) < 0.2, rng.random((70, 5)) < 0.2):
+        for reach in (GRID_REACH_MAX - 1, GRID_REACH_MAX):
+            table = VisibilityTable.build(grid, float(reach))
+            sight = Sight(table)
+            ptr, idx = _step_lists(table.masks, table.offsets, table.free_lin, table.free_index,
+                                   sight.free_rc, sight.grid_index, reach)  # fmt: skip
+            assert (ptr.tolist(), idx.tolist()) == oracle_lists(sight)
             assert (sight.step_ptr.tolist(), sight.step_idx.tolist()) == oracle_lists(sight)
             assert sight.max_step > 0
+        sight = Sight(VisibilityTable.build(grid, GRID_REACH_MAX + 1.0))
+        assert (sight.step_ptr.tolist(), sight.step_idx.tolist()) == oracle_lists(sight)
