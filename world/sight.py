@@ -6,11 +6,11 @@ lists: a robot stepping one cell changes only the cells that come into or go out
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 from numba import njit, prange
 
-from world.visibility import VisibilityTable, trailing_zeros
+from world.grid import DELTAS
+from world.visibility import VisibilityTable, popcount, trailing_zeros
 
 
 @njit(cache=True)
@@ -23,22 +23,6 @@ def step_direction(free_rc: np.ndarray, a: int, b: int) -> int:
     if dr == 0 and (dc == -1 or dc == 1):
         return 2 if dc == 1 else 3
     return -1
-
-
-if numba.config.DISABLE_JIT:  # as world.visibility does for trailing_zeros
-
-    def popcount(word):
-        return int(word).bit_count()
-else:
-
-    @njit(cache=True)
-    def popcount(word):
-        word = word - ((word >> np.uint64(1)) & np.uint64(0x5555555555555555))
-        word = (word & np.uint64(0x3333333333333333)) + (
-            (word >> np.uint64(2)) & np.uint64(0x3333333333333333)
-        )
-        word = (word + (word >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
-        return (word * np.uint64(0x0101010101010101)) >> np.uint64(56)
 
 
 @njit(cache=True)
@@ -64,8 +48,9 @@ def _expand(masks: np.ndarray, off_lin: np.ndarray, free_lin: np.ndarray, free_i
     return ptr, idx
 
 
-# The four unit steps, in Sight's direction order: north, south, east, west.
-STEPS = np.array([[-1, 0], [1, 0], [0, 1], [0, -1]], dtype=np.int64)
+# The four unit steps, in Sight's direction order: north, south, east, west (world.grid's moves
+# but STAY, in their order; Sight numbers them from 0).
+STEPS = np.ascontiguousarray(DELTAS[1:])
 # The step lists are made from each cell's view as a square of rows of bits, a row to a 64-bit
 # word: offset column dc at bit dc + reach + 1, so 2 * reach + 1 bits from bit 1, a reach of at
 # most 31 cells. A bit that a one-cell shift moves out of the word, or into bit 0, stands for a
@@ -75,17 +60,18 @@ GRID_REACH_MAX = 31
 
 
 @njit(cache=True)
-def _moved(squares: np.ndarray, i: int, row: int, dc: int) -> np.uint64:
-    """Row `row` of cell i's square, as seen from a cell `dc` columns to its east (0 past the
-    square's rows)."""
-    if not 0 <= row < squares.shape[1]:
-        return np.uint64(0)
-    word = squares[i, row]
+def _new_row(squares: np.ndarray, x: int, y: int, row: int, dr: int, dc: int) -> np.uint64:
+    """Row `row` of cell x's square less what cell y sees of it, x lying at offset (dr, dc)
+    from y: y's row `row + dr` (none past its square's rows), shifted `dc` columns."""
+    word = squares[x, row]
+    if not 0 <= row + dr < squares.shape[1]:
+        return word
+    seen = squares[y, row + dr]
     if dc == 1:
-        return word >> np.uint64(1)
-    if dc == -1:
-        return word << np.uint64(1)
-    return word
+        seen = seen >> np.uint64(1)
+    elif dc == -1:
+        seen = seen << np.uint64(1)
+    return word & ~seen
 
 
 @njit(cache=True)
@@ -101,7 +87,7 @@ def _new_in(squares, x: int, y: int, dr: int, dc: int) -> int:
     """How many cells x sees that y does not, x lying at offset (dr, dc) from y."""
     n = 0
     for row in range(squares.shape[1]):
-        n += np.int64(popcount(squares[x, row] & ~_moved(squares, y, row + dr, dc)))
+        n += np.int64(popcount(_new_row(squares, x, y, row, dr, dc)))
     return n
 
 
@@ -110,7 +96,7 @@ def _fill_new_in(squares, x, y, dr, dc, origin, cols, reach, free_index, out, q)
     """Write from out[q] on the table rows of the cells x (at linear index `origin`) sees that
     y does not, in the order of the offsets (row by row, west to east)."""
     for row in range(squares.shape[1]):
-        word = squares[x, row] & ~_moved(squares, y, row + dr, dc)
+        word = _new_row(squares, x, y, row, dr, dc)
         while word:
             col = np.int64(trailing_zeros(word)) - reach - 1
             out[q] = free_index[origin + (row - reach) * cols + col]

@@ -27,13 +27,26 @@ WORD = 64
 # power of the reach (1.5 MB at 31 cells, 160 MB at 100) and each cell scans its whole square.
 SHADOW_REACH_MAX = 31
 
+# Bit counts of a uint64 word, for the kernels here and in world.sight.
 if numba.config.DISABLE_JIT:  # the intrinsic only exists compiled; keep kernels runnable as Python
 
     def trailing_zeros(word):
         word = int(word)
         return (word & -word).bit_length() - 1
+
+    def popcount(word):
+        return int(word).bit_count()
 else:
     from numba.cpython.unsafe.numbers import trailing_zeros
+
+    @njit(cache=True)
+    def popcount(word):
+        word = word - ((word >> np.uint64(1)) & np.uint64(0x5555555555555555))
+        word = (word & np.uint64(0x3333333333333333)) + (
+            (word >> np.uint64(2)) & np.uint64(0x3333333333333333)
+        )
+        word = (word + (word >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+        return (word * np.uint64(0x0101010101010101)) >> np.uint64(56)
 
 
 @functools.lru_cache(maxsize=32)
