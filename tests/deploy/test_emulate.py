@@ -66,13 +66,40 @@ def _same_as_inprocess(tmp_path: Path, summary: dict, ticks: int) -> None:
     same_as_inprocess(tmp_path / "emu", summary, [f"ticks={ticks}"], tmp_path / "inprocess")
 
 
+def _logs_said(out: Path, lines: int = 4) -> str:
+    """The last lines of every log of an emulated run (the world's, each host's, each agent's),
+    for a failure's message: a run that hangs says where it stood only there."""
+    said = []
+    for log in sorted(out.rglob("*.log")):
+        tail = log.read_text(errors="replace").strip().splitlines()[-lines:]
+        said.append(f"--- {log.relative_to(out)}\n" + "\n".join(t[:300] for t in tail))
+    return "\n".join(said)
+
+
 def _emulate(tmp_path: Path, *args: str, timeout: float = 240) -> dict:
+    """`vpm emulate paper-ugv ARGS`'s summary. One still running after `timeout` is stopped as a
+    person would stop it (SIGTERM: it removes its namespaces and processes, and says so), and the
+    test fails with what the emulator and every process of the run last said."""
     out = tmp_path / "emu"
     cmd = [*_vpm(), "emulate", "paper-ugv", "--out", str(out), "--no-progress", *args]
-    done = subprocess.run(
-        cmd, env=_env(), capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL
-    )
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    proc = subprocess.Popen(
+        cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.terminate()
+        try:
+            stdout, stderr = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            stdout, stderr = proc.communicate()
+        pytest.fail(
+            f"vpm emulate still ran after {timeout:g} s:\n{stdout[-3000:]}{stderr[-3000:]}\n"
+            + _logs_said(out)
+        )
+    assert proc.returncode == 0, stdout[-3000:] + stderr[-3000:] + "\n" + _logs_said(out)
     return json.loads((out / "summary.json").read_text())
 
 
