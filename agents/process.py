@@ -13,7 +13,9 @@ same way again, and the world, dropping what it refuses, would wait for an answe
 
 With a checkpoint store, every step is saved (the observation logged, or the whole state) before
 its command is sent; a process restarted from them resumes at the step it last took, and answers
-the world asking again for that tick with the same command: it never steps twice.
+the world asking again for that tick with the same command: it never steps twice. The world asks
+again, too, when a rejoined agent has not answered for a while (world.server.REASK_S); an
+observation that comes twice is stepped once and is not counted as refused.
 
 The run is over when the world sends the observation of tick `ticks` (one past the last), or when
 the world, gone after the agent's last tick, stays gone. A world that vanishes mid-run is waited
@@ -205,7 +207,8 @@ def run_agent(
             good.sort(key=lambda o: o.tick)
             obs = good.pop()  # behind after a slow step: act on the newest
             for stale in good:
-                link.ignore(f"superseded observation for tick {stale.tick}")
+                if stale.tick != obs.tick:  # (the same tick twice: the world asked again)
+                    link.ignore(f"superseded observation for tick {stale.tick}")
             if obs.tick > last + 1:
                 gaps += 1
                 _log_gap(agent.name, obs.tick, last, gaps)

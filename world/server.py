@@ -4,9 +4,11 @@ Each tick it publishes every live agent its own Observation, collects one Comman
 all are in or the deadline passes (a missing one means "stay" and is counted by the Lockstep),
 advances the Lockstep, and publishes the TickReport on the metrics key. Liveliness tokens say who
 is up: an agent that goes down is not waited for, and one that comes up mid-tick (a restart) is sent
-the current tick's observation at once and rejoins there. The run starts only once the coordinator
-and every agent are up, and ends only when the coordinator, having recorded every report, is gone. At the end every live
-agent is sent the observation of the tick past the last, which tells it the run is over.
+the current tick's observation at once and rejoins there; until it answers it is asked again every
+REASK_S, since the first observation a rejoining agent is sent can be lost (see REASK_S). The run
+starts only once the coordinator and every agent are up, and ends only when the coordinator,
+having recorded every report, is gone. At the end every live agent is sent the observation of the
+tick past the last, which tells it the run is over.
 
 Every report is kept in a journal until the coordinator acknowledges it (an Ack: it is in a sealed
 segment of the recording) and sent again whenever a coordinator comes up, so a coordinator that
@@ -42,6 +44,14 @@ log = logging.getLogger(__name__)
 # and the last TICK_S_LAST: a list of every tick would grow 32 bytes a tick, a GB over a week.
 TICK_S_KEPT = 10_000
 TICK_S_LAST = 1_000
+# An agent that comes back (a healed partition, a restarted host) is sent the tick's observation
+# when its liveliness token reaches the world, and that can be before the routes to the agent's
+# subscriptions are whole again: Zenoh delivers a message only along the routes it knows when it
+# is sent. Seen in about one of a few dozen emulated partitions on a 2-core machine: the world
+# waited out its fault timeout for three rejoined agents it had sent the observation to, which
+# never came (docs/distributed.md, Faults). So until a rejoined agent answers, it is asked again
+# this often; an agent answers a repeated observation with the same command, taken once.
+REASK_S = 0.5
 
 
 class ServerError(RuntimeError):
@@ -163,6 +173,7 @@ class WorldServer:
         # The coordinator's last ack: the tick before the first report kept (none: all acked).
         self.acked = kept[0].tick - 1 if kept else lock.tick
         self._rejected_before = self.stats.rejected
+        self._reasked: set[tuple[str, int]] = set()  # (agent, tick) asked again (REASK_S)
         self._names = lock.names
         self._commands_in = Receiver(session, keys.all_cmd, Command)
         self._obs_out = {n: Sender(session, keys.obs(n)) for n in self._names}
@@ -357,6 +368,9 @@ class WorldServer:
             trace.mark("published", tick)
         commands: dict[str, Command] = {}
         payloads: list[tuple[str, bytes]] = []
+        asked: dict[str, float] = {}  # agents back this tick, not answered: when last asked
+        if self._reasked:  # a repeated answer comes this tick or the next, never later
+            self._reasked = {(n, t) for n, t in self._reasked if t >= tick - 1}
         while due:
             now = time.monotonic()
             changes = self._changes(tick)
@@ -367,6 +381,7 @@ class WorldServer:
                 if up and (wait or name not in due):  # back: it answers this tick
                     self._publish(name)
                     due[name] = now + patience
+                    asked[name] = now
                 elif not up and name in due:
                     if wait:
                         due[name] = now + self.params.fault_timeout_s
@@ -381,14 +396,25 @@ class WorldServer:
                     log.warning("no command from %s for tick %d: it stays", name, tick)
             if not due:
                 break
+            for name, at in asked.items():  # (values change, keys do not)
+                if now - at >= REASK_S and name in due and name in self.presence.alive:
+                    if (name, tick) not in self._reasked:
+                        log.info("%s came back at tick %d and has not answered: asking again "
+                                 "every %g s", name, tick, REASK_S)  # fmt: skip
+                    self._publish(name)
+                    asked[name] = now
+                    self._reasked.add((name, tick))
             got = self._commands_in.recv_payload(min(max(0.0, min(due.values()) - now), 0.05))
             if got is None:
                 continue
             key, cmd, payload = got
             name = self.keys.last_chunk(key)
             if cmd.tick < tick:
-                self.stats.late += 1
+                if (name, cmd.tick) not in self._reasked:
+                    self.stats.late += 1
             elif name not in self._obs_out or cmd.tick > tick or name in commands:
+                if (name, tick) in self._reasked and dict(payloads).get(name) == payload:
+                    continue  # the same answer again, to the observation sent again
                 self._commands_in.reject(key, f"command for tick {cmd.tick} at tick {tick}")
             else:
                 commands[name] = cmd

@@ -635,6 +635,66 @@ def test_a_host_that_gives_up_before_the_start_stops_the_world(on_fault):
         server.close()
 
 
+@pytest.mark.timeout(60)
+def test_a_rejoined_agent_whose_observation_was_lost_is_asked_again():
+    """Two agents come back mid-tick (their tokens reach the world), and the observation the
+    world sends the first at once is lost, as one can be while the routers rebuild their routes
+    after a partition. The world asks again (world.server.REASK_S) instead of waiting out its
+    deadline, takes that agent's answer once though it comes twice, and counts neither the
+    repeated observation nor the repeated answer as refused or late."""
+    from comms.keys import Keys
+    from comms.session import loopback_endpoint, open_client, open_router
+    from comms.transport import Receiver, Sender
+    from deploy.scenario.team import build_team, make_lockstep
+    from world.server import REASK_S, ServerParams, WorldServer
+
+    lock = make_lockstep(build_team(load_scenario("paper-ugv", QUICK)))
+    keys = Keys("t")
+    endpoint = loopback_endpoint(free_port())
+    # The clock waits for every agent; the four that never come are given up on after 4 s.
+    params = ServerParams(on_fault="wait", fault_timeout_s=4)
+    got: dict[str, list[Observation]] = {"ugv-0": [], "ugv-1": []}
+    with open_router(endpoint) as session, open_client(endpoint) as agents:
+        server = WorldServer(lock, session, keys, params)
+        obs_in = {n: Receiver(agents, keys.obs(n), Observation) for n in got}
+        cmd_out = {n: Sender(agents, keys.cmd(n)) for n in got}
+
+        def take(name: str) -> Observation:
+            message = obs_in[name].recv(10)
+            assert message is not None, f"no observation for {name}"
+            got[name].append(message[1])
+            return message[1]
+
+        def come_back() -> None:
+            time.sleep(0.5)  # the world is collecting tick 0 by now
+            tokens = [agents.liveliness().declare_token(keys.alive(n)) for n in got]
+            take("ugv-0")  # dropped, as if lost on the way
+            obs = take("ugv-0")  # asked again
+            for _ in range(2):  # answered twice, as an agent answers a repeated observation
+                cmd_out["ugv-0"].send(Command("ugv-0", obs.tick))
+            time.sleep(0.3)  # the repeated answer is in while the world still waits for ugv-1
+            cmd_out["ugv-1"].send(Command("ugv-1", take("ugv-1").tick))
+            time.sleep(0.2)
+            for token in tokens:
+                token.undeclare()
+
+        thread = threading.Thread(target=come_back)
+        thread.start()
+        started = time.monotonic()
+        commands, payloads = server._collect()
+        waited = time.monotonic() - started
+        thread.join()
+        assert commands == {"ugv-0": Command("ugv-0", 0), "ugv-1": Command("ugv-1", 0)}
+        assert [name for name, _ in payloads] == ["ugv-0", "ugv-1"]
+        assert [o.tick for o in got["ugv-0"]] == [0, 0] and got["ugv-0"][0] == got["ugv-0"][1]
+        assert REASK_S <= waited < 10
+        assert sorted(server.stats.rejoined) == [("ugv-0", 0), ("ugv-1", 0)]
+        assert server._commands_in.rejected == 0 and server.stats.late == 0
+        for link in (*obs_in.values(), *cmd_out.values()):
+            link.close()
+        server.close()
+
+
 def test_a_host_s_long_error_is_cut_to_what_the_world_decodes():
     """A GaveUp the world's codec would refuse would never be heard: the host cuts it to fit."""
     from deploy.runtime.host import gave_up
