@@ -274,7 +274,11 @@ class AgentLink:
     Telemetry goes out in batches (TELEMETRY_BATCH steps, or TELEMETRY_FLUSH_S, whichever comes
     first; `flush_telemetry` sends what waits now). It is kept (encoded) until the coordinator
     acks its tick, and sent again whenever a coordinator comes up: a restarted coordinator
-    records what its predecessor lost. With a `log` (deploy.runtime.checkpoint.TelemetryLog)
+    records what its predecessor lost. A coordinator seen coming back after a partition can be
+    seen before the routes to it are whole again (world.server.REASK_S), so what was sent again
+    then may be lost as well: until the coordinator acks it, every batch carries it once more,
+    ahead of the new steps, which the coordinator must not see first (a later step tells it the
+    earlier ones are not coming). With a `log` (deploy.runtime.checkpoint.TelemetryLog)
     what is kept is on disk as well, and a restarted agent starts with what its earlier life
     kept: it sends that again, and not the telemetry of the steps it steps again."""
 
@@ -293,6 +297,7 @@ class AgentLink:
             self._kept.extend(log.kept)
             log.kept = []  # (held here only)
         self._unsent = 0  # the newest of those, not sent yet
+        self._again_to: int | None = None  # kept ticks up to this go with every batch until acked
         self._unsent_since = 0.0  # when the oldest of them was kept
         self.acked = -1  # the coordinator's last ack (a tick of the world's reports)
         self._latest = self._kept[-1][0] if self._kept else -1  # the latest telemetry's tick
@@ -336,7 +341,8 @@ class AgentLink:
         """Send the telemetry kept and not sent yet, now."""
         if self._unsent:
             kept = len(self._kept)
-            self._put_batches([self._kept[i][1] for i in range(kept - self._unsent, kept)])
+            first = 0 if self._again_to is not None else kept - self._unsent
+            self._put_batches([self._kept[i][1] for i in range(first, kept)])
             self._unsent = 0
 
     def _put_batches(self, payloads: list[bytes]) -> None:
@@ -365,12 +371,16 @@ class AgentLink:
                 self.acked = max(self.acked, got[1].tick)
         while self._kept and self._kept[0][0] < self.acked:
             self._kept.popleft()  # (a tick recorded without it, unsent ones too: not needed)
+        if self._again_to is not None and self.acked > self._again_to:
+            self._again_to = None  # all recorded
         if self._log is not None:
             self._log.acked(self.acked)
         self._unsent = min(self._unsent, len(self._kept))
         if (COORDINATOR, True) in self.presence.poll():
             self._put_batches([payload for _, payload in self._kept])
             self._unsent = 0
+            if self._kept:
+                self._again_to = self._kept[-1][0]
 
     def world_seen(self) -> bool:
         self._tend()

@@ -179,6 +179,47 @@ def test_telemetry_goes_in_batches_and_is_sent_again_for_a_new_coordinator(pair,
 
 
 @pytest.mark.timeout(60)
+def test_telemetry_sent_again_goes_with_every_batch_until_acked(pair):
+    """What an agent sends again when a coordinator comes back may be lost once more (its routes
+    can lag its token after a partition): each later batch carries it ahead of the new steps
+    until the coordinator acks it, and then no more."""
+    router, client = pair
+    tel_in = Receiver(router, KEYS.all_telemetry, TelemetryBatch, TELEMETRY_MAX_BYTES)
+    acks = Sender(router, KEYS.ack)
+    link = AgentLink(client, KEYS, "ugv-0")
+    _settle()
+
+    def batches(timeout: float = 5.0) -> list[list[int]]:
+        out = []
+        while (got := tel_in.recv(timeout if not out else 0.5)) is not None:
+            out.append([t.tick for t in got[1].items])
+        return out
+
+    for t in range(4):
+        link.send_telemetry(Telemetry("ugv-0", t))
+    link.flush_telemetry()
+    assert batches() == [[0, 1, 2, 3]]
+    coordinator = Presence(router, KEYS, COORDINATOR)  # back: all kept again
+    deadline = time.monotonic() + 5
+    while not (again := batches(0.2)) and time.monotonic() < deadline:
+        link.world_seen()
+    assert again == [[0, 1, 2, 3]]
+    link.send_telemetry(Telemetry("ugv-0", 4))
+    link.flush_telemetry()
+    assert batches() == [[0, 1, 2, 3, 4]]  # (as if the first time again had been lost)
+    for acked, step, sent in ((2, 5, [2, 3, 4, 5]), (4, 6, [6])):
+        acks.send(Ack(acked))  # the steps before `acked` are recorded
+        deadline = time.monotonic() + 5
+        while link.acked < acked and time.monotonic() < deadline:
+            link.world_seen()
+        link.send_telemetry(Telemetry("ugv-0", step))
+        link.flush_telemetry()
+        assert batches() == [sent]  # 3, sent again, was not acked at 2; at 4 it was
+    coordinator.close()
+    link.close()
+
+
+@pytest.mark.timeout(60)
 def test_an_agent_restarted_sends_what_its_earlier_life_kept(pair, tmp_path):
     """With a TelemetryLog, what a killed agent kept (sent or not) is on disk: its restart
     sends it again once a coordinator is up, once, and not the steps it steps again from its
