@@ -52,6 +52,7 @@ TICK_S_LAST = 1_000
 # never came (docs/distributed.md, Faults). So until a rejoined agent answers, it is asked again
 # this often; an agent answers a repeated observation with the same command, taken once.
 REASK_S = 0.5
+REASKED_KEPT = 100  # ticks for which an answer to a repeated observation is known as one
 
 
 class ServerError(RuntimeError):
@@ -369,8 +370,8 @@ class WorldServer:
         commands: dict[str, Command] = {}
         payloads: list[tuple[str, bytes]] = []
         asked: dict[str, float] = {}  # agents back this tick, not answered: when last asked
-        if self._reasked:  # a repeated answer comes this tick or the next, never later
-            self._reasked = {(n, t) for n, t in self._reasked if t >= tick - 1}
+        if self._reasked:  # a repeated answer comes this tick or soon after (ticks can be ms)
+            self._reasked = {(n, t) for n, t in self._reasked if t >= tick - REASKED_KEPT}
         while due:
             now = time.monotonic()
             changes = self._changes(tick)
