@@ -10,6 +10,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from agents.process import run_agent, usable
 from comms.keys import COORDINATOR, WORLD, Keys
@@ -133,12 +134,10 @@ def test_presence_sees_up_and_down(pair):
     world.close()
 
 
-@pytest.mark.timeout(60)
-def test_telemetry_goes_in_batches_and_is_sent_again_for_a_new_coordinator(pair, monkeypatch):
-    import comms.transport as transport
-
-    monkeypatch.setattr(transport, "TELEMETRY_FLUSH_S", 0.3)
-    router, client = pair
+def _telemetry_pair(router: zenoh.Session, client: zenoh.Session):
+    """An agent's link on `client`, the coordinator's ack sender on `router`, and what the
+    coordinator would receive: `batches(timeout)`, the ticks of each batch that comes within
+    `timeout` (then 0.5 s for each further one)."""
     tel_in = Receiver(router, KEYS.all_telemetry, TelemetryBatch, TELEMETRY_MAX_BYTES)
     acks = Sender(router, KEYS.ack)
     link = AgentLink(client, KEYS, "ugv-0")
@@ -149,6 +148,17 @@ def test_telemetry_goes_in_batches_and_is_sent_again_for_a_new_coordinator(pair,
         while (got := tel_in.recv(timeout if not out else 0.5)) is not None:
             out.append([t.tick for t in got[1].items])
         return out
+
+    return link, acks, batches
+
+
+@pytest.mark.timeout(60)
+def test_telemetry_goes_in_batches_and_is_sent_again_for_a_new_coordinator(pair, monkeypatch):
+    import comms.transport as transport
+
+    monkeypatch.setattr(transport, "TELEMETRY_FLUSH_S", 0.3)
+    router, client = pair
+    link, acks, batches = _telemetry_pair(router, client)
 
     for t in range(20):
         link.send_telemetry(Telemetry("ugv-0", t))
@@ -184,16 +194,7 @@ def test_telemetry_sent_again_goes_with_every_batch_until_acked(pair):
     can lag its token after a partition): each later batch carries it ahead of the new steps
     until the coordinator acks it, and then no more."""
     router, client = pair
-    tel_in = Receiver(router, KEYS.all_telemetry, TelemetryBatch, TELEMETRY_MAX_BYTES)
-    acks = Sender(router, KEYS.ack)
-    link = AgentLink(client, KEYS, "ugv-0")
-    _settle()
-
-    def batches(timeout: float = 5.0) -> list[list[int]]:
-        out = []
-        while (got := tel_in.recv(timeout if not out else 0.5)) is not None:
-            out.append([t.tick for t in got[1].items])
-        return out
+    link, acks, batches = _telemetry_pair(router, client)
 
     for t in range(4):
         link.send_telemetry(Telemetry("ugv-0", t))
