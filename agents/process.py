@@ -206,9 +206,9 @@ def run_agent(
         if good:
             good.sort(key=lambda o: o.tick)
             obs = good.pop()  # behind after a slow step: act on the newest
-            for stale in good:
-                if stale.tick != obs.tick:  # (the same tick twice: the world asked again)
-                    link.ignore(f"superseded observation for tick {stale.tick}")
+            if good:  # the others: each older tick is superseded (one twice: asked again)
+                for stale in sorted({o.tick for o in good} - {obs.tick}):
+                    link.ignore(f"superseded observation for tick {stale}")
             if obs.tick > last + 1:
                 gaps += 1
                 _log_gap(agent.name, obs.tick, last, gaps)

@@ -49,10 +49,12 @@ TICK_S_LAST = 1_000
 # subscriptions are whole again: Zenoh delivers a message only along the routes it knows when it
 # is sent. Seen in about one of a few dozen emulated partitions on a 2-core machine: the world
 # waited out its fault timeout for three rejoined agents it had sent the observation to, which
-# never came (docs/distributed.md, Faults). So until a rejoined agent answers, it is asked again
-# this often; an agent answers a repeated observation with the same command, taken once.
+# never came (docs/distributed.md, Faults). So an agent that came back in the last BACK_S is
+# asked again this often until it answers; it answers a repeated observation with the same
+# command, which is taken once.
 REASK_S = 0.5
-REASKED_KEPT = 100  # ticks for which an answer to a repeated observation is known as one
+BACK_S = 5.0  # how long after it came back an agent is asked again (its routes are whole by then)
+REASKED_KEPT = 100  # ticks for which a late answer to a repeated observation is not counted late
 
 
 class ServerError(RuntimeError):
@@ -174,6 +176,8 @@ class WorldServer:
         # The coordinator's last ack: the tick before the first report kept (none: all acked).
         self.acked = kept[0].tick - 1 if kept else lock.tick
         self._rejected_before = self.stats.rejected
+        self._back: dict[str, float] = {}  # agents that came back in the last BACK_S: when
+        self._resumed = resumed is not None
         self._reasked: set[tuple[str, int]] = set()  # (agent, tick) asked again (REASK_S)
         self._names = lock.names
         self._commands_in = Receiver(session, keys.all_cmd, Command)
@@ -189,6 +193,8 @@ class WorldServer:
         self._wait_start()
         self.stats.ready_at = self.stats.ready_at or time.time()
         self.presence.poll()  # the start is not a rejoin
+        if self._resumed:  # but after a restart the routes to every agent are new
+            self._back = dict.fromkeys(self.presence.alive & self._obs_out.keys(), time.monotonic())
         self._resend()  # restarted: what the coordinator may not have had
         period = 1.0 / self.params.rate_hz if self.params.rate_hz else 0.0
         while self.lock.tick < ticks:
@@ -338,7 +344,12 @@ class WorldServer:
     def _changes(self, tick: int) -> list[tuple[str, bool]]:
         """Liveliness changes since the last look; an agent coming up has rejoined."""
         changes = self.presence.poll()
-        self.stats.rejoined += [(n, tick) for n, up in changes if up and n in self._obs_out]
+        if changes:
+            now = time.monotonic()
+            for name, up in changes:
+                if up and name in self._obs_out:
+                    self.stats.rejoined.append((name, tick))
+                    self._back[name] = now
         return changes
 
     def _collect(self) -> tuple[dict[str, Command], list[tuple[str, bytes]]]:
@@ -352,6 +363,14 @@ class WorldServer:
         tick = self.lock.tick
         self._tend_coordinator(self._changes(tick))
         self._take_gave_up(tick)
+        # Agents that came back lately (in this tick, an earlier one, or between ticks) are
+        # asked again until they answer: when each was last sent this tick's observation.
+        asked: dict[str, float] = {}
+        if self._back:
+            now = time.monotonic()
+            self._back = {n: at for n, at in self._back.items() if now - at < BACK_S}
+        if self._reasked:
+            self._reasked = {(n, t) for n, t in self._reasked if t >= tick - REASKED_KEPT}
         wait = self.params.on_fault == "wait"
         # Under "wait" a live agent that does not answer is waited for as long as an absent one:
         # a hung process is its supervisor's to notice, kill and restart from its checkpoint.
@@ -363,15 +382,14 @@ class WorldServer:
             if name in self.presence.alive:
                 self._publish(name)
                 due[name] = now + patience
+                if name in self._back:
+                    asked[name] = now
             elif wait:
                 due[name] = now + self.params.fault_timeout_s
         if trace.ON:
             trace.mark("published", tick)
         commands: dict[str, Command] = {}
         payloads: list[tuple[str, bytes]] = []
-        asked: dict[str, float] = {}  # agents back this tick, not answered: when last asked
-        if self._reasked:  # a repeated answer comes this tick or soon after (ticks can be ms)
-            self._reasked = {(n, t) for n, t in self._reasked if t >= tick - REASKED_KEPT}
         while due:
             now = time.monotonic()
             changes = self._changes(tick)
@@ -414,8 +432,8 @@ class WorldServer:
                 if (name, cmd.tick) not in self._reasked:
                     self.stats.late += 1
             elif name not in self._obs_out or cmd.tick > tick or name in commands:
-                if (name, tick) in self._reasked and dict(payloads).get(name) == payload:
-                    continue  # the same answer again, to the observation sent again
+                if name in commands and dict(payloads)[name] == payload:
+                    continue  # the same answer again (to an observation sent again): taken once
                 self._commands_in.reject(key, f"command for tick {cmd.tick} at tick {tick}")
             else:
                 commands[name] = cmd

@@ -636,12 +636,13 @@ def test_a_host_that_gives_up_before_the_start_stops_the_world(on_fault):
 
 
 @pytest.mark.timeout(60)
-def test_a_rejoined_agent_whose_observation_was_lost_is_asked_again():
-    """Two agents come back mid-tick (their tokens reach the world), and the observation the
-    world sends the first at once is lost, as one can be while the routers rebuild their routes
-    after a partition. The world asks again (world.server.REASK_S) instead of waiting out its
-    deadline, takes that agent's answer once though it comes twice, and counts neither the
-    repeated observation nor the repeated answer as refused or late."""
+@pytest.mark.parametrize("back", ["mid-tick", "between ticks"])
+def test_a_rejoined_agent_whose_observation_was_lost_is_asked_again(back):
+    """Two agents come back (their tokens reach the world) while it collects a tick or before it
+    begins one, and the observation the world sends the first is lost, as one can be while the
+    routers rebuild their routes after a partition. The world asks again (world.server.REASK_S)
+    instead of waiting out its deadline, takes that agent's answer once though it comes twice,
+    and counts neither the repeated observation nor the repeated answer as refused or late."""
     from comms.keys import Keys
     from comms.session import loopback_endpoint, open_client, open_router
     from comms.transport import Receiver, Sender
@@ -665,9 +666,18 @@ def test_a_rejoined_agent_whose_observation_was_lost_is_asked_again():
             got[name].append(message[1])
             return message[1]
 
+        def declare() -> list:
+            return [agents.liveliness().declare_token(keys.alive(n)) for n in got]
+
+        tokens = []
+        if back == "between ticks":
+            tokens = declare()
+            time.sleep(0.5)  # in; the world's next look is at the start of the tick
+
         def come_back() -> None:
-            time.sleep(0.5)  # the world is collecting tick 0 by now
-            tokens = [agents.liveliness().declare_token(keys.alive(n)) for n in got]
+            if not tokens:
+                time.sleep(0.5)  # the world is collecting tick 0 by now
+                tokens.extend(declare())
             take("ugv-0")  # dropped, as if lost on the way
             obs = take("ugv-0")  # asked again
             for _ in range(2):  # answered twice, as an agent answers a repeated observation
