@@ -42,6 +42,7 @@ POLL_S = 0.002  # how often a polled receiver looks
 TELEMETRY_BATCH = 8
 TELEMETRY_FLUSH_S = 0.25
 TELEMETRY_BATCH_BYTES = DEFAULT_MAX_BYTES // 2
+AGAIN_S = 1.0  # how long after a coordinator came back what was sent again goes with every batch
 # A batch of one may be a full-size Telemetry and its batch's own few bytes.
 TELEMETRY_MAX_BYTES = DEFAULT_MAX_BYTES + 1024
 
@@ -274,11 +275,12 @@ class AgentLink:
     Telemetry goes out in batches (TELEMETRY_BATCH steps, or TELEMETRY_FLUSH_S, whichever comes
     first; `flush_telemetry` sends what waits now). It is kept (encoded) until the coordinator
     acks its tick, and sent again whenever a coordinator comes up: a restarted coordinator
-    records what its predecessor lost. A coordinator seen coming back after a partition can be
-    seen before the routes to it are whole again (world.server.REASK_S), so what was sent again
-    then may be lost as well: until the coordinator acks it, every batch carries it once more,
-    ahead of the new steps, which the coordinator must not see first (a later step tells it the
-    earlier ones are not coming). With a `log` (deploy.runtime.checkpoint.TelemetryLog)
+    records what its predecessor lost. A coordinator seen coming back (after a partition, or
+    restarted) can be seen before the routes to it are whole again (world.server.REASK_S), so
+    what was sent again then may be lost as well: each batch sent in the next AGAIN_S carries
+    it once more, ahead of the new steps, which the coordinator must not see first (a later step
+    tells it the earlier ones are not coming), and so does the first batch after that, unless
+    the coordinator has acked it by then. A coordinator's first appearance starts none of this. With a `log` (deploy.runtime.checkpoint.TelemetryLog)
     what is kept is on disk as well, and a restarted agent starts with what its earlier life
     kept: it sends that again, and not the telemetry of the steps it steps again."""
 
@@ -297,7 +299,8 @@ class AgentLink:
             self._kept.extend(log.kept)
             log.kept = []  # (held here only)
         self._unsent = 0  # the newest of those, not sent yet
-        self._again_to: int | None = None  # kept ticks up to this go with every batch until acked
+        self._again_to: int | None = None  # kept ticks up to this go with batches (AGAIN_S)
+        self._again_since = 0.0  # when the coordinator came back
         self._unsent_since = 0.0  # when the oldest of them was kept
         self.acked = -1  # the coordinator's last ack (a tick of the world's reports)
         self._latest = self._kept[-1][0] if self._kept else -1  # the latest telemetry's tick
@@ -341,8 +344,13 @@ class AgentLink:
         """Send the telemetry kept and not sent yet, now."""
         if self._unsent:
             kept = len(self._kept)
-            first = 0 if self._again_to is not None else kept - self._unsent
-            self._put_batches([self._kept[i][1] for i in range(first, kept)])
+            payloads = [self._kept[i][1] for i in range(kept - self._unsent, kept)]
+            if self._again_to is not None:  # ahead of them, what was sent again (all older)
+                old = [p for tick, p in self._kept if tick <= self._again_to]
+                payloads = old + payloads
+                if time.monotonic() - self._again_since >= AGAIN_S:
+                    self._again_to = None  # that went after its routes had time to be whole
+            self._put_batches(payloads)
             self._unsent = 0
 
     def _put_batches(self, payloads: list[bytes]) -> None:
@@ -376,11 +384,12 @@ class AgentLink:
         if self._log is not None:
             self._log.acked(self.acked)
         self._unsent = min(self._unsent, len(self._kept))
+        back = COORDINATOR in self.presence.seen  # (before this poll: up once already)
         if (COORDINATOR, True) in self.presence.poll():
             self._put_batches([payload for _, payload in self._kept])
             self._unsent = 0
-            if self._kept:
-                self._again_to = self._kept[-1][0]
+            if back and self._kept:
+                self._again_to, self._again_since = self._kept[-1][0], time.monotonic()
 
     def world_seen(self) -> bool:
         self._tend()

@@ -189,33 +189,52 @@ def test_telemetry_goes_in_batches_and_is_sent_again_for_a_new_coordinator(pair,
 
 
 @pytest.mark.timeout(60)
-def test_telemetry_sent_again_goes_with_every_batch_until_acked(pair):
+def test_telemetry_sent_again_goes_with_every_batch_until_acked(pair, monkeypatch):
     """What an agent sends again when a coordinator comes back may be lost once more (its routes
-    can lag its token after a partition): each later batch carries it ahead of the new steps
-    until the coordinator acks it, and then no more."""
+    can lag its token after a partition): each batch of the next AGAIN_S, and the first after,
+    carries it ahead of the new steps, unless the coordinator acked it. A coordinator's first
+    appearance starts none of it."""
+    import comms.transport as transport
+
+    monkeypatch.setattr(transport, "AGAIN_S", 30.0)
     router, client = pair
     link, acks, batches = _telemetry_pair(router, client)
 
-    for t in range(4):
-        link.send_telemetry(Telemetry("ugv-0", t))
-    link.flush_telemetry()
-    assert batches() == [[0, 1, 2, 3]]
-    coordinator = Presence(router, KEYS, COORDINATOR)  # back: all kept again
-    deadline = time.monotonic() + 5
-    while not (again := batches(0.2)) and time.monotonic() < deadline:
-        link.world_seen()
-    assert again == [[0, 1, 2, 3]]
-    link.send_telemetry(Telemetry("ugv-0", 4))
-    link.flush_telemetry()
-    assert batches() == [[0, 1, 2, 3, 4]]  # (as if the first time again had been lost)
-    for acked, step, sent in ((2, 5, [2, 3, 4, 5]), (4, 6, [6])):
-        acks.send(Ack(acked))  # the steps before `acked` are recorded
+    def coordinator_up() -> Presence:
+        coordinator = Presence(router, KEYS, COORDINATOR)
         deadline = time.monotonic() + 5
-        while link.acked < acked and time.monotonic() < deadline:
+        while not (again := batches(0.2)) and time.monotonic() < deadline:
             link.world_seen()
-        link.send_telemetry(Telemetry("ugv-0", step))
+        assert again == [[t for t, _ in link._kept]]  # all kept, sent again
+        return coordinator
+
+    def step(tick: int) -> list[list[int]]:
+        link.send_telemetry(Telemetry("ugv-0", tick))
         link.flush_telemetry()
-        assert batches() == [sent]  # 3, sent again, was not acked at 2; at 4 it was
+        return batches()
+
+    def acked(tick: int) -> None:
+        acks.send(Ack(tick))  # the steps before `tick` are recorded
+        deadline = time.monotonic() + 5
+        while link.acked < tick and time.monotonic() < deadline:
+            link.world_seen()
+
+    assert [step(t) for t in range(2)] == [[[0]], [[1]]]
+    first = coordinator_up()  # its first appearance
+    assert step(2) == [[2]]
+    first.close()
+    coordinator = coordinator_up()  # back
+    assert step(3) == [[0, 1, 2, 3]]  # (as if the first time again had been lost)
+    acked(1)
+    assert step(4) == [[1, 2, 4]]  # 1 and 2, sent again, were not acked at 1
+    acked(3)
+    assert step(5) == [[5]]  # they were at 3
+    # Past AGAIN_S the next batch is the last to carry them, acked or not.
+    coordinator.close()
+    monkeypatch.setattr(transport, "AGAIN_S", 0.0)
+    coordinator = coordinator_up()
+    assert step(6) == [[3, 4, 5, 6]]
+    assert step(7) == [[7]]
     coordinator.close()
     link.close()
 
