@@ -16,6 +16,7 @@ import pytest
 from launching import same_as_inprocess
 
 from deploy.runtime import netns
+from deploy.runtime.child import log_tail
 from deploy.runtime.local import run_inprocess
 from deploy.scenario.config import load_scenario
 
@@ -69,11 +70,10 @@ def _same_as_inprocess(tmp_path: Path, summary: dict, ticks: int) -> None:
 def _logs_said(out: Path, lines: int = 4) -> str:
     """The last lines of every log of an emulated run (the world's, each host's, each agent's),
     for a failure's message: a run that hangs says where it stood only there."""
-    said = []
-    for log in sorted(out.rglob("*.log")):
-        tail = log.read_text(errors="replace").strip().splitlines()[-lines:]
-        said.append(f"--- {log.relative_to(out)}\n" + "\n".join(t[:300] for t in tail))
-    return "\n".join(said)
+    return "\n".join(
+        f"--- {log.relative_to(out)}: {log_tail(log, lines)[: 300 * lines]}"
+        for log in sorted(out.rglob("*.log"))
+    )
 
 
 def _emulate(tmp_path: Path, *args: str, timeout: float = 240) -> dict:
