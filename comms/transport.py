@@ -280,9 +280,10 @@ class AgentLink:
     what was sent again then may be lost as well: each batch sent in the next AGAIN_S carries
     it once more, ahead of the new steps, which the coordinator must not see first (a later step
     tells it the earlier ones are not coming), and so does the first batch after that, unless
-    the coordinator has acked it by then. A coordinator's first appearance starts none of this. With a `log` (deploy.runtime.checkpoint.TelemetryLog)
-    what is kept is on disk as well, and a restarted agent starts with what its earlier life
-    kept: it sends that again, and not the telemetry of the steps it steps again."""
+    the coordinator has acked it by then. A coordinator's first appearance starts none of this.
+    With a `log` (deploy.runtime.checkpoint.TelemetryLog) what is kept is on disk as well, and a
+    restarted agent starts with what its earlier life kept: it sends that again, and not the
+    telemetry of the steps it steps again."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, name: str, log: Any = None) -> None:
         self.name = name
